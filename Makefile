@@ -1,0 +1,28 @@
+# The two commands of the README: `make demo` and `make test`. Both set up first;
+# the set-up is idempotent and takes about a second once done.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+MPIRUN := mpirun --allow-run-as-root --oversubscribe
+export OMP_NUM_THREADS ?= 1
+
+.PHONY: setup demo test test-serial test-parallel demos-ci bench clean
+
+setup:
+	@bash scripts/setup.sh
+
+demo: setup
+	$(MPIRUN) -n 2 $(PY) demos/water_column.py
+
+test: setup test-serial test-parallel
+
+test-serial:
+	$(PY) -m pytest -q tests
+
+test-parallel:
+	$(MPIRUN) -n 2 $(PY) -m pytest -q -p no:cacheprovider --color=no tests
+
+bench: setup
+	$(PY) bench/bench_remesh.py
+
+clean:
+	rm -rf output bench/results .pytest_cache

@@ -1,0 +1,23 @@
+"""pfem-dolfinx: the Particle Finite Element Method (Oñate et al. 2008) on FEniCSx.
+
+The pieces, in the order of one PFEM step:
+
+* :mod:`pfem_dolfinx.particles` -- the particle cloud, the state that lives between steps;
+* :mod:`pfem_dolfinx.geometry` -- clouds that fill boxes, polygons and gmsh shapes;
+* :mod:`pfem_dolfinx.mesher` -- Delaunay, alpha shape, boundaries, free surface;
+* :mod:`pfem_dolfinx.fem_mesh` -- the dolfinx mesh and the particle<->dof maps;
+* :mod:`pfem_dolfinx.io` -- ParaView files and PNG pictures;
+* :mod:`pfem_dolfinx.compat` -- every dolfinx version difference.
+"""
+
+from .particles import Kind, ParticleCloud
+from .mesher import AlphaShape, RemeshSettings, alpha_shape, delaunay
+from .fem_mesh import FemMesh, create_fem_mesh
+from . import geometry
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Kind", "ParticleCloud", "AlphaShape", "RemeshSettings", "alpha_shape", "delaunay",
+    "FemMesh", "create_fem_mesh", "geometry", "__version__",
+]

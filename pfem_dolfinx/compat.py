@@ -1,0 +1,143 @@
+"""Every difference between the dolfinx versions pfem-dolfinx runs on, and nothing else.
+
+Debian 12 ships dolfinx 0.5.2, Debian 13 ships 0.9.0 and most users run 0.10 or newer.
+The rest of the package calls these functions and never tests a version itself, so a
+new dolfinx release means reading and changing this one file.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import dolfinx
+import dolfinx.fem
+import dolfinx.mesh
+import ufl
+
+__all__ = [
+    "DOLFINX_VERSION",
+    "coordinate_domain",
+    "create_mesh",
+    "functionspace",
+    "geometry_dofmap",
+    "dofmap_list",
+    "petsc_vec",
+    "form",
+    "apply_lifting",
+]
+
+
+def _version_tuple(text: str) -> tuple[int, int, int]:
+    parts = []
+    for piece in text.split(".")[:3]:
+        digits = "".join(ch for ch in piece if ch.isdigit())
+        parts.append(int(digits) if digits else 0)
+    return tuple(parts + [0] * (3 - len(parts)))
+
+
+DOLFINX_VERSION: tuple[int, int, int] = _version_tuple(dolfinx.__version__)
+
+_SIMPLEX_NAME = {2: "triangle", 3: "tetrahedron"}
+
+
+def coordinate_domain(gdim: int) -> ufl.Mesh:
+    """The UFL domain of an affine simplex mesh in ``gdim`` dimensions.
+
+    On 0.5 the coordinate element must carry ``variant="equispaced"`` from the start:
+    otherwise the first form compilation adds it, the UFL signature changes and every
+    form is compiled twice.
+    """
+    cell = _SIMPLEX_NAME[gdim]
+    if DOLFINX_VERSION < (0, 6, 0):
+        return ufl.Mesh(ufl.VectorElement("Lagrange", cell, 1, variant="equispaced"))
+    import basix.ufl
+
+    return ufl.Mesh(basix.ufl.element("Lagrange", cell, 1, shape=(gdim,)))
+
+
+def _none_ghost_partitioner():
+    """The default graph partitioner without ghost cells (cell integrals need none)."""
+    cpp_mesh = dolfinx.cpp.mesh
+    try:
+        return cpp_mesh.create_cell_partitioner(dolfinx.mesh.GhostMode.none)
+    except TypeError:
+        return cpp_mesh.create_cell_partitioner()
+
+
+def create_mesh(comm, cells: np.ndarray, x: np.ndarray, domain: ufl.Mesh):
+    """``dolfinx.mesh.create_mesh`` with cells, coordinates and domain in one order.
+
+    Args:
+        comm: MPI communicator of the mesh.
+        cells: ``(num_cells, num_vertices)`` int64 array of this rank's cells, indices
+            into the global input numbering of the nodes.
+        x: ``(num_nodes, gdim)`` float64 coordinates this rank contributes.
+        domain: the UFL domain from :func:`coordinate_domain`.
+    """
+    cells = np.ascontiguousarray(cells, dtype=np.int64)
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    if DOLFINX_VERSION < (0, 6, 0):
+        return dolfinx.mesh.create_mesh(
+            comm, cells, x, domain, ghost_mode=dolfinx.mesh.GhostMode.none
+        )
+    partitioner = _none_ghost_partitioner()
+    if DOLFINX_VERSION < (0, 10, 0):
+        return dolfinx.mesh.create_mesh(comm, cells, x, domain, partitioner=partitioner)
+    return dolfinx.mesh.create_mesh(comm, cells, domain, x, partitioner=partitioner)
+
+
+def functionspace(mesh, degree: int = 1, shape: tuple[int, ...] | None = None):
+    """A Lagrange space of ``degree``, scalar or with value ``shape``."""
+    if DOLFINX_VERSION < (0, 7, 0):
+        if shape is None:
+            return dolfinx.fem.FunctionSpace(mesh, ("Lagrange", degree))
+        return dolfinx.fem.VectorFunctionSpace(mesh, ("Lagrange", degree), dim=shape[0])
+    if shape is None:
+        return dolfinx.fem.functionspace(mesh, ("Lagrange", degree))
+    return dolfinx.fem.functionspace(mesh, ("Lagrange", degree, shape))
+
+
+def _as_2d(adjacency, width: int) -> np.ndarray:
+    if isinstance(adjacency, np.ndarray):
+        return adjacency.reshape(-1, width)
+    return adjacency.array.reshape(-1, width)
+
+
+def geometry_dofmap(mesh) -> np.ndarray:
+    """Cell-to-geometry-node map as a ``(num_cells, num_nodes_per_cell)`` array."""
+    geometry = mesh.geometry
+    width = mesh.topology.dim + 1
+    if hasattr(geometry, "dofmaps") and not hasattr(geometry, "dofmap"):
+        return _as_2d(geometry.dofmaps(0), width)
+    return _as_2d(geometry.dofmap, width)
+
+
+def dofmap_list(V) -> np.ndarray:
+    """Cell-to-dof map (block indices) of a space as a 2-D array."""
+    width = V.mesh.topology.dim + 1
+    return _as_2d(V.dofmap.list, width)
+
+
+def petsc_vec(function):
+    """The PETSc vector that shares memory with a Function's array."""
+    if hasattr(function.x, "petsc_vec"):
+        return function.x.petsc_vec
+    return function.vector
+
+
+def form(ufl_form, jit_options: dict | None = None):
+    """Compile a UFL form into a dolfinx form (``jit_params`` up to 0.5)."""
+    jit_options = jit_options or {}
+    if DOLFINX_VERSION < (0, 6, 0):
+        return dolfinx.fem.form(ufl_form, jit_params=jit_options)
+    return dolfinx.fem.form(ufl_form, jit_options=jit_options)
+
+
+def apply_lifting(b, a, bcs, x0=None, alpha: float = 1.0) -> None:
+    """``dolfinx.fem.petsc.apply_lifting``; its ``scale=`` became ``alpha=``."""
+    import dolfinx.fem.petsc as fem_petsc
+
+    x0 = x0 or []
+    if DOLFINX_VERSION < (0, 8, 0):
+        fem_petsc.apply_lifting(b, a, bcs=bcs, x0=x0, scale=alpha)
+    else:
+        fem_petsc.apply_lifting(b, a, bcs=bcs, x0=x0, alpha=alpha)

@@ -1,0 +1,135 @@
+"""The dolfinx mesh of one step, its P1 spaces, and exact maps between particles and dofs.
+
+``create_mesh`` renumbers nodes and cells and distributes them over the ranks. A
+particle is found again through ``geometry.input_global_indices`` (which input node a
+geometry node came from) and, for P1 on an affine P1 mesh, through the cell-wise
+geometry and dof maps, whose local vertex layout is the same. Particle state is
+replicated on every rank, so ghost dofs are filled directly and only owned values are
+gathered back, each exactly once.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from mpi4py import MPI
+
+from . import compat
+from .mesher import AlphaShape
+from .particles import ParticleCloud
+
+__all__ = ["FemMesh", "create_fem_mesh"]
+
+
+class FemMesh:
+    """A dolfinx mesh of the fluid simplices, with P1 spaces and particle maps.
+
+    Attributes:
+        mesh: the dolfinx mesh.
+        V: scalar P1 space (pressure, projection components).
+        W: vector P1 space (velocity).
+        node_particle: particle of every local geometry node (owned and ghost).
+        dof_particle: particle of every local P1 dof (owned first, then ghosts).
+        num_owned: number of owned dofs on this rank.
+        particles: the particles that are mesh nodes, on every rank (sorted).
+    """
+
+    __slots__ = ("mesh", "V", "W", "node_particle", "dof_particle", "num_owned",
+                 "particles", "_gather_counts")
+
+    def __init__(self, mesh, V, W, node_particle, dof_particle, num_owned, particles):
+        self.mesh = mesh
+        self.V = V
+        self.W = W
+        self.node_particle = node_particle
+        self.dof_particle = dof_particle
+        self.num_owned = num_owned
+        self.particles = particles
+        counts = mesh.comm.allgather(num_owned)
+        self._gather_counts = np.asarray(counts, dtype=np.int64)
+
+    @property
+    def comm(self):
+        return self.mesh.comm
+
+    @property
+    def owned_particles(self) -> np.ndarray:
+        """Particles whose dof this rank owns."""
+        return self.dof_particle[: self.num_owned]
+
+    # -- particles -> mesh ---------------------------------------------------------------
+    def to_function(self, values: np.ndarray, function) -> None:
+        """Set a P1 Function (scalar or vector) from per-particle values, ghosts included."""
+        bs = function.function_space.dofmap.index_map_bs
+        array = function.x.array.reshape(-1, bs)
+        array[:] = np.asarray(values).reshape(values.shape[0], bs)[self.dof_particle]
+
+    def move_geometry(self, x: np.ndarray) -> None:
+        """Put the mesh nodes at the particles' positions ``x``, in place.
+
+        For the iterations inside a step: connectivity, spaces and compiled forms stay.
+        """
+        gdim = x.shape[1]
+        self.mesh.geometry.x[:, :gdim] = x[self.node_particle]
+
+    # -- mesh -> particles ---------------------------------------------------------------
+    def gather(self, function) -> tuple[np.ndarray, np.ndarray]:
+        """Owned dof values of a P1 Function with their particles, from all ranks.
+
+        Returns ``(particles, values)`` on every rank; every mesh particle appears once.
+        """
+        bs = function.function_space.dofmap.index_map_bs
+        owned = function.x.array.reshape(-1, bs)[: self.num_owned]
+        comm = self.comm
+        counts = self._gather_counts
+        ids = np.empty(counts.sum(), dtype=np.int64)
+        comm.Allgatherv(np.ascontiguousarray(self.owned_particles, dtype=np.int64), [ids, counts])
+        vals = np.empty((counts.sum(), bs), dtype=np.float64)
+        comm.Allgatherv(np.ascontiguousarray(owned, dtype=np.float64), [vals, counts * bs])
+        return ids, (vals[:, 0] if bs == 1 else vals)
+
+    def from_function(self, function, out: np.ndarray) -> None:
+        """Write a P1 Function's values into the per-particle array ``out`` (mesh particles only)."""
+        ids, vals = self.gather(function)
+        out[ids] = vals
+
+
+def create_fem_mesh(comm, cloud: ParticleCloud, shape: AlphaShape | None) -> FemMesh:
+    """Build the dolfinx mesh of the fluid simplices this rank holds.
+
+    Each rank passes the cells it holds (today rank 0 holds them all and the others pass
+    ``None`` or an empty shape); ``create_mesh`` partitions them. Nothing here assumes
+    which rank holds which cells.
+
+    Args:
+        comm: MPI communicator.
+        cloud: the particle cloud, identical on every rank.
+        shape: this rank's alpha shape (or None for no cells).
+    """
+    gdim = cloud.gdim
+    cells = np.empty((0, gdim + 1), np.int64) if shape is None else shape.cells
+    # Input node numbers are global: the position of a particle in the sorted union of
+    # every rank's mesh particles. The coordinates are handed in even chunks of that
+    # union, so cells from any rank may share nodes with cells from another.
+    local_particles = np.unique(cells)
+    counts = np.asarray(comm.allgather(local_particles.size), dtype=np.int64)
+    gathered = np.empty(counts.sum(), dtype=np.int64)
+    comm.Allgatherv(local_particles.astype(np.int64), [gathered, counts])
+    input_particle = np.unique(gathered)
+    if input_particle.size == 0:
+        raise ValueError("the fluid mesh is empty: no simplex has a fluid node "
+                         "(no fluid particles, or all of them isolated)")
+    local_cells = np.searchsorted(input_particle, cells)
+    chunks = np.array_split(input_particle, comm.size)
+
+    domain = compat.coordinate_domain(gdim)
+    mesh = compat.create_mesh(comm, local_cells, cloud.x[chunks[comm.rank]], domain)
+    V = compat.functionspace(mesh, 1)
+    W = compat.functionspace(mesh, 1, (gdim,))
+
+    node_particle = input_particle[np.asarray(mesh.geometry.input_global_indices, dtype=np.int64)]
+    index_map = V.dofmap.index_map
+    num_dofs = index_map.size_local + index_map.num_ghosts
+    dof_node = np.empty(num_dofs, dtype=np.int64)
+    dof_node[compat.dofmap_list(V).ravel()] = compat.geometry_dofmap(mesh).ravel()
+    dof_particle = node_particle[dof_node]
+    return FemMesh(mesh, V, W, node_particle, dof_particle, index_map.size_local, input_particle)

@@ -1,0 +1,181 @@
+"""ParaView output of the mesh and the particles of every step, and PNG pictures.
+
+The mesh changes every step, so every written step is a new ``.vtu`` grid. The cloud is
+replicated and holds the solution, so one rank writes each file whole: the fluid mesh
+(cells over the cloud's points, particle fields as point data) and the particles as a
+point cloud. A ``.pvd`` collection ties the steps together with their times. Every file
+is written to a temporary name and renamed, so a crash leaves it complete or absent.
+"""
+
+from __future__ import annotations
+
+import base64
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .particles import ParticleCloud
+
+__all__ = ["write_vtu", "ParaViewSeries", "plot_alpha_shape", "atomic_write"]
+
+_VTK_CELL = {2: 5, 3: 10}  # triangle, tetrahedron
+_VTK_VERTEX = 1
+_VTK_TYPE = {np.dtype(np.float64): "Float64", np.dtype(np.float32): "Float32",
+             np.dtype(np.int64): "Int64", np.dtype(np.int32): "Int32",
+             np.dtype(np.int8): "Int8", np.dtype(np.uint8): "UInt8"}
+
+
+def atomic_write(path, data: bytes) -> None:
+    """Write bytes to ``path`` through a temporary file and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _data_array(name: str, array: np.ndarray) -> str:
+    array = np.ascontiguousarray(array)
+    if array.dtype == np.bool_:
+        array = array.astype(np.uint8)
+    if array.dtype not in _VTK_TYPE:
+        array = array.astype(np.float64)
+    components = 1 if array.ndim == 1 else array.shape[1]
+    raw = array.tobytes()
+    payload = base64.b64encode(np.uint64(len(raw)).tobytes() + raw).decode("ascii")
+    return (f'<DataArray type="{_VTK_TYPE[array.dtype]}" Name="{name}" '
+            f'NumberOfComponents="{components}" format="binary">{payload}</DataArray>\n')
+
+
+def _pad3(x: np.ndarray) -> np.ndarray:
+    return np.column_stack([x, np.zeros((x.shape[0], 3 - x.shape[1]))]) if x.shape[1] < 3 else x
+
+
+def write_vtu(path, points, cells, cell_type, point_data=None, cell_data=None) -> None:
+    """An unstructured grid in VTK XML (base64 binary), written atomically.
+
+    Args:
+        points: ``(n, gdim)`` coordinates.
+        cells: ``(nc, k)`` point indices of each cell.
+        cell_type: VTK cell type id shared by all cells.
+        point_data, cell_data: name -> array (scalars ``(n,)`` or vectors ``(n, c)``).
+    """
+    points = _pad3(np.asarray(points, dtype=np.float64))
+    cells = np.asarray(cells, dtype=np.int64)
+    nc, k = cells.shape
+    parts = ['<?xml version="1.0"?>\n<VTKFile type="UnstructuredGrid" version="1.0" '
+             'byte_order="LittleEndian" header_type="UInt64">\n<UnstructuredGrid>\n'
+             f'<Piece NumberOfPoints="{points.shape[0]}" NumberOfCells="{nc}">\n<Points>\n',
+             _data_array("Points", points), "</Points>\n<Cells>\n",
+             _data_array("connectivity", cells.ravel()),
+             _data_array("offsets", np.arange(1, nc + 1, dtype=np.int64) * k),
+             _data_array("types", np.full(nc, cell_type, dtype=np.uint8)), "</Cells>\n"]
+    for tag, data in (("PointData", point_data), ("CellData", cell_data)):
+        parts.append(f"<{tag}>\n")
+        for name, array in (data or {}).items():
+            parts.append(_data_array(name, _pad3(array) if np.ndim(array) == 2 and
+                                     np.shape(array)[1] == 2 else array))
+        parts.append(f"</{tag}>\n")
+    parts.append("</Piece>\n</UnstructuredGrid>\n</VTKFile>\n")
+    atomic_write(path, "".join(parts).encode("ascii"))
+
+
+class ParaViewSeries:
+    """A time series of the fluid mesh and the particles, for ParaView.
+
+    Writes ``<folder>/<name>.pvd`` with two parts per step (0: mesh, 1: particles) and
+    one ``.vtu`` per part and step. Only rank 0 of ``comm`` writes; cells held by other
+    ranks are gathered to it.
+
+    Args:
+        folder: output directory (made if needed).
+        name: stem of the files.
+        comm: MPI communicator (None for serial use).
+    """
+
+    __slots__ = ("folder", "name", "comm", "_entries")
+
+    def __init__(self, folder, name="pfem", comm=None):
+        self.folder = Path(folder)
+        self.name = name
+        self.comm = comm
+        self._entries: list[tuple[float, int, str]] = []
+
+    @property
+    def pvd_path(self) -> Path:
+        return self.folder / f"{self.name}.pvd"
+
+    def write(self, t: float, cloud: ParticleCloud, cells: np.ndarray | None,
+              fields: dict | None = None) -> None:
+        """Write one step: the mesh ``cells`` over the cloud, and the particles.
+
+        Args:
+            t: time of the step.
+            cloud: the particles (identical on every rank).
+            cells: this rank's fluid cells (particle indices), or None.
+            fields: extra per-particle arrays to write (e.g. free-surface flags).
+        """
+        if self.comm is not None and self.comm.size > 1:
+            gathered = self.comm.gather(cells, root=0)
+            if self.comm.rank != 0:
+                return
+            cells = np.vstack([c for c in gathered if c is not None and len(c)] or
+                              [np.empty((0, cloud.gdim + 1), np.int64)])
+        step = len(self._entries) // 2
+        data = {"v": cloud.v, "p": cloud.p, "kind": cloud.kind, "body": cloud.body,
+                "h": cloud.h, "mass": cloud.mass}
+        data.update(fields or {})
+        mesh_file = f"{self.name}_mesh_{step:06d}.vtu"
+        particles_file = f"{self.name}_particles_{step:06d}.vtu"
+        if cells is None:
+            cells = np.empty((0, cloud.gdim + 1), np.int64)
+        write_vtu(self.folder / mesh_file, cloud.x, cells, _VTK_CELL[cloud.gdim], data)
+        vertices = np.arange(cloud.n, dtype=np.int64)[:, None]
+        write_vtu(self.folder / particles_file, cloud.x, vertices, _VTK_VERTEX, data)
+        self._entries += [(t, 0, mesh_file), (t, 1, particles_file)]
+        self._write_pvd()
+
+    def _write_pvd(self) -> None:
+        rows = "".join(f'<DataSet timestep="{t:.12g}" part="{part}" file="{name}"/>\n'
+                       for t, part, name in self._entries)
+        text = ('<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n'
+                f"<Collection>\n{rows}</Collection>\n</VTKFile>\n")
+        atomic_write(self.pvd_path, text.encode("ascii"))
+
+
+def plot_alpha_shape(path, cloud: ParticleCloud, shape, title: str = "") -> None:
+    """A PNG of a 2-D alpha-shape mesh: cells, walls, free surface and isolated particles."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+
+    from .particles import Kind
+
+    if cloud.gdim != 2:
+        raise ValueError("plot_alpha_shape draws 2-D clouds only")
+    fig, ax = plt.subplots(figsize=(8, 6), dpi=120)
+    x = cloud.x
+    ax.triplot(x[:, 0], x[:, 1], shape.cells, lw=0.3, color="0.6")
+    walls = cloud.kind != Kind.FLUID
+    ax.plot(x[walls, 0], x[walls, 1], "s", ms=1.5, color="k", label="wall / body particles")
+    ax.add_collection(LineCollection(x[shape.free_surface_facets], colors="tab:blue", lw=1.2,
+                                     label="free-surface facets"))
+    fs = shape.free_surface
+    ax.plot(x[fs, 0], x[fs, 1], "o", ms=2, color="tab:blue", label="free-surface nodes")
+    iso = shape.isolated
+    ax.plot(x[iso, 0], x[iso, 1], "o", ms=4, color="tab:red", label="isolated particles")
+    ax.set_aspect("equal")
+    ax.set_title(title or f"alpha shape: {len(shape.cells)} cells, {len(fs)} free-surface "
+                          f"nodes, {len(iso)} isolated")
+    ax.legend(loc="upper right", fontsize=7)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(path).with_name(f".{Path(path).name}.tmp{os.getpid()}.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, path)

@@ -1,0 +1,269 @@
+"""From a particle cloud to the analysis domain: Delaunay, alpha shape, boundaries.
+
+Sections 2.1, 4 and 5 of Oñate et al. (2008). Every step the whole cloud is triangulated
+(Delaunay), and a simplex is kept when its circumradius is below ``alpha * h``, h carried
+by the particles (Section 5). Simplices that are flat, or whose nodes all belong to one
+wall or one body, are dropped. What is left with a fluid node is the fluid mesh; its
+boundary facets, free surface (boundary not on a wall or body) and the particles left in
+no simplex (isolated, "flying" particles) follow from it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.spatial
+
+from .particles import Kind, ParticleCloud
+
+__all__ = ["RemeshSettings", "AlphaShape", "delaunay", "alpha_shape", "circumradius_and_measure"]
+
+try:
+    from scipy.spatial import QhullError
+except ImportError:  # scipy < 1.11 keeps it in the private module
+    from scipy.spatial.qhull import QhullError
+
+_BACKENDS = ("qhull", "triangle", "auto")
+
+
+def _triangle_module():
+    try:
+        import triangle
+    except ImportError:
+        return None
+    return triangle
+
+
+@dataclass(frozen=True)
+class RemeshSettings:
+    """Every parameter of the remeshing, in one place (checked when made).
+
+    Attributes:
+        alpha: alpha-shape parameter; a simplex is kept when its circumradius is below
+            ``alpha * h`` (the mean h of its nodes). The paper uses 1.3-1.5.
+        min_measure: simplices with area (volume) below ``min_measure * h**gdim`` are
+            dropped as flat; they carry no volume and ruin the conditioning.
+        backend: Delaunay backend in 2-D: ``"qhull"`` (scipy), ``"triangle"``
+            (Shewchuk's Triangle, optional, non-commercial licence) or ``"auto"``
+            (Triangle when installed). 3-D always uses Qhull.
+    """
+
+    alpha: float = 1.4
+    min_measure: float = 1e-6
+    backend: str = "qhull"
+
+    def __post_init__(self):
+        if not (isinstance(self.alpha, (int, float)) and math.isfinite(self.alpha) and self.alpha > 0):
+            raise ValueError(f"RemeshSettings.alpha must be a positive number, got {self.alpha!r}")
+        if self.alpha < 0.5 or self.alpha > 10:
+            raise ValueError(
+                f"RemeshSettings.alpha={self.alpha} is outside [0.5, 10]: below 0.5 even a "
+                "regular lattice falls apart, above 10 the fluid fills its convex hull"
+            )
+        if not (math.isfinite(self.min_measure) and 0 <= self.min_measure < 0.1):
+            raise ValueError(
+                f"RemeshSettings.min_measure must be in [0, 0.1), got {self.min_measure!r}"
+            )
+        if self.backend not in _BACKENDS:
+            raise ValueError(f"RemeshSettings.backend must be one of {_BACKENDS}, got {self.backend!r}")
+        if self.backend == "triangle" and _triangle_module() is None:
+            raise ValueError(
+                "RemeshSettings.backend='triangle' needs the optional PyPI package 'triangle' "
+                "(pip install 'pfem-dolfinx[triangle]')"
+            )
+
+
+class AlphaShape:
+    """The analysis domain found in a cloud; all arrays index the cloud's particles.
+
+    Attributes:
+        cells: ``(nc, gdim+1)`` fluid simplices (at least one fluid node).
+        boundary_facets: ``(nf, gdim)`` facets of the fluid mesh that belong to one cell.
+        free_surface_facets: the boundary facets not made only of wall or body nodes.
+        free_surface: fluid particles on the boundary (pressure is atmospheric there).
+        isolated: fluid particles in no fluid simplex ("flying" particles).
+        in_mesh: boolean mask of the particles that are nodes of ``cells``.
+        solid_cells: kept simplices with no fluid node joining different walls or bodies:
+            the candidates for the contact layer of Section 6.2.
+    """
+
+    __slots__ = (
+        "cells", "boundary_facets", "free_surface_facets", "free_surface",
+        "isolated", "in_mesh", "solid_cells",
+    )
+
+    def __init__(self, cells, boundary_facets, free_surface_facets, free_surface,
+                 isolated, in_mesh, solid_cells):
+        self.cells = cells
+        self.boundary_facets = boundary_facets
+        self.free_surface_facets = free_surface_facets
+        self.free_surface = free_surface
+        self.isolated = isolated
+        self.in_mesh = in_mesh
+        self.solid_cells = solid_cells
+
+    @property
+    def boundary_nodes(self) -> np.ndarray:
+        """Particles on the boundary of the fluid mesh (walls included)."""
+        return np.unique(self.boundary_facets)
+
+    def __repr__(self) -> str:
+        return (f"AlphaShape(cells={len(self.cells)}, boundary_facets={len(self.boundary_facets)}, "
+                f"free_surface={len(self.free_surface)}, isolated={len(self.isolated)})")
+
+
+# -- Delaunay ------------------------------------------------------------------------------
+def _check_points(x: np.ndarray) -> None:
+    n, gdim = x.shape
+    if n < gdim + 1:
+        raise ValueError(f"{n} points cannot make a {gdim}-D simplex: at least {gdim + 1} are needed")
+    if not np.isfinite(x).all():
+        raise ValueError("point coordinates contain NaN or infinite values")
+    centred = x - x.mean(axis=0)
+    singular = np.linalg.svd(centred.T @ centred, compute_uv=False)
+    if singular[-1] <= 1e-13 * max(singular[0], 1e-300):  # thickness below ~3e-7 of the extent
+        word = "collinear" if gdim == 2 else "coplanar (or collinear)"
+        raise ValueError(f"all {n} points are {word}: they span no {gdim}-D volume")
+
+
+def _report_duplicates(x: np.ndarray, missing: np.ndarray) -> None:
+    tree = scipy.spatial.cKDTree(x)
+    i = int(missing[0])
+    _, j = tree.query(x[i], k=2)
+    partner = [int(k) for k in np.atleast_1d(j) if k != i][0]
+    raise ValueError(
+        f"{missing.size} duplicate point(s): particle {i} at {x[i].tolist()} coincides with "
+        f"particle {partner}; remove or merge coincident particles before meshing"
+    )
+
+
+def delaunay(x: np.ndarray, backend: str = "qhull") -> tuple[np.ndarray, np.ndarray]:
+    """Delaunay simplices of points and their neighbours.
+
+    Args:
+        x: ``(n, gdim)`` points.
+        backend: ``"qhull"``, ``"triangle"`` or ``"auto"`` (see :class:`RemeshSettings`).
+
+    Returns:
+        ``(simplices, neighbors)``: int arrays of shape ``(ns, gdim+1)``;
+        ``neighbors[i, k]`` is the simplex opposite vertex ``k`` of simplex ``i``, -1 on
+        the convex hull.
+
+    Raises:
+        ValueError: too few points, non-finite, duplicate, collinear or coplanar points.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    _check_points(x)
+    gdim = x.shape[1]
+    triangle = _triangle_module() if (gdim == 2 and backend in ("triangle", "auto")) else None
+    if triangle is not None:
+        out = triangle.triangulate({"vertices": x}, "nzQ")
+        if "triangles" not in out or len(out["triangles"]) == 0:
+            raise ValueError("Delaunay triangulation (Triangle) found no triangle: degenerate points")
+        simplices = out["triangles"].astype(np.int64)
+        neighbors = out["neighbors"].astype(np.int64)
+        # Triangle orders neighbour k opposite vertex k too.
+    else:
+        try:
+            tri = scipy.spatial.Delaunay(x)
+        except QhullError as err:
+            raise ValueError(f"Delaunay triangulation failed (degenerate point set): {err}") from None
+        simplices = tri.simplices.astype(np.int64)
+        neighbors = tri.neighbors.astype(np.int64)
+    used = np.zeros(x.shape[0], dtype=bool)
+    used[simplices.ravel()] = True
+    if not used.all():
+        _report_duplicates(x, np.flatnonzero(~used))
+    return simplices, neighbors
+
+
+# -- alpha shape ---------------------------------------------------------------------------
+def circumradius_and_measure(x: np.ndarray, simplices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Circumradius and area (volume) of every simplex, in closed form."""
+    p0 = x[simplices[:, 0]]
+    if x.shape[1] == 2:
+        a = x[simplices[:, 1]] - p0
+        b = x[simplices[:, 2]] - p0
+        det = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+        aa = (a * a).sum(axis=1)
+        bb = (b * b).sum(axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ux = (b[:, 1] * aa - a[:, 1] * bb) / (2 * det)
+            uy = (a[:, 0] * bb - b[:, 0] * aa) / (2 * det)
+        radius = np.sqrt(ux * ux + uy * uy)
+        measure = 0.5 * np.abs(det)
+    else:
+        a = x[simplices[:, 1]] - p0
+        b = x[simplices[:, 2]] - p0
+        c = x[simplices[:, 3]] - p0
+        bxc = np.cross(b, c)
+        det = (a * bxc).sum(axis=1)
+        num = ((a * a).sum(axis=1)[:, None] * bxc
+               + (b * b).sum(axis=1)[:, None] * np.cross(c, a)
+               + (c * c).sum(axis=1)[:, None] * np.cross(a, b))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            radius = np.linalg.norm(num, axis=1) / (2 * np.abs(det))
+        measure = np.abs(det) / 6.0
+    radius[~np.isfinite(radius)] = np.inf
+    return radius, measure
+
+
+def _facets_where(cells: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Facets opposite vertex k of cell i for every ``mask[i, k]``."""
+    nv = cells.shape[1]
+    parts = []
+    for k in range(nv):
+        rows = cells[mask[:, k]]
+        parts.append(np.delete(rows, k, axis=1))
+    return np.concatenate(parts) if parts else np.empty((0, nv - 1), dtype=cells.dtype)
+
+
+def alpha_shape(cloud: ParticleCloud, settings: RemeshSettings | None = None) -> AlphaShape:
+    """The alpha-shape analysis domain of a cloud (Section 5).
+
+    Args:
+        cloud: the particles; their h sets the local alpha radius.
+        settings: remeshing parameters (defaults if None).
+    """
+    settings = settings or RemeshSettings()
+    simplices, neighbors = delaunay(cloud.x, settings.backend)
+    return filter_simplices(cloud, simplices, neighbors, settings)
+
+
+def filter_simplices(cloud: ParticleCloud, simplices: np.ndarray, neighbors: np.ndarray,
+                     settings: RemeshSettings) -> AlphaShape:
+    """Apply the alpha criterion and find boundaries; see :func:`alpha_shape`."""
+    gdim = cloud.gdim
+    h_mean = cloud.h[simplices].mean(axis=1)
+    radius, measure = circumradius_and_measure(cloud.x, simplices)
+    keep = (radius < settings.alpha * h_mean) & (measure > settings.min_measure * h_mean**gdim)
+
+    kind = cloud.kind[simplices]
+    fluid_node = kind == Kind.FLUID
+    has_fluid = fluid_node.any(axis=1)
+    # A simplex of nodes of one wall or one body is inside that solid, never fluid.
+    owner = cloud.body[simplices].astype(np.int64) * 8 + kind
+    one_solid = (owner == owner[:, :1]).all(axis=1) & ~has_fluid
+    fluid_cell = keep & has_fluid
+    solid_cells = simplices[keep & ~has_fluid & ~one_solid]
+
+    # A facet is on the boundary when the simplex across it is not a kept fluid simplex.
+    across = np.where(neighbors >= 0, neighbors, 0)
+    open_facet = (neighbors < 0) | ~fluid_cell[across]
+    open_facet &= fluid_cell[:, None]
+    boundary_facets = _facets_where(simplices, open_facet)
+    cells = simplices[fluid_cell]
+
+    solid_facet = (cloud.kind[boundary_facets] != Kind.FLUID).all(axis=1)
+    free_surface_facets = boundary_facets[~solid_facet]
+    on_boundary = np.zeros(cloud.n, dtype=bool)
+    on_boundary[boundary_facets.ravel()] = True
+    in_mesh = np.zeros(cloud.n, dtype=bool)
+    in_mesh[cells.ravel()] = True
+    is_fluid = cloud.kind == Kind.FLUID
+    free_surface = np.flatnonzero(on_boundary & is_fluid)
+    isolated = np.flatnonzero(is_fluid & ~in_mesh)
+    return AlphaShape(cells, boundary_facets, free_surface_facets, free_surface,
+                      isolated, in_mesh, solid_cells)

@@ -1,0 +1,187 @@
+"""The particle cloud: the only state that lives from one PFEM time step to the next.
+
+Every node of the method is a material particle (Section 2 of Oñate et al. 2008). The
+cloud is a structure of numpy arrays; meshes, spaces and matrices are rebuilt from it
+every step. It is replicated on every MPI rank, and every change to it is made the same
+way on every rank, so the ranks never disagree about a particle.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+import numpy as np
+
+__all__ = ["Kind", "ParticleCloud"]
+
+
+class Kind(IntEnum):
+    """What a particle is made of."""
+
+    FLUID = 0
+    WALL = 1
+    RIGID = 2
+    BED = 3
+
+
+_FIELDS = ("x", "v", "p", "kind", "body", "h", "mass", "work")
+
+
+def _finite(name: str, array: np.ndarray) -> None:
+    bad = ~np.isfinite(array)
+    if bad.any():
+        rows = np.unique(np.nonzero(bad)[0])
+        raise ValueError(
+            f"{name} has {rows.size} non-finite (NaN or infinite) entries, "
+            f"first at particle(s) {rows[:5].tolist()}"
+        )
+
+
+class ParticleCloud:
+    """Positions and state of every particle, as numpy arrays of one length.
+
+    Args:
+        x: ``(n, gdim)`` positions, gdim 2 or 3.
+        h: particle spacing, a scalar or one value per particle; the alpha shape measures
+            simplices against it, so it must be positive.
+        v: ``(n, gdim)`` velocities (zero by default).
+        p: ``(n,)`` pressures (zero by default).
+        kind: :class:`Kind` per particle, or one kind for all (fluid by default).
+        body: body (or wall) id per particle, -1 for none; particles of one wall or one
+            body share an id so that a simplex made only of them can be recognised.
+        mass: ``(n,)`` masses (zero by default; the solver that knows the density sets them).
+        work: ``(n,)`` accumulated frictional work (for erosion, Eq. 34).
+    """
+
+    __slots__ = _FIELDS
+
+    def __init__(self, x, h, v=None, p=None, kind=Kind.FLUID, body=-1, mass=None, work=None):
+        x = np.array(x, dtype=np.float64, ndmin=2)
+        if x.ndim != 2 or x.shape[1] not in (2, 3):
+            raise ValueError(f"x must have shape (n, 2) or (n, 3), got {x.shape}")
+        n, gdim = x.shape
+        _finite("x", x)
+        self.x = x
+        self.v = self._vector("v", v, n, gdim)
+        self.p = self._scalar("p", p, n, 0.0, np.float64)
+        self.h = self._scalar("h", h, n, None, np.float64)
+        self.mass = self._scalar("mass", mass, n, 0.0, np.float64)
+        self.work = self._scalar("work", work, n, 0.0, np.float64)
+        self.kind = self._scalar("kind", kind, n, None, np.int8)
+        self.body = self._scalar("body", body, n, None, np.int32)
+        self._check()
+
+    @staticmethod
+    def _vector(name, value, n, gdim):
+        if value is None:
+            return np.zeros((n, gdim))
+        value = np.array(value, dtype=np.float64, ndmin=2)
+        if value.shape != (n, gdim):
+            raise ValueError(f"{name} has shape {value.shape}, expected {(n, gdim)} like x")
+        return value
+
+    @staticmethod
+    def _scalar(name, value, n, default, dtype):
+        if value is None:
+            value = default
+        value = np.asarray(value)
+        if value.ndim == 0:
+            return np.full(n, value, dtype=dtype)
+        if value.shape != (n,):
+            raise ValueError(f"{name} has shape {value.shape}, expected ({n},) like x")
+        return value.astype(dtype, copy=True)
+
+    def _check(self) -> None:
+        for name in ("v", "p", "h", "mass", "work"):
+            _finite(name, getattr(self, name))
+        if self.h.size and not (self.h > 0).all():
+            bad = np.nonzero(~(self.h > 0))[0]
+            raise ValueError(f"h must be positive, got {self.h[bad[0]]} at particle {bad[0]}")
+        known = np.isin(self.kind, [k.value for k in Kind])
+        if not known.all():
+            raise ValueError(f"unknown particle kind {self.kind[~known][0]}; use pfem_dolfinx.Kind")
+        if (self.mass < 0).any():
+            raise ValueError("mass must be non-negative")
+
+    # -- sizes -------------------------------------------------------------------------
+    @property
+    def n(self) -> int:
+        """Number of particles."""
+        return self.x.shape[0]
+
+    @property
+    def gdim(self) -> int:
+        """Geometric dimension, 2 or 3."""
+        return self.x.shape[1]
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __repr__(self) -> str:
+        counts = {k.name.lower(): int((self.kind == k).sum()) for k in Kind}
+        return f"ParticleCloud(n={self.n}, gdim={self.gdim}, {counts})"
+
+    def of_kind(self, kind: Kind) -> np.ndarray:
+        """Indices of the particles of one kind."""
+        return np.flatnonzero(self.kind == kind)
+
+    # -- changing the cloud --------------------------------------------------------------
+    def copy(self) -> "ParticleCloud":
+        return self.subset(np.arange(self.n))
+
+    def subset(self, indices) -> "ParticleCloud":
+        """A new cloud of the given particles, in the given order."""
+        indices = np.asarray(indices)
+        new = object.__new__(ParticleCloud)
+        for name in _FIELDS:
+            setattr(new, name, getattr(self, name)[indices].copy())
+        return new
+
+    def add(self, other: "ParticleCloud") -> np.ndarray:
+        """Append the particles of ``other``; returns their new indices."""
+        if other.gdim != self.gdim:
+            raise ValueError(f"cannot add {other.gdim}-D particles to a {self.gdim}-D cloud")
+        start = self.n
+        for name in _FIELDS:
+            setattr(self, name, np.concatenate([getattr(self, name), getattr(other, name)]))
+        return np.arange(start, self.n)
+
+    def remove(self, indices) -> np.ndarray:
+        """Remove particles (indices or a boolean mask); returns old-to-new index map (-1 removed)."""
+        keep = np.ones(self.n, dtype=bool)
+        keep[np.asarray(indices)] = False
+        for name in _FIELDS:
+            setattr(self, name, getattr(self, name)[keep])
+        old_to_new = np.full(keep.size, -1, dtype=np.int64)
+        old_to_new[keep] = np.arange(int(keep.sum()))
+        return old_to_new
+
+    def relabel(self, indices, kind: Kind, body: int | None = None) -> None:
+        """Change the kind (and body id) of particles, e.g. a bed node that erodes into fluid."""
+        kind = Kind(kind)
+        self.kind[np.asarray(indices)] = kind.value
+        if body is not None:
+            self.body[np.asarray(indices)] = body
+
+    @staticmethod
+    def concatenate(clouds) -> "ParticleCloud":
+        """One cloud from several (fluid block, walls, bodies...), in the order given."""
+        clouds = list(clouds)
+        if not clouds:
+            raise ValueError("concatenate needs at least one cloud")
+        result = clouds[0].copy()
+        for other in clouds[1:]:
+            result.add(other)
+        return result
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        """The arrays by name (for output and checkpoints)."""
+        return {name: getattr(self, name) for name in _FIELDS}
+
+    @classmethod
+    def from_dict(cls, data) -> "ParticleCloud":
+        """Inverse of :meth:`as_dict`."""
+        return cls(
+            data["x"], data["h"], v=data["v"], p=data["p"], kind=data["kind"],
+            body=data["body"], mass=data["mass"], work=data["work"],
+        )

@@ -1,0 +1,41 @@
+"""Shared fixtures. Every test runs on 1 rank and under `mpirun -n 2`."""
+
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from pfem_dolfinx import Kind, ParticleCloud, geometry
+
+
+@pytest.fixture
+def comm():
+    return MPI.COMM_WORLD
+
+
+@pytest.fixture
+def shared_tmp(comm):
+    """One temporary folder that every rank sees (pytest's tmp_path differs per rank)."""
+    path = tempfile.mkdtemp(prefix="pfem_test_") if comm.rank == 0 else None
+    path = Path(comm.bcast(path, root=0))
+    yield path
+    comm.barrier()
+
+
+def rank0_shape(comm, cloud, settings=None):
+    """Alpha shape on rank 0 only, as the solver does (other ranks hold no cells)."""
+    from pfem_dolfinx import alpha_shape
+
+    return alpha_shape(cloud, settings) if comm.rank == 0 else None
+
+
+@pytest.fixture
+def column_in_tank():
+    """A jittered 2-D water column in a tank with two flying droplets."""
+    h = 0.02
+    fluid = geometry.box([h, h], [0.3, 0.5], h, jitter=0.15, seed=1)
+    walls = geometry.tank([0.8, 0.7], h, layers=2, body=0)
+    drops = ParticleCloud([[0.6, 0.6], [0.62, 0.66]], h)
+    return ParticleCloud.concatenate([fluid, walls, drops])

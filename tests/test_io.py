@@ -1,0 +1,44 @@
+import base64
+import xml.etree.ElementTree as ET
+
+import numpy as np
+
+from pfem_dolfinx import alpha_shape, geometry
+from pfem_dolfinx.io import ParaViewSeries, plot_alpha_shape
+
+
+def _read_array(element):
+    raw = base64.b64decode(element.text)
+    size = int(np.frombuffer(raw[:8], dtype=np.uint64)[0])
+    dtype = {"Float64": np.float64, "Int64": np.int64, "UInt8": np.uint8, "Int8": np.int8,
+             "Int32": np.int32}[element.get("type")]
+    return np.frombuffer(raw[8:8 + size], dtype=dtype)
+
+
+def test_series_writes_complete_readable_files(comm, shared_tmp, column_in_tank):
+    cloud = column_in_tank
+    shape = alpha_shape(cloud) if comm.rank == 0 else None
+    series = ParaViewSeries(shared_tmp / "out", "column", comm)
+    for t in (0.0, 0.1):
+        series.write(t, cloud, None if shape is None else shape.cells)
+    comm.barrier()
+    pvd = ET.parse(shared_tmp / "out" / "column.pvd").getroot()
+    files = [d.get("file") for d in pvd.iter("DataSet")]
+    assert len(files) == 4
+    mesh = ET.parse(shared_tmp / "out" / files[2]).getroot()
+    arrays = {a.get("Name"): a for a in mesh.iter("DataArray")}
+    points = _read_array(arrays["Points"]).reshape(-1, 3)
+    assert np.array_equal(points[:, :2], cloud.x)
+    cells = _read_array(arrays["connectivity"]).reshape(-1, 3)
+    expected = alpha_shape(cloud).cells
+    assert np.array_equal(cells, expected)
+    assert np.array_equal(_read_array(arrays["kind"]), cloud.kind)
+    leftovers = list((shared_tmp / "out").glob(".*tmp*"))
+    assert leftovers == []
+
+
+def test_alpha_shape_png(shared_tmp, comm, column_in_tank):
+    if comm.rank == 0:
+        path = shared_tmp / "shape.png"
+        plot_alpha_shape(path, column_in_tank, alpha_shape(column_in_tank))
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -1,0 +1,140 @@
+"""Alpha shape, boundaries and bad input (Sections 2.1 and 5 of the paper)."""
+
+import numpy as np
+import pytest
+
+from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, alpha_shape, delaunay, geometry
+from pfem_dolfinx.mesher import circumradius_and_measure
+
+
+def _measure(cloud, shape):
+    return circumradius_and_measure(cloud.x, shape.cells)[1].sum()
+
+
+@pytest.mark.parametrize("jitter", [0.0, 0.2])
+def test_square_area_within_one_layer(jitter):
+    h = 0.05
+    cloud = geometry.box([0, 0], [1, 1], h, jitter=jitter, seed=3)
+    shape = alpha_shape(cloud, RemeshSettings(alpha=1.4))
+    assert abs(_measure(cloud, shape) - 1.0) < 4 * h * 1.0
+    assert len(shape.isolated) == 0
+
+
+def test_cube_volume_within_one_layer():
+    h = 0.1
+    cloud = geometry.box([0, 0, 0], [1, 1, 1], h, jitter=0.1, seed=5)
+    shape = alpha_shape(cloud, RemeshSettings(alpha=1.4))
+    assert abs(_measure(cloud, shape) - 1.0) < 6 * h
+    assert shape.cells.shape[1] == 4 and len(shape.isolated) == 0
+
+
+def test_hole_is_kept_open():
+    h, radius = 0.04, 0.25
+    full = geometry.box([0, 0], [1, 1], h, jitter=0.1, seed=2)
+    outside = np.linalg.norm(full.x - 0.5, axis=1) > radius
+    cloud = full.subset(np.flatnonzero(outside))
+    shape = alpha_shape(cloud)
+    centroids = cloud.x[shape.cells].mean(axis=1)
+    assert (np.linalg.norm(centroids - 0.5, axis=1) > radius - h).all()
+    expected = 1 - np.pi * radius**2
+    assert abs(_measure(cloud, shape) - expected) < (4 + 2 * np.pi * radius) * h
+    # The rim of the hole is free surface.
+    rim = np.linalg.norm(cloud.x[shape.free_surface] - 0.5, axis=1) < radius + h
+    assert rim.sum() > 2 * np.pi * radius / h * 0.8
+
+
+def test_far_droplets_are_isolated(column_in_tank):
+    cloud = column_in_tank
+    shape = alpha_shape(cloud)
+    assert shape.isolated.tolist() == [cloud.n - 2, cloud.n - 1]
+    assert not shape.in_mesh[shape.isolated].any()
+
+
+def test_free_surface_is_the_open_boundary(column_in_tank):
+    cloud = column_in_tank
+    h = 0.02
+    shape = alpha_shape(cloud)
+    fs = cloud.x[shape.free_surface]
+    assert (cloud.kind[shape.free_surface] == Kind.FLUID).all()
+    # Top or right side of the column, never along the wetted walls' interior.
+    assert ((fs[:, 1] > 0.5 - 1.5 * h) | (fs[:, 0] > 0.3 - 1.5 * h)).all()
+    top = (cloud.kind == Kind.FLUID) & (cloud.x[:, 1] > 0.5 - 0.3 * h) & (cloud.x[:, 0] < 0.6)
+    assert set(np.flatnonzero(top)) <= set(shape.free_surface.tolist())
+    # Facets on the wall are boundary but not free surface.
+    wall_facets = (cloud.kind[shape.boundary_facets] == Kind.WALL).all(axis=1)
+    assert wall_facets.any()
+    assert len(shape.free_surface_facets) == (~wall_facets).sum()
+
+
+def test_wall_or_body_only_simplex_is_never_fluid():
+    h = 0.05
+    fluid = geometry.box([h, h], [0.9, 0.9], h, jitter=0.1, seed=4)
+    body = geometry.box([0.4, 0.4], [0.6, 0.6], h, kind=Kind.RIGID, body=1)
+    keep = ~((np.abs(fluid.x - 0.5) < 0.1 + 0.5 * h).all(axis=1))
+    walls = geometry.tank([1.0, 1.2], h, layers=3, body=0)
+    cloud = ParticleCloud.concatenate([fluid.subset(np.flatnonzero(keep)), body, walls])
+    shape = alpha_shape(cloud)
+    assert (cloud.kind[shape.cells] == Kind.FLUID).any(axis=1).all()
+    inside_body = (np.abs(cloud.x[shape.cells].mean(axis=1) - 0.5) < 0.1 - 0.2 * h).all(axis=1)
+    assert not inside_body.any()
+    for cells in (shape.cells, shape.solid_cells):
+        owner = cloud.body[cells] * 8 + cloud.kind[cells]
+        one_solid = (owner == owner[:, :1]).all(axis=1) & (cloud.kind[cells] != Kind.FLUID).all(axis=1)
+        assert not one_solid.any()
+
+
+def test_per_particle_h_decides_locally():
+    # Two blocks with spacings 0.05 and 0.1: each must mesh with its own h.
+    fine = geometry.box([0, 0], [0.5, 0.5], 0.05, jitter=0.1, seed=1)
+    coarse = geometry.box([1.0, 0], [2.0, 1.0], 0.1, jitter=0.1, seed=2)
+    cloud = ParticleCloud.concatenate([fine, coarse])
+    shape = alpha_shape(cloud)
+    area = _measure(cloud, shape)
+    assert abs(area - 1.25) < 0.05 * 2 + 0.1 * 4
+    gap = cloud.x[shape.cells].mean(axis=1)[:, 0]
+    assert not ((gap > 0.55) & (gap < 0.95)).any()
+
+
+def test_triangle_backend_gives_the_same_triangles():
+    pytest.importorskip("triangle")
+    x = np.random.default_rng(7).random((3000, 2))
+    a, _ = delaunay(x, "qhull")
+    b, nb = delaunay(x, "triangle")
+    rows = lambda s: set(map(tuple, np.sort(s, axis=1)))
+    assert rows(a) == rows(b)
+    facet_a = set(b[0]) - {b[0, 0]}
+    assert facet_a <= set(b[nb[0, 0]]) or nb[0, 0] < 0
+
+
+@pytest.mark.parametrize("x, message", [
+    (np.array([[0.0, 0.0], [1.0, 0.0]]), "at least 3"),
+    (np.array([[0.0, 0.0, 0.0], [1, 0, 0], [0, 1, 0]]), "at least 4"),
+    (np.column_stack([np.linspace(0, 1, 10), 2 * np.linspace(0, 1, 10)]), "collinear"),
+    (np.column_stack([np.random.default_rng(0).random((20, 2)), np.zeros(20)]), "coplanar"),
+    (np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [1.0, 0.0]]), "duplicate"),
+    (np.array([[0.0, 0.0], [1.0, 0.0], [np.nan, 1.0], [1.0, 1.0]]), "NaN or infinite"),
+])
+@pytest.mark.parametrize("backend", ["qhull", "auto"])
+def test_bad_points_name_the_problem(x, message, backend):
+    with pytest.raises(ValueError, match=message):
+        delaunay(x, backend)
+
+
+def test_duplicate_particles_in_a_cloud_are_reported():
+    cloud = geometry.box([0, 0], [1, 1], 0.1)
+    cloud.add(cloud.subset([17]))
+    with pytest.raises(ValueError, match="particle 121 .* coincides with particle 17|particle 17 .* coincides with particle 121"):
+        alpha_shape(cloud)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(alpha=0.0), "alpha must be a positive number"),
+    (dict(alpha=-1.4), "alpha must be a positive number"),
+    (dict(alpha=float("nan")), "alpha must be a positive number"),
+    (dict(alpha=0.2), "outside"),
+    (dict(min_measure=-1.0), "min_measure"),
+    (dict(backend="cgal"), "backend must be one of"),
+])
+def test_bad_settings_name_the_problem(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        RemeshSettings(**kwargs)

@@ -1,0 +1,51 @@
+import numpy as np
+import pytest
+
+from pfem_dolfinx import Kind, ParticleCloud
+
+
+def test_fields_have_defaults_and_lengths():
+    cloud = ParticleCloud(np.zeros((4, 2)) + np.arange(4)[:, None], 0.1)
+    assert cloud.n == 4 and cloud.gdim == 2
+    assert cloud.v.shape == (4, 2) and cloud.p.shape == (4,)
+    assert (cloud.kind == Kind.FLUID).all() and (cloud.body == -1).all()
+    assert np.allclose(cloud.h, 0.1)
+
+
+def test_add_remove_relabel_keep_arrays_aligned():
+    a = ParticleCloud(np.random.default_rng(0).random((5, 3)), 0.1)
+    b = ParticleCloud(np.random.default_rng(1).random((3, 3)), 0.2, kind=Kind.WALL, body=7)
+    new = a.add(b)
+    assert new.tolist() == [5, 6, 7] and a.n == 8
+    assert (a.kind[5:] == Kind.WALL).all() and (a.body[5:] == 7).all()
+    x_kept = a.x[[0, 2, 3, 4, 6, 7]]
+    old_to_new = a.remove([1, 5])
+    assert a.n == 6 and np.array_equal(a.x, x_kept)
+    assert old_to_new.tolist() == [0, -1, 1, 2, 3, -1, 4, 5]
+    a.relabel([4], Kind.FLUID, body=-1)
+    assert a.kind[4] == Kind.FLUID and a.body[4] == -1
+    for name, array in a.as_dict().items():
+        assert len(array) == a.n, name
+
+
+def test_round_trip_through_dict():
+    a = ParticleCloud(np.random.default_rng(0).random((6, 2)), 0.05, p=np.arange(6.0))
+    b = ParticleCloud.from_dict(a.as_dict())
+    for name, array in a.as_dict().items():
+        assert np.array_equal(array, getattr(b, name))
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(x=[[0, 0], [np.nan, 1]], h=0.1), "non-finite"),
+    (dict(x=[[0, 0], [np.inf, 1]], h=0.1), "non-finite"),
+    (dict(x=[[0, 0], [1, 1]], h=0.0), "h must be positive"),
+    (dict(x=[[0, 0], [1, 1]], h=[0.1, -1]), "h must be positive"),
+    (dict(x=[[0, 0], [1, 1]], h=[0.1, 0.1, 0.1]), "h has shape"),
+    (dict(x=[[0, 0], [1, 1]], h=0.1, v=np.zeros((3, 2))), "v has shape"),
+    (dict(x=[[0, 0], [1, 1]], h=0.1, p=np.zeros(5)), "p has shape"),
+    (dict(x=[[0], [1]], h=0.1), "shape \\(n, 2\\) or \\(n, 3\\)"),
+    (dict(x=[[0, 0], [1, 1]], h=0.1, kind=9), "unknown particle kind"),
+])
+def test_bad_input_names_the_problem(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        ParticleCloud(**kwargs)
