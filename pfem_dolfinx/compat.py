@@ -63,7 +63,27 @@ def _none_ghost_partitioner():
         return cpp_mesh.create_cell_partitioner()
 
 
-def create_mesh(comm, cells: np.ndarray, x: np.ndarray, domain: ufl.Mesh):
+def _destination_partitioner(destinations, width: int):
+    """A create_mesh partitioner that sends cell i of this rank to ``destinations(cells)[i]``.
+
+    ``destinations`` gets this rank's cells as a ``(num_cells, width)`` int64 array of
+    global node indices and returns one int32 rank per cell (no ghost cells).
+    """
+    AdjacencyList = dolfinx.cpp.graph.AdjacencyList_int32
+
+    def as_adjacency(cells_2d):
+        return AdjacencyList(np.ascontiguousarray(destinations(cells_2d), dtype=np.int32))
+
+    if DOLFINX_VERSION < (0, 6, 0):
+        def partitioner(comm, nparts, tdim, cells, ghost_mode):
+            return as_adjacency(np.asarray(cells.array).reshape(-1, width))
+    else:
+        def partitioner(comm, nparts, cell_types, cells):
+            return as_adjacency(np.asarray(cells[0]).reshape(-1, width))
+    return partitioner
+
+
+def create_mesh(comm, cells: np.ndarray, x: np.ndarray, domain: ufl.Mesh, destinations=None):
     """``dolfinx.mesh.create_mesh`` with cells, coordinates and domain in one order.
 
     Args:
@@ -72,14 +92,24 @@ def create_mesh(comm, cells: np.ndarray, x: np.ndarray, domain: ufl.Mesh):
             into the global input numbering of the nodes.
         x: ``(num_nodes, gdim)`` float64 coordinates this rank contributes.
         domain: the UFL domain from :func:`coordinate_domain`.
+        destinations: optional ``f(cells) -> ranks`` choosing the rank of every cell of
+            this rank; None uses dolfinx's graph partitioner. Ignored on dolfinx < 0.6
+            with more than one rank: there ``create_mesh`` finds the shared vertices
+            through the ghost cells the partitioner returns, which this one does not.
     """
     cells = np.ascontiguousarray(cells, dtype=np.int64)
     x = np.ascontiguousarray(x, dtype=np.float64)
+    if DOLFINX_VERSION < (0, 6, 0) and comm.size > 1:
+        destinations = None
+    if destinations is None:
+        partitioner = _none_ghost_partitioner()
+    else:
+        partitioner = _destination_partitioner(destinations, cells.shape[1])
     if DOLFINX_VERSION < (0, 6, 0):
         return dolfinx.mesh.create_mesh(
-            comm, cells, x, domain, ghost_mode=dolfinx.mesh.GhostMode.none
+            comm, cells, x, domain, ghost_mode=dolfinx.mesh.GhostMode.none,
+            partitioner=partitioner,
         )
-    partitioner = _none_ghost_partitioner()
     if DOLFINX_VERSION < (0, 10, 0):
         return dolfinx.mesh.create_mesh(comm, cells, x, domain, partitioner=partitioner)
     return dolfinx.mesh.create_mesh(comm, cells, domain, x, partitioner=partitioner)

@@ -10,6 +10,8 @@ gathered back, each exactly once.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 from mpi4py import MPI
 
@@ -46,6 +48,11 @@ class FemMesh:
         self.particles = particles
         counts = mesh.comm.allgather(num_owned)
         self._gather_counts = np.asarray(counts, dtype=np.int64)
+        if self._gather_counts.sum() != particles.size:
+            # A vertex owned twice would be a node cut in two: the maps would lie.
+            raise RuntimeError(
+                f"the distributed mesh owns {self._gather_counts.sum()} nodes for "
+                f"{particles.size} particles: shared vertices were not matched")
 
     @property
     def comm(self):
@@ -93,38 +100,50 @@ class FemMesh:
         out[ids] = vals
 
 
-def create_fem_mesh(comm, cloud: ParticleCloud, shape: AlphaShape | None) -> FemMesh:
+def create_fem_mesh(comm, cloud: ParticleCloud, shape: AlphaShape | None,
+                    partition: str = "slab", timings: dict | None = None) -> FemMesh:
     """Build the dolfinx mesh of the fluid simplices this rank holds.
 
     Each rank passes the cells it holds (today rank 0 holds them all and the others pass
-    ``None`` or an empty shape); ``create_mesh`` partitions them. Nothing here assumes
-    which rank holds which cells.
+    ``None``); ``create_mesh`` distributes them. Nothing here assumes which rank holds
+    which cells.
 
     Args:
         comm: MPI communicator.
         cloud: the particle cloud, identical on every rank.
         shape: this rank's alpha shape (or None for no cells).
+        partition: ``"slab"`` cuts the fluid into slabs of equal particle count along
+            its longest side (cheap, and a PFEM mesh is new every step, so a cheap cut
+            beats a good one); ``"graph"`` uses dolfinx's graph partitioner.
+        timings: if given, seconds spent in ``create_mesh``, ``spaces`` and ``maps`` are
+            added to it under those keys.
     """
+    if partition not in ("slab", "graph"):
+        raise ValueError(f"partition must be 'slab' or 'graph', got {partition!r}")
+    clock = _Clock(timings)
     gdim = cloud.gdim
     cells = np.empty((0, gdim + 1), np.int64) if shape is None else shape.cells
     # Input node numbers are global: the position of a particle in the sorted union of
     # every rank's mesh particles. The coordinates are handed in even chunks of that
     # union, so cells from any rank may share nodes with cells from another.
-    local_particles = np.unique(cells)
-    counts = np.asarray(comm.allgather(local_particles.size), dtype=np.int64)
-    gathered = np.empty(counts.sum(), dtype=np.int64)
-    comm.Allgatherv(local_particles.astype(np.int64), [gathered, counts])
-    input_particle = np.unique(gathered)
+    input_particle = _union_of_mesh_particles(comm, cells, cloud.n)
     if input_particle.size == 0:
         raise ValueError("the fluid mesh is empty: no simplex has a fluid node "
                          "(no fluid particles, or all of them isolated)")
-    local_cells = np.searchsorted(input_particle, cells)
+    node_of_particle = np.full(cloud.n, -1, dtype=np.int64)
+    node_of_particle[input_particle] = np.arange(input_particle.size)
+    local_cells = node_of_particle[cells]
     chunks = np.array_split(input_particle, comm.size)
-
+    destinations = None
+    if partition == "slab":
+        destinations = _slab_destinations(cloud.x[input_particle], comm.size)
     domain = compat.coordinate_domain(gdim)
-    mesh = compat.create_mesh(comm, local_cells, cloud.x[chunks[comm.rank]], domain)
+    clock.lap("maps")
+    mesh = compat.create_mesh(comm, local_cells, cloud.x[chunks[comm.rank]], domain, destinations)
+    clock.lap("create_mesh")
     V = compat.functionspace(mesh, 1)
     W = compat.functionspace(mesh, 1, (gdim,))
+    clock.lap("spaces")
 
     node_particle = input_particle[np.asarray(mesh.geometry.input_global_indices, dtype=np.int64)]
     index_map = V.dofmap.index_map
@@ -132,4 +151,50 @@ def create_fem_mesh(comm, cloud: ParticleCloud, shape: AlphaShape | None) -> Fem
     dof_node = np.empty(num_dofs, dtype=np.int64)
     dof_node[compat.dofmap_list(V).ravel()] = compat.geometry_dofmap(mesh).ravel()
     dof_particle = node_particle[dof_node]
-    return FemMesh(mesh, V, W, node_particle, dof_particle, index_map.size_local, input_particle)
+    fem_mesh = FemMesh(mesh, V, W, node_particle, dof_particle, index_map.size_local, input_particle)
+    clock.lap("maps")
+    return fem_mesh
+
+
+def _union_of_mesh_particles(comm, cells: np.ndarray, n: int) -> np.ndarray:
+    """Sorted particles that are nodes of any rank's cells (a mask, not a sort: O(n))."""
+    used = np.zeros(n, dtype=bool)
+    used[cells.ravel()] = True
+    if comm.size > 1:
+        comm.Allreduce(MPI.IN_PLACE, used.view(np.uint8), op=MPI.LOR)
+    return np.flatnonzero(used)
+
+
+def _slab_destinations(x_nodes: np.ndarray, nparts: int):
+    """Rank of each cell from its centroid: slabs of equal node count along the longest side.
+
+    The cuts come from the replicated node coordinates, so every rank finds the same
+    ones without talking to the others.
+    """
+    if nparts == 1:
+        return lambda cells: np.zeros(len(cells), dtype=np.int32)
+    axis = int(np.argmax(np.ptp(x_nodes, axis=0)))
+    coordinate = x_nodes[:, axis]
+    cuts = np.quantile(coordinate, np.arange(1, nparts) / nparts)
+
+    def destinations(cells):
+        centroid = coordinate[cells].mean(axis=1)
+        return np.searchsorted(cuts, centroid).astype(np.int32)
+
+    return destinations
+
+
+class _Clock:
+    """Adds the wall time between laps to a dict, if one was given."""
+
+    __slots__ = ("timings", "last")
+
+    def __init__(self, timings):
+        self.timings = timings
+        self.last = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        if self.timings is not None:
+            self.timings[name] = self.timings.get(name, 0.0) + now - self.last
+        self.last = now

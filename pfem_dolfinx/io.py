@@ -89,7 +89,8 @@ class ParaViewSeries:
 
     Writes ``<folder>/<name>.pvd`` with two parts per step (0: mesh, 1: particles) and
     one ``.vtu`` per part and step. Only rank 0 of ``comm`` writes; cells held by other
-    ranks are gathered to it.
+    ranks are gathered to it. Step files of an earlier series of the same name in the
+    same folder are removed when the series starts, so the folder holds one run.
 
     Args:
         folder: output directory (made if needed).
@@ -104,6 +105,9 @@ class ParaViewSeries:
         self.name = name
         self.comm = comm
         self._entries: list[tuple[float, int, str]] = []
+        if comm is None or comm.rank == 0:
+            for old in self.folder.glob(f"{name}_*_[0-9]*.vtu"):
+                old.unlink()
 
     @property
     def pvd_path(self) -> Path:

@@ -133,3 +133,24 @@ def test_empty_fluid_is_a_clear_error(comm):
     walls = geometry.tank([1.0, 1.0], 0.1)
     with pytest.raises(ValueError, match="fluid mesh is empty"):
         create_fem_mesh(comm, walls, rank0_shape(comm, walls))
+
+
+@pytest.mark.parametrize("partition", ["slab", "graph"])
+def test_partitions_cover_the_mesh_once(comm, partition):
+    cloud = _cloud(2)
+    fm = create_fem_mesh(comm, cloud, rank0_shape(comm, cloud), partition=partition)
+    cells = fm.mesh.topology.index_map(2)
+    assert comm.allreduce(cells.size_local) == comm.bcast(
+        len(alpha_shape(cloud).cells) if comm.rank == 0 else None)
+    assert comm.allreduce(fm.num_owned) == len(fm.particles)
+    if comm.size > 1 and partition == "slab" and compat.DOLFINX_VERSION >= (0, 6, 0):
+        # Slabs along x: every rank's cells lie in its own band.
+        x = fm.mesh.geometry.x[compat.geometry_dofmap(fm.mesh)[: cells.size_local], 0].mean(axis=1)
+        bands = comm.allgather((x.min(), x.max()))
+        assert all(bands[r][1] <= bands[r + 1][0] + 1e-12 for r in range(comm.size - 1))
+
+
+def test_unknown_partition_is_a_clear_error(comm):
+    cloud = _cloud(2)
+    with pytest.raises(ValueError, match="partition must be"):
+        create_fem_mesh(comm, cloud, rank0_shape(comm, cloud), partition="metis")
