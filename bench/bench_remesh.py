@@ -62,7 +62,7 @@ def _remesh_once(comm, cloud, settings):
         shape = filter_simplices(cloud, simplices, neighbors, settings)
         times["alpha"] = time.perf_counter() - start
     comm.barrier()
-    fem = create_fem_mesh(comm, cloud, shape, times)
+    fem = create_fem_mesh(comm, cloud, shape, timings=times)
     del fem
     return times
 
