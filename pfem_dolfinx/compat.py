@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import dolfinx
 import dolfinx.fem
+import dolfinx.jit
 import dolfinx.mesh
 import ufl
 
@@ -171,3 +172,74 @@ def apply_lifting(b, a, bcs, x0=None, alpha: float = 1.0) -> None:
         fem_petsc.apply_lifting(b, a, bcs=bcs, x0=x0, scale=alpha)
     else:
         fem_petsc.apply_lifting(b, a, bcs=bcs, x0=x0, alpha=alpha)
+
+
+# -- forms compiled once, bound to every new mesh --------------------------------------
+def abstract_spaces(gdim: int):
+    """UFL domain and P1 scalar and vector spaces not tied to any mesh.
+
+    Forms written on these compile once; :class:`CompiledForm` binds them to the dolfinx
+    mesh of each step.
+    """
+    domain = coordinate_domain(gdim)
+    cell = _SIMPLEX_NAME[gdim]
+    if DOLFINX_VERSION < (0, 6, 0):
+        scalar = ufl.FiniteElement("Lagrange", cell, 1)
+        vector = ufl.VectorElement("Lagrange", cell, 1)
+    else:
+        import basix.ufl
+
+        scalar = basix.ufl.element("Lagrange", cell, 1)
+        vector = basix.ufl.element("Lagrange", cell, 1, shape=(gdim,))
+    return domain, ufl.FunctionSpace(domain, scalar), ufl.FunctionSpace(domain, vector)
+
+
+class CompiledForm:
+    """A UFL form on :func:`abstract_spaces`, compiled once, bound cheaply to each mesh.
+
+    From 0.9 this is dolfinx's ``compile_form`` + ``create_form``. On 0.5, where those do
+    not exist, the compiled ufcx form is kept and the C++ Form is built from it
+    directly, which skips the UFL signature that ``fem.form`` recomputes every call.
+    """
+
+    __slots__ = ("ufl_form", "_compiled", "_ufcx", "_module", "_code", "_coefficients",
+                 "_constants", "_formcls")
+
+    def __init__(self, comm, ufl_form, jit_options: dict | None = None):
+        self.ufl_form = ufl_form
+        jit_options = jit_options or {}
+        if DOLFINX_VERSION >= (0, 8, 0):
+            self._compiled = dolfinx.fem.compile_form(comm, ufl_form, jit_options=jit_options)
+            return
+        from dolfinx.fem.forms import FormMetaClass
+
+        self._compiled = None
+        params = {"scalar_type": "double"}
+        self._ufcx, self._module, self._code = dolfinx.jit.ffcx_jit(
+            comm, ufl_form, form_compiler_params=params, jit_params=jit_options)
+        original = ufl_form.coefficients()
+        self._coefficients = [original[self._ufcx.original_coefficient_position[i]]
+                              for i in range(self._ufcx.num_coefficients)]
+        self._constants = list(ufl_form.constants())
+        self._formcls = type("Form", (FormMetaClass, dolfinx.cpp.fem.Form_float64), {})
+
+    def bind(self, mesh, spaces: list, coefficients: dict, constants: dict):
+        """The dolfinx Form of this form on ``mesh``.
+
+        Args:
+            mesh: the dolfinx mesh.
+            spaces: the dolfinx spaces of the arguments (test first), one per argument.
+            coefficients: abstract ``ufl.Coefficient`` -> dolfinx Function on ``mesh``.
+            constants: abstract ``ufl.Constant`` -> dolfinx Constant on ``mesh``.
+        """
+        if self._compiled is not None:
+            return dolfinx.fem.create_form(self._compiled, spaces, mesh, {},
+                                           coefficients, constants)
+        cpp = dolfinx.cpp.fem
+        subdomains = {cpp.IntegralType.cell: None, cpp.IntegralType.exterior_facet: None,
+                      cpp.IntegralType.interior_facet: None, cpp.IntegralType.vertex: None}
+        return self._formcls(
+            self._ufcx, [V._cpp_object for V in spaces],
+            [coefficients[c]._cpp_object for c in self._coefficients],
+            [constants[c]._cpp_object for c in self._constants],
+            subdomains, mesh.ufl_domain().ufl_cargo(), self._module.ffi, self._code)

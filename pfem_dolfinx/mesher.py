@@ -48,11 +48,15 @@ class RemeshSettings:
         backend: Delaunay backend in 2-D: ``"qhull"`` (scipy), ``"triangle"``
             (Shewchuk's Triangle, optional, non-commercial licence) or ``"auto"``
             (Triangle when installed). 3-D always uses Qhull.
+        keep_dry_wall_cells: keep cells made of a wall facet above one free-surface
+            fluid node (dropped by default when the caller gives the up direction:
+            they glue the free surface to the dry wall above it).
     """
 
     alpha: float = 1.4
     min_measure: float = 1e-6
     backend: str = "qhull"
+    keep_dry_wall_cells: bool = False
 
     def __post_init__(self):
         if not (isinstance(self.alpha, (int, float)) and math.isfinite(self.alpha) and self.alpha > 0):
@@ -210,6 +214,13 @@ def circumradius_and_measure(x: np.ndarray, simplices: np.ndarray) -> tuple[np.n
     return radius, measure
 
 
+def _open_facets(neighbors: np.ndarray, fluid_cell: np.ndarray) -> np.ndarray:
+    """Facets of fluid cells whose neighbour across is not a fluid cell (or is none)."""
+    across = np.where(neighbors >= 0, neighbors, 0)
+    open_facet = (neighbors < 0) | ~fluid_cell[across]
+    return open_facet & fluid_cell[:, None]
+
+
 def _facets_where(cells: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Facets opposite vertex k of cell i for every ``mask[i, k]``."""
     nv = cells.shape[1]
@@ -220,20 +231,24 @@ def _facets_where(cells: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return np.concatenate(parts) if parts else np.empty((0, nv - 1), dtype=cells.dtype)
 
 
-def alpha_shape(cloud: ParticleCloud, settings: RemeshSettings | None = None) -> AlphaShape:
+def alpha_shape(cloud: ParticleCloud, settings: RemeshSettings | None = None,
+                up=None) -> AlphaShape:
     """The alpha-shape analysis domain of a cloud (Section 5).
 
     Args:
         cloud: the particles; their h sets the local alpha radius.
         settings: remeshing parameters (defaults if None).
+        up: the direction against gravity, if any; with it, cells of a wall facet that
+            lies above the one free-surface fluid node of the cell are dropped (see
+            ``RemeshSettings.keep_dry_wall_cells``).
     """
     settings = settings or RemeshSettings()
     simplices, neighbors = delaunay(cloud.x, settings.backend)
-    return filter_simplices(cloud, simplices, neighbors, settings)
+    return filter_simplices(cloud, simplices, neighbors, settings, up)
 
 
 def filter_simplices(cloud: ParticleCloud, simplices: np.ndarray, neighbors: np.ndarray,
-                     settings: RemeshSettings) -> AlphaShape:
+                     settings: RemeshSettings, up=None) -> AlphaShape:
     """Apply the alpha criterion and find boundaries; see :func:`alpha_shape`."""
     gdim = cloud.gdim
     h_mean = cloud.h[simplices].mean(axis=1)
@@ -249,10 +264,27 @@ def filter_simplices(cloud: ParticleCloud, simplices: np.ndarray, neighbors: np.
     fluid_cell = keep & has_fluid
     solid_cells = simplices[keep & ~has_fluid & ~one_solid]
 
-    # A facet is on the boundary when the simplex across it is not a kept fluid simplex.
-    across = np.where(neighbors >= 0, neighbors, 0)
-    open_facet = (neighbors < 0) | ~fluid_cell[across]
-    open_facet &= fluid_cell[:, None]
+    open_facet = _open_facets(neighbors, fluid_cell)
+    if up is not None and not settings.keep_dry_wall_cells:
+        # A wall facet higher than the one free-surface fluid node of its cell bounds a
+        # wedge of air, not water: its weight has no pressure to carry it and the water
+        # climbs the wall there. Cells of a wall facet below or beside the node are the
+        # fluid-wall contact of Section 6.1 and stay.
+        on_surface = np.zeros(cloud.n, dtype=bool)
+        on_surface[_facets_where(simplices, open_facet).ravel()] = True
+        wall_nodes = (~fluid_node).sum(axis=1)
+        lone = (wall_nodes == gdim) & fluid_cell
+        lone &= ~(fluid_node & ~on_surface[simplices]).any(axis=1)
+        if lone.any():
+            rows = np.flatnonzero(lone)
+            height = cloud.x[simplices[rows]] @ np.asarray(up, dtype=float)
+            is_fluid = fluid_node[rows]
+            wall_height = np.where(is_fluid, 0.0, height).sum(axis=1) / gdim
+            fluid_height = np.where(is_fluid, height, 0.0).sum(axis=1)
+            dry = rows[wall_height > fluid_height]
+            if dry.size:
+                fluid_cell[dry] = False
+                open_facet = _open_facets(neighbors, fluid_cell)
     boundary_facets = _facets_where(simplices, open_facet)
     cells = simplices[fluid_cell]
 

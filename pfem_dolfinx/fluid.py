@@ -1,0 +1,468 @@
+"""Lagrangian incompressible flow: the FIC forms and the iterative fractional step.
+
+Section 3 of Oñate et al. (2008). With equal-order P1 velocity v, pressure p and
+pressure-gradient projection pi, the Galerkin form of Eqs. (21)-(23) is
+
+    M dv/dt + K v - G p - f = 0                       (25a)
+    G^T v + L p + Q pi      = 0                       (25b)
+    Q^T p + M^ pi           = 0                       (25c)
+
+with, for test functions w (velocity) and q (pressure),
+
+    M  : rho w.v                  (lumped: M_d)
+    K v: s(v) : eps(w),  s = 2 mu (eps(v) - div(v) I / 3)        Eq. (8)
+    G p: p div(w)            G^T v: q div(v)
+    L p: tau grad(q).grad(p) Q pi : tau grad(q).pi     Q^T p: tau w.grad(p)
+    M^ : tau w.pi (lumped)    f: rho g.w
+
+Each time step iterates Steps 1-6 of Section 3.4 on the updated configuration: the mesh
+keeps its connectivity but its nodes move with the iterate, and every matrix is
+assembled again where the nodes are. The pressure increment solves
+``(L + dt S) dp = -(G^T v* + Q pi^j + L p^j)`` with ``S = G^T M_d^-1 G`` (Eq. 29b; the
+rows of velocity dofs fixed by walls are removed from ``M_d^-1``) or, as the paper's
+alternative, ``S`` a Laplacian, with ``p = 0`` on the free surface.
+
+The stabilisation parameter of Eq. (15), ``tau = 3 h^2 / (8 mu)``, is about 10^4 times
+``dt / rho`` for water at h = 1 cm: L then swamps dt S and the pressure collapses. The
+default bounds it with an inertial term, ``1/tau = 8 mu / (3 h^2) + 2 rho / dt`` (in
+the spirit of the Kratos two-step FIC elements, ``1/tau = rho |v| / h + rho / dt +
+8 mu / h^2``); ``tau="paper"`` keeps Eq. (15). h is ``V_e^(1/d)`` as in the paper.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import dolfinx
+import dolfinx.fem.petsc
+import numpy as np
+import ufl
+from petsc4py import PETSc
+
+from . import compat
+from .fem_mesh import FemMesh
+
+__all__ = ["FluidSettings", "FractionalStep", "StepResult"]
+
+_TAU = ("bounded", "paper")
+_OPERATORS = ("schur", "laplacian")
+
+
+@dataclass(frozen=True)
+class FluidSettings:
+    """Material and solver parameters of the fluid (checked when made).
+
+    Attributes:
+        rho: density [kg/m^3].
+        mu: dynamic viscosity [Pa s].
+        gravity: body acceleration [m/s^2], one entry per dimension.
+        tau: ``"bounded"`` (default) or ``"paper"`` (Eq. 15), see the module doc.
+        pressure_operator: ``"schur"`` for ``S = G^T M_d^-1 G`` (Eq. 29b) or
+            ``"laplacian"`` for the Laplacian approximation.
+        free_surface_pressure: impose p = 0 (atmospheric) on free-surface nodes.
+        max_iterations: most fractional-step iterations in one step.
+        tolerance: relative change of v and p that ends the iterations.
+        petsc_options: options of the pressure solve, under ``petsc_prefix``.
+        petsc_prefix: PETSc options prefix of the pressure KSP.
+    """
+
+    rho: float = 1000.0
+    mu: float = 1e-3
+    gravity: tuple = (0.0, -9.81)
+    tau: str = "bounded"
+    pressure_operator: str = "schur"
+    free_surface_pressure: bool = True
+    max_iterations: int = 20
+    tolerance: float = 1e-4
+    petsc_options: dict = field(default_factory=lambda: {
+        "ksp_type": "cg", "pc_type": "gamg", "ksp_rtol": 1e-10, "ksp_atol": 1e-12,
+        "ksp_max_it": 500})
+    petsc_prefix: str = "pfem_pressure_"
+
+    def __post_init__(self):
+        for name in ("rho", "mu"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"FluidSettings.{name} must be a positive number, got {value!r}")
+        if len(self.gravity) not in (2, 3) or not all(math.isfinite(g) for g in self.gravity):
+            raise ValueError(f"FluidSettings.gravity must have 2 or 3 finite entries, got {self.gravity!r}")
+        if self.tau not in _TAU:
+            raise ValueError(f"FluidSettings.tau must be one of {_TAU}, got {self.tau!r}")
+        if self.pressure_operator not in _OPERATORS:
+            raise ValueError(f"FluidSettings.pressure_operator must be one of {_OPERATORS}, "
+                             f"got {self.pressure_operator!r}")
+        if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
+            raise ValueError(f"FluidSettings.max_iterations must be an integer >= 1, got {self.max_iterations!r}")
+        if not (math.isfinite(self.tolerance) and 0 < self.tolerance < 1):
+            raise ValueError(f"FluidSettings.tolerance must be in (0, 1), got {self.tolerance!r}")
+
+    @property
+    def gdim(self) -> int:
+        return len(self.gravity)
+
+
+class StepResult:
+    """What one fractional-step solve did."""
+
+    __slots__ = ("converged", "iterations", "velocity_change", "pressure_change",
+                 "ksp_iterations", "failure")
+
+    def __init__(self, converged, iterations, velocity_change, pressure_change, ksp_iterations,
+                 failure=""):
+        self.failure = failure
+        self.converged = converged
+        self.iterations = iterations
+        self.velocity_change = velocity_change
+        self.pressure_change = pressure_change
+        self.ksp_iterations = ksp_iterations
+
+    def __repr__(self):
+        return (f"StepResult(converged={self.converged}, iterations={self.iterations}, "
+                f"dv={self.velocity_change:.2e}, dp={self.pressure_change:.2e}"
+                f"{', ' + self.failure if self.failure else ''})")
+
+
+class _Forms:
+    """The abstract UFL forms of Eqs. (21)-(23), compiled once for every mesh to come."""
+
+    __slots__ = ("v_j", "p_j", "pi_j", "dt", "rho", "mu", "g", "lumped_mass", "residual",
+                 "gradient", "stabilised_laplacian", "projection_rhs", "projection_mass",
+                 "plain_laplacian", "divergence", "kinetic")
+
+    def __init__(self, comm, settings: FluidSettings, jit_options=None):
+        gdim = settings.gdim
+        domain, Vs, Ws = compat.abstract_spaces(gdim)
+        self.v_j = ufl.Coefficient(Ws)
+        self.p_j = ufl.Coefficient(Vs)
+        self.pi_j = ufl.Coefficient(Ws)
+        self.dt = ufl.Constant(domain)
+        self.rho = ufl.Constant(domain)
+        self.mu = ufl.Constant(domain)
+        self.g = ufl.Constant(domain, shape=(gdim,))
+        w, dv = ufl.TestFunction(Ws), ufl.TrialFunction(Ws)
+        q, dp = ufl.TestFunction(Vs), ufl.TrialFunction(Vs)
+        dx = ufl.dx(domain=domain)
+
+        h = ufl.CellVolume(domain) ** (1.0 / gdim)
+        if settings.tau == "paper":
+            tau = 3 * h**2 / (8 * self.mu)
+        else:
+            tau = 1.0 / (8 * self.mu / (3 * h**2) + 2 * self.rho / self.dt)
+
+        def eps(u):
+            return ufl.sym(ufl.grad(u))
+
+        deviatoric = 2 * self.mu * (eps(self.v_j) - ufl.div(self.v_j) * ufl.Identity(gdim) / 3)
+        ones = ufl.as_vector([1.0] * gdim)
+        compile_ = lambda form: compat.CompiledForm(comm, form, jit_options)
+        self.lumped_mass = compile_(self.rho * ufl.inner(ones, w) * dx)
+        # K v^j - f: the explicit part of Eq. (27).
+        self.residual = compile_((ufl.inner(deviatoric, eps(w))
+                                  - self.rho * ufl.inner(self.g, w)) * dx)
+        self.gradient = compile_(dp * ufl.div(w) * dx)                       # G
+        self.stabilised_laplacian = compile_(tau * ufl.inner(ufl.grad(dp), ufl.grad(q)) * dx)  # L
+        self.projection_rhs = compile_(tau * ufl.inner(self.pi_j, ufl.grad(q)) * dx)         # Q pi
+        self.projection_mass = compile_(tau * ufl.inner(ones, w) * dx)       # M^ lumped
+        self.plain_laplacian = compile_(ufl.inner(ufl.grad(dp), ufl.grad(q)) / self.rho * dx)
+        self.divergence = compile_(tau * ufl.inner(w, ufl.grad(self.p_j)) * dx)  # Q^T p
+        self.kinetic = compile_(0.5 * self.rho * ufl.inner(self.v_j, self.v_j) * dx)
+
+
+def _zero(vec):
+    with vec.localForm() as local:
+        local.set(0.0)
+
+
+def _finish(vec):
+    """Sum ghost contributions into owners, then copy owners' values to ghosts."""
+    vec.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+    vec.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
+
+
+def _forward(vec):
+    vec.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
+
+
+class FractionalStep:
+    """The iterative fractional-step solver of Section 3.4 on one rebuilt mesh at a time.
+
+    The constructor compiles the forms once; :meth:`solve` takes the mesh of the step.
+    PETSc options of the pressure solve are read under ``settings.petsc_prefix``.
+
+    Args:
+        comm: MPI communicator.
+        settings: fluid parameters.
+        jit_options: passed to the form compiler.
+    """
+
+    __slots__ = ("comm", "settings", "forms")
+
+    def __init__(self, comm, settings: FluidSettings | None = None, jit_options=None):
+        self.comm = comm
+        self.settings = settings or FluidSettings()
+        self.forms = _Forms(comm, self.settings, jit_options)
+        options = PETSc.Options()
+        for key, value in self.settings.petsc_options.items():
+            if not options.hasName(f"{self.settings.petsc_prefix}{key}"):  # command line wins
+                options.setValue(f"{self.settings.petsc_prefix}{key}", value)
+
+    def _pressure_ksp(self):
+        ksp = PETSc.KSP().create(self.comm)
+        ksp.setOptionsPrefix(self.settings.petsc_prefix)
+        ksp.setFromOptions()
+        return ksp
+
+    # -----------------------------------------------------------------------------------
+    def solve(self, fem: FemMesh, x_n: np.ndarray, v_n: np.ndarray, p_n: np.ndarray,
+              fixed: np.ndarray, free_surface: np.ndarray, dt: float):
+        """One time step of Steps 1-6 on the mesh ``fem``.
+
+        Args:
+            fem: the mesh of this step (its nodes at ``x_n`` on entry).
+            x_n, v_n, p_n: per-particle positions, velocities and pressures at t_n.
+            fixed: boolean mask of particles whose velocity is prescribed (walls,
+                bodies); their velocity is ``v_n`` and they do not move here.
+            free_surface: boolean mask of free-surface particles (p = 0 there when
+                ``free_surface_pressure``).
+            dt: the time step.
+
+        Returns:
+            ``(x, v, p, result)``: per-particle arrays at t_n + dt for the mesh particles
+            (other rows copied from the input) and a :class:`StepResult`.
+        """
+        s, F = self.settings, self.forms
+        mesh, V, W = fem.mesh, fem.V, fem.W
+        gdim = mesh.geometry.dim
+        bs = gdim
+        consts = {F.dt: dolfinx.fem.Constant(mesh, float(dt)),
+                  F.rho: dolfinx.fem.Constant(mesh, float(s.rho)),
+                  F.mu: dolfinx.fem.Constant(mesh, float(s.mu)),
+                  F.g: dolfinx.fem.Constant(mesh, np.asarray(s.gravity, dtype=float))}
+        fn = lambda space: dolfinx.fem.Function(space)
+        v_j, v_star, v_old, p_j, dp, pi_j = fn(W), fn(W), fn(W), fn(V), fn(V), fn(W)
+        fem.to_function(v_n, v_j)
+        fem.to_function(v_n, v_old)
+        fem.to_function(p_n, p_j)
+        coeffs = {F.v_j: v_j, F.p_j: p_j, F.pi_j: pi_j}
+        bind = lambda cf, spaces: cf.bind(mesh, spaces, coeffs, consts)
+        forms = {name: bind(getattr(F, name), spaces) for name, spaces in (
+            ("lumped_mass", [W]), ("residual", [W]), ("gradient", [W, V]),
+            ("stabilised_laplacian", [V, V]), ("projection_rhs", [V]),
+            ("projection_mass", [W]), ("plain_laplacian", [V, V]), ("divergence", [W]))}
+
+        fixed_dof = fixed[fem.dof_particle]
+        fixed_rows = np.repeat(fixed_dof, bs)
+        p_zero = free_surface[fem.dof_particle] if s.free_surface_pressure else np.zeros(len(fem.dof_particle), bool)
+        v_fixed = v_j.x.array.copy()
+        x_start = x_n[fem.node_particle].copy()
+        node_fixed = fixed[fem.node_particle]
+        v_geom = np.zeros(len(fem.node_particle) * bs)
+
+        vec = lambda f: compat.petsc_vec(f)
+        mass, mhat, res, tmp_w, rhs, qpi = (fn(W), fn(W), fn(W), fn(W), fn(V), fn(V))
+        G = dolfinx.fem.petsc.create_matrix(forms["gradient"])
+        Lmat = dolfinx.fem.petsc.create_matrix(forms["stabilised_laplacian"])
+        Lap = dolfinx.fem.petsc.create_matrix(forms["plain_laplacian"]) if s.pressure_operator == "laplacian" else None
+        G_scaled, A = None, None
+        owned_p = np.flatnonzero(p_zero[: fem.num_owned])
+        rstart = V.dofmap.index_map.local_range[0]
+        zero_rows = (owned_p + rstart).astype(PETSc.IntType)
+        any_zero_rows = self.comm.allreduce(zero_rows.size) > 0
+        node_of_dof = _node_of_dof(fem)
+        orientation = _orientation(mesh)
+        # Changes are measured against the field or, when it is near zero (water at
+        # rest), against what gravity makes in one step: |g| dt and rho |g| h.
+        g_norm = float(np.linalg.norm(s.gravity)) or 1.0
+        h_mean = _mean_cell_size(self.comm, orientation, gdim)
+        v_scale, p_scale = g_norm * dt, s.rho * g_norm * h_mean
+        # A KSP per step: GAMG keeps its coarse solvers' sizes across KSPReset.
+        ksp = self._pressure_ksp()
+        p_j.x.array[p_zero] = 0.0
+
+        converged, dv_rel, dp_rel, ksp_its, it = False, np.inf, np.inf, 0, 0
+        failure = ""
+        try:
+            for it in range(1, s.max_iterations + 1):
+                # Assemble everything on the configuration x^j.
+                for f, name in ((mass, "lumped_mass"), (mhat, "projection_mass"), (res, "residual")):
+                    _zero(vec(f))
+                    dolfinx.fem.petsc.assemble_vector(vec(f), forms[name])
+                    _finish(vec(f))
+                for M, name in ((G, "gradient"), (Lmat, "stabilised_laplacian"), (Lap, "plain_laplacian")):
+                    if M is None:
+                        continue
+                    M.zeroEntries()
+                    dolfinx.fem.petsc.assemble_matrix(M, forms[name])
+                    M.assemble()
+                minv = 1.0 / mass.x.array
+                minv_free = np.where(fixed_rows, 0.0, minv)
+                if it == 1:  # pi^1 is the projection of p^n on this mesh (Step 4 at j = 0)
+                    _project(pi_j, forms["divergence"], mhat, tmp_w)
+
+                # Step 1: v* = v^n - dt M_d^-1 (K v^j - G p^j - f).
+                G.mult(vec(p_j), vec(tmp_w))
+                _forward(vec(tmp_w))
+                v_star.x.array[:] = v_old.x.array - dt * minv * (res.x.array - tmp_w.x.array)
+                # Fixed dofs carry their prescribed value into G^T v*: that is what
+                # removing their rows from M_d^-1 in S assumes. Left free, G^T v* and
+                # dt S p^j disagree at the walls and the iterations blow up.
+                v_star.x.array[fixed_rows] = v_fixed[fixed_rows]
+
+                # Step 2: (L + dt S) dp = -(G^T v* + Q pi^j + L p^j), p = 0 on the free surface.
+                _zero(vec(qpi))
+                dolfinx.fem.petsc.assemble_vector(vec(qpi), forms["projection_rhs"])
+                qpi_vec = vec(qpi)
+                qpi_vec.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+                b = vec(rhs)
+                G.multTranspose(vec(v_star), b)
+                b.axpy(1.0, qpi_vec)
+                Lp = b.duplicate()
+                Lmat.mult(vec(p_j), Lp)
+                b.axpy(1.0, Lp)
+                Lp.destroy()
+                b.scale(-1.0)
+                if s.pressure_operator == "schur":
+                    with vec(tmp_w).localForm() as local:
+                        local.array[:] = minv_free
+                    if G_scaled is None:
+                        G_scaled = G.duplicate(copy=True)
+                    else:
+                        G.copy(G_scaled, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+                    G_scaled.diagonalScale(L=vec(tmp_w))
+                    A = G.transposeMatMult(G_scaled, result=A)
+                    A.scale(dt)
+                    A.axpy(1.0, Lmat, structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+                else:
+                    if A is None:
+                        A = Lmat.duplicate(copy=True)
+                    else:
+                        Lmat.copy(A, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+                    A.axpy(dt, Lap, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+                if any_zero_rows:  # collective: every rank calls it
+                    # Dirichlet rows get a diagonal of the matrix's own size, or AMG suffers.
+                    A.zeroRowsColumns(zero_rows, diag=dt / s.rho)
+                    b.array[owned_p] = 0.0
+                ksp.setOperators(A)
+                _zero(vec(dp))
+                ksp.solve(b, vec(dp))
+                ksp_its += ksp.getIterationNumber()
+                if ksp.getConvergedReason() < 0:
+                    raise _Diverged(f"pressure KSP failed (reason {ksp.getConvergedReason()})")
+                _forward(vec(dp))
+                p_new = p_j.x.array + dp.x.array
+                p_new[p_zero] = 0.0
+
+                # Step 3: v^{j+1} = v* + dt M_d^-1 G dp; prescribed velocities on walls.
+                G.mult(vec(dp), vec(tmp_w))
+                _forward(vec(tmp_w))
+                v_new = v_star.x.array + dt * minv * tmp_w.x.array
+                v_new[fixed_rows] = v_fixed[fixed_rows]
+
+                # Step 4: pi^{j+1} = -M^_d^-1 Q^T p^{j+1}.
+                p_j.x.array[:] = p_new
+                _project(pi_j, forms["divergence"], mhat, tmp_w)
+
+                # Step 6 (measured before the move): change of v and p.
+                dv_rel = _relative_change(self.comm, v_new - v_j.x.array, v_new,
+                                          fem.num_owned * bs, v_scale)
+                dp_rel = _relative_change(self.comm, dp.x.array, p_new, fem.num_owned, p_scale)
+                v_j.x.array[:] = v_new
+                if not (np.isfinite(dv_rel) and np.isfinite(dp_rel)):
+                    raise _Diverged("non-finite velocity or pressure")
+
+                # Step 5: x^{j+1} = x^n + v^{j+1} dt, fluid nodes only.
+                v_nodes = v_new.reshape(-1, bs)[node_of_dof]
+                x_new = x_start + dt * np.where(node_fixed[:, None], 0.0, v_nodes)
+                mesh.geometry.x[:, :gdim] = x_new
+                if dv_rel < s.tolerance and dp_rel < s.tolerance:
+                    converged = True
+                    break
+            inverted = _has_inverted_cells(mesh, orientation)
+            if inverted:
+                failure = "a cell turned inside out"
+            elif not converged:
+                failure = f"not converged in {it} iterations"
+        except _Diverged as err:
+            failure = str(err)
+            converged, inverted = False, True
+        finally:
+            for obj in (G, Lmat, Lap, G_scaled, A, ksp):
+                if obj is not None:
+                    obj.destroy()
+        if inverted:
+            converged = False
+
+        x = x_n.copy()
+        v = v_n.copy()
+        p = p_n.copy()
+        if converged:
+            ids, vals = fem.gather(v_j)
+            v[ids] = vals
+            ids, vals = fem.gather(p_j)
+            p[ids] = vals
+            moving = ids[~fixed[ids]]
+            x[moving] = x_n[moving] + dt * v[moving]
+        return x, v, p, StepResult(converged, it, dv_rel, dp_rel, ksp_its, failure)
+
+
+class _Diverged(RuntimeError):
+    pass
+
+
+def _project(pi, divergence_form, mhat, work) -> None:
+    """pi = -M^_d^-1 Q^T p, with Q^T p assembled from the form's pressure coefficient."""
+    vec = compat.petsc_vec(work)
+    _zero(vec)
+    dolfinx.fem.petsc.assemble_vector(vec, divergence_form)
+    _finish(vec)
+    pi.x.array[:] = -work.x.array / mhat.x.array
+
+
+def _node_of_dof(fem: FemMesh) -> np.ndarray:
+    """For each geometry node, the P1 dof at it (same cell-wise layout)."""
+    dofs = compat.dofmap_list(fem.V).ravel()
+    nodes = compat.geometry_dofmap(fem.mesh).ravel()
+    out = np.empty(len(fem.node_particle), dtype=np.int64)
+    out[nodes] = dofs
+    return out
+
+
+def _relative_change(comm, change: np.ndarray, value: np.ndarray, owned: int,
+                     floor: float) -> float:
+    """RMS of ``change`` over the RMS of ``value`` (at least ``floor``), owned entries only."""
+    from mpi4py import MPI
+
+    sums = np.array([np.dot(change[:owned], change[:owned]),
+                     np.dot(value[:owned], value[:owned]), float(owned)])
+    sums = comm.allreduce(sums, op=MPI.SUM)
+    count = max(sums[2], 1.0)
+    return float(np.sqrt(sums[0] / count) / max(np.sqrt(sums[1] / count), floor))
+
+
+def _mean_cell_size(comm, orientation: np.ndarray, gdim: int) -> float:
+    from mpi4py import MPI
+
+    sums = comm.allreduce(np.array([np.abs(orientation).sum() / math.factorial(gdim),
+                                    float(orientation.size)]), op=MPI.SUM)
+    return float((sums[0] / max(sums[1], 1.0)) ** (1.0 / gdim))
+
+
+def _orientation(mesh) -> np.ndarray:
+    """Signed measure (times d!) of every local cell."""
+    x = mesh.geometry.x
+    cells = compat.geometry_dofmap(mesh)
+    gdim = mesh.geometry.dim
+    e = [x[cells[:, k], :gdim] - x[cells[:, 0], :gdim] for k in range(1, gdim + 1)]
+    if gdim == 2:
+        return e[0][:, 0] * e[1][:, 1] - e[0][:, 1] * e[1][:, 0]
+    return np.einsum("ij,ij->i", e[0], np.cross(e[1], e[2]))
+
+
+def _has_inverted_cells(mesh, before: np.ndarray) -> bool:
+    """True when a cell turned inside out or collapsed while the nodes moved."""
+    from mpi4py import MPI
+
+    after = _orientation(mesh)
+    bad = bool(np.any(after * before <= 0))
+    return mesh.comm.allreduce(bad, op=MPI.LOR)
