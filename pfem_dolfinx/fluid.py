@@ -32,6 +32,7 @@ the spirit of the Kratos two-step FIC elements, ``1/tau = rho |v| / h + rho / dt
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 
 import dolfinx
@@ -61,6 +62,13 @@ class FluidSettings:
         pressure_operator: ``"schur"`` for ``S = G^T M_d^-1 G`` (Eq. 29b) or
             ``"laplacian"`` for the Laplacian approximation.
         free_surface_pressure: impose p = 0 (atmospheric) on free-surface nodes.
+        projection: ``"implicit"`` (Step 2 also carries ``-Q M^_d^-1 Q^T dp``, so the
+            pressure does not wait for pi over the iterations: about 4 iterations a step
+            instead of 10; Step 4 is unchanged) or ``"lagged"`` (the paper: pi^j in
+            Step 2, updated in Step 4; each iteration then shrinks the pressure error by
+            only about L / (L + dt S) = 1/3 with the bounded tau).
+        reuse_preconditioner: build the AMG hierarchy on the first iteration of a step
+            and keep it for the others.
         max_iterations: most fractional-step iterations in one step.
         tolerance: relative change of v and p that ends the iterations.
         petsc_options: options of the pressure solve, under ``petsc_prefix``.
@@ -73,11 +81,13 @@ class FluidSettings:
     tau: str = "bounded"
     pressure_operator: str = "schur"
     free_surface_pressure: bool = True
+    projection: str = "implicit"
+    reuse_preconditioner: bool = True
     max_iterations: int = 20
     tolerance: float = 1e-4
     petsc_options: dict = field(default_factory=lambda: {
-        "ksp_type": "cg", "pc_type": "gamg", "ksp_rtol": 1e-10, "ksp_atol": 1e-12,
-        "ksp_max_it": 500})
+        "ksp_type": "gmres", "pc_type": "hypre", "pc_hypre_type": "boomeramg",
+        "ksp_rtol": 1e-10, "ksp_atol": 1e-14, "ksp_max_it": 500})
     petsc_prefix: str = "pfem_pressure_"
 
     def __post_init__(self):
@@ -89,6 +99,10 @@ class FluidSettings:
             raise ValueError(f"FluidSettings.gravity must have 2 or 3 finite entries, got {self.gravity!r}")
         if self.tau not in _TAU:
             raise ValueError(f"FluidSettings.tau must be one of {_TAU}, got {self.tau!r}")
+        if self.projection not in ("lagged", "implicit"):
+            raise ValueError(f"FluidSettings.projection must be 'lagged' or 'implicit', got {self.projection!r}")
+        if self.projection == "implicit" and self.pressure_operator != "schur":
+            raise ValueError("FluidSettings.projection='implicit' needs pressure_operator='schur'")
         if self.pressure_operator not in _OPERATORS:
             raise ValueError(f"FluidSettings.pressure_operator must be one of {_OPERATORS}, "
                              f"got {self.pressure_operator!r}")
@@ -106,11 +120,12 @@ class StepResult:
     """What one fractional-step solve did."""
 
     __slots__ = ("converged", "iterations", "velocity_change", "pressure_change",
-                 "ksp_iterations", "failure")
+                 "ksp_iterations", "failure", "history", "timings")
 
     def __init__(self, converged, iterations, velocity_change, pressure_change, ksp_iterations,
-                 failure=""):
+                 failure="", history=()):
         self.failure = failure
+        self.history = list(history)  # (velocity change, pressure change) per iteration
         self.converged = converged
         self.iterations = iterations
         self.velocity_change = velocity_change
@@ -128,6 +143,7 @@ class _Forms:
 
     __slots__ = ("v_j", "p_j", "pi_j", "dt", "rho", "mu", "g", "lumped_mass", "residual",
                  "gradient", "stabilised_laplacian", "projection_rhs", "projection_mass",
+                 "projection_matrix",
                  "plain_laplacian", "divergence", "kinetic")
 
     def __init__(self, comm, settings: FluidSettings, jit_options=None):
@@ -163,6 +179,7 @@ class _Forms:
         self.gradient = compile_(dp * ufl.div(w) * dx)                       # G
         self.stabilised_laplacian = compile_(tau * ufl.inner(ufl.grad(dp), ufl.grad(q)) * dx)  # L
         self.projection_rhs = compile_(tau * ufl.inner(self.pi_j, ufl.grad(q)) * dx)         # Q pi
+        self.projection_matrix = compile_(tau * ufl.inner(w, ufl.grad(dp)) * dx)              # Q^T
         self.projection_mass = compile_(tau * ufl.inner(ones, w) * dx)       # M^ lumped
         self.plain_laplacian = compile_(ufl.inner(ufl.grad(dp), ufl.grad(q)) / self.rho * dx)
         self.divergence = compile_(tau * ufl.inner(w, ufl.grad(self.p_j)) * dx)  # Q^T p
@@ -215,7 +232,7 @@ class FractionalStep:
 
     # -----------------------------------------------------------------------------------
     def solve(self, fem: FemMesh, x_n: np.ndarray, v_n: np.ndarray, p_n: np.ndarray,
-              fixed: np.ndarray, free_surface: np.ndarray, dt: float):
+              fixed: np.ndarray, free_surface: np.ndarray, dt: float, projection=None):
         """One time step of Steps 1-6 on the mesh ``fem``.
 
         Args:
@@ -226,6 +243,9 @@ class FractionalStep:
             free_surface: boolean mask of free-surface particles (p = 0 there when
                 ``free_surface_pressure``).
             dt: the time step.
+            projection: overrides ``settings.projection`` for this step (the simulation
+                falls back to ``"lagged"`` when the implicit operator fails: it loses
+                definiteness on a patch of wall nodes held by one free-surface node).
 
         Returns:
             ``(x, v, p, result)``: per-particle arrays at t_n + dt for the mesh particles
@@ -248,7 +268,7 @@ class FractionalStep:
         bind = lambda cf, spaces: cf.bind(mesh, spaces, coeffs, consts)
         forms = {name: bind(getattr(F, name), spaces) for name, spaces in (
             ("lumped_mass", [W]), ("residual", [W]), ("gradient", [W, V]),
-            ("stabilised_laplacian", [V, V]), ("projection_rhs", [V]),
+            ("stabilised_laplacian", [V, V]), ("projection_rhs", [V]), ("projection_matrix", [W, V]),
             ("projection_mass", [W]), ("plain_laplacian", [V, V]), ("divergence", [W]))}
 
         fixed_dof = fixed[fem.dof_particle]
@@ -264,7 +284,9 @@ class FractionalStep:
         G = dolfinx.fem.petsc.create_matrix(forms["gradient"])
         Lmat = dolfinx.fem.petsc.create_matrix(forms["stabilised_laplacian"])
         Lap = dolfinx.fem.petsc.create_matrix(forms["plain_laplacian"]) if s.pressure_operator == "laplacian" else None
-        G_scaled, A = None, None
+        projection = projection or s.projection
+        Q = dolfinx.fem.petsc.create_matrix(forms["projection_matrix"]) if projection == "implicit" else None
+        G_scaled, A, Q_scaled, QMQ = None, None, None, None
         owned_p = np.flatnonzero(p_zero[: fem.num_owned])
         rstart = V.dofmap.index_map.local_range[0]
         zero_rows = (owned_p + rstart).astype(PETSc.IntType)
@@ -282,14 +304,19 @@ class FractionalStep:
 
         converged, dv_rel, dp_rel, ksp_its, it = False, np.inf, np.inf, 0, 0
         failure = ""
+        history = []
+        timings = {"assembly": 0.0, "solve": 0.0}
+        start = time.perf_counter()
         try:
             for it in range(1, s.max_iterations + 1):
                 # Assemble everything on the configuration x^j.
+                tic = time.perf_counter()
                 for f, name in ((mass, "lumped_mass"), (mhat, "projection_mass"), (res, "residual")):
                     _zero(vec(f))
                     dolfinx.fem.petsc.assemble_vector(vec(f), forms[name])
                     _finish(vec(f))
-                for M, name in ((G, "gradient"), (Lmat, "stabilised_laplacian"), (Lap, "plain_laplacian")):
+                for M, name in ((G, "gradient"), (Lmat, "stabilised_laplacian"),
+                                (Lap, "plain_laplacian"), (Q, "projection_matrix")):
                     if M is None:
                         continue
                     M.zeroEntries()
@@ -297,6 +324,7 @@ class FractionalStep:
                     M.assemble()
                 minv = 1.0 / mass.x.array
                 minv_free = np.where(fixed_rows, 0.0, minv)
+                timings["assembly"] += time.perf_counter() - tic
                 if it == 1:  # pi^1 is the projection of p^n on this mesh (Step 4 at j = 0)
                     _project(pi_j, forms["divergence"], mhat, tmp_w)
 
@@ -322,6 +350,7 @@ class FractionalStep:
                 b.axpy(1.0, Lp)
                 Lp.destroy()
                 b.scale(-1.0)
+                tic = time.perf_counter()
                 if s.pressure_operator == "schur":
                     with vec(tmp_w).localForm() as local:
                         local.array[:] = minv_free
@@ -333,6 +362,17 @@ class FractionalStep:
                     A = G.transposeMatMult(G_scaled, result=A)
                     A.scale(dt)
                     A.axpy(1.0, Lmat, structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+                    if Q is not None:
+                        # -Q M^_d^-1 Q^T (Q holds Q^T): pi^{j+1} in Step 2, not lagged.
+                        with vec(tmp_w).localForm() as local:
+                            local.array[:] = 1.0 / mhat.x.array
+                        if Q_scaled is None:
+                            Q_scaled = Q.duplicate(copy=True)
+                        else:
+                            Q.copy(Q_scaled, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+                        Q_scaled.diagonalScale(L=vec(tmp_w))
+                        QMQ = Q.transposeMatMult(Q_scaled, result=QMQ)
+                        A.axpy(-1.0, QMQ, structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
                 else:
                     if A is None:
                         A = Lmat.duplicate(copy=True)
@@ -343,10 +383,15 @@ class FractionalStep:
                     # Dirichlet rows get a diagonal of the matrix's own size, or AMG suffers.
                     A.zeroRowsColumns(zero_rows, diag=dt / s.rho)
                     b.array[owned_p] = 0.0
+                timings["assembly"] += time.perf_counter() - tic
+                tic = time.perf_counter()
                 ksp.setOperators(A)
+                # The operator changes little within a step: keep the first AMG hierarchy.
+                ksp.getPC().setReusePreconditioner(it > 1 and s.reuse_preconditioner)
                 _zero(vec(dp))
                 ksp.solve(b, vec(dp))
                 ksp_its += ksp.getIterationNumber()
+                timings["solve"] += time.perf_counter() - tic
                 if ksp.getConvergedReason() < 0:
                     raise _Diverged(f"pressure KSP failed (reason {ksp.getConvergedReason()})")
                 _forward(vec(dp))
@@ -368,6 +413,7 @@ class FractionalStep:
                                           fem.num_owned * bs, v_scale)
                 dp_rel = _relative_change(self.comm, dp.x.array, p_new, fem.num_owned, p_scale)
                 v_j.x.array[:] = v_new
+                history.append((dv_rel, dp_rel))
                 if not (np.isfinite(dv_rel) and np.isfinite(dp_rel)):
                     raise _Diverged("non-finite velocity or pressure")
 
@@ -387,7 +433,7 @@ class FractionalStep:
             failure = str(err)
             converged, inverted = False, True
         finally:
-            for obj in (G, Lmat, Lap, G_scaled, A, ksp):
+            for obj in (G, Lmat, Lap, G_scaled, A, Q, Q_scaled, QMQ, ksp):
                 if obj is not None:
                     obj.destroy()
         if inverted:
@@ -403,7 +449,10 @@ class FractionalStep:
             p[ids] = vals
             moving = ids[~fixed[ids]]
             x[moving] = x_n[moving] + dt * v[moving]
-        return x, v, p, StepResult(converged, it, dv_rel, dp_rel, ksp_its, failure)
+        timings["total"] = time.perf_counter() - start
+        result = StepResult(converged, it, dv_rel, dp_rel, ksp_its, failure, history)
+        result.timings = timings
+        return x, v, p, result
 
 
 class _Diverged(RuntimeError):

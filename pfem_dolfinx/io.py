@@ -17,7 +17,7 @@ import numpy as np
 
 from .particles import ParticleCloud
 
-__all__ = ["write_vtu", "ParaViewSeries", "plot_alpha_shape", "atomic_write"]
+__all__ = ["write_vtu", "ParaViewSeries", "plot_alpha_shape", "plot_flow", "atomic_write"]
 
 _VTK_CELL = {2: 5, 3: 10}  # triangle, tetrahedron
 _VTK_VERTEX = 1
@@ -178,8 +178,37 @@ def plot_alpha_shape(path, cloud: ParticleCloud, shape, title: str = "") -> None
     ax.set_title(title or f"alpha shape: {len(shape.cells)} cells, {len(fs)} free-surface "
                           f"nodes, {len(iso)} isolated")
     ax.legend(loc="upper right", fontsize=7)
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(path).with_name(f".{Path(path).name}.tmp{os.getpid()}.png")
+    _save(fig, path)
+
+
+def plot_flow(path, cloud: ParticleCloud, cells, title: str = "") -> None:
+    """A PNG of a 2-D flow: the fluid mesh and particles coloured by pressure, walls black."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .particles import Kind
+
+    fig, ax = plt.subplots(figsize=(9, 5), dpi=110)
+    x = cloud.x
+    if cells is not None and len(cells):
+        ax.triplot(x[:, 0], x[:, 1], cells, lw=0.2, color="0.7")
+    fluid = cloud.kind == Kind.FLUID
+    points = ax.scatter(x[fluid, 0], x[fluid, 1], c=cloud.p[fluid], s=3, cmap="viridis")
+    fig.colorbar(points, ax=ax, label="p [Pa]", shrink=0.8)
+    ax.plot(x[~fluid, 0], x[~fluid, 1], "s", ms=1.2, color="k")
+    ax.set_aspect("equal")
+    ax.set_title(title)
+    _save(fig, path)
+
+
+def _save(fig, path) -> None:
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.png")
     fig.savefig(tmp)
     plt.close(fig)
     os.replace(tmp, path)

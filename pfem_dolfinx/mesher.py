@@ -51,12 +51,20 @@ class RemeshSettings:
         keep_dry_wall_cells: keep cells made of a wall facet above one free-surface
             fluid node (dropped by default when the caller gives the up direction:
             they glue the free surface to the dry wall above it).
+        remove_distance: a fluid particle closer than ``remove_distance * h`` to another
+            fluid particle is merged into it, and one that close to a wall or body
+            particle is removed (near-coincident particles ruin the conditioning).
+        insert_factor: a particle is inserted at the centroid of an all-fluid cell whose
+            measure exceeds ``insert_factor`` times that of the regular simplex of edge
+            h (0 disables insertion).
     """
 
     alpha: float = 1.4
     min_measure: float = 1e-6
     backend: str = "qhull"
     keep_dry_wall_cells: bool = False
+    remove_distance: float = 0.2
+    insert_factor: float = 3.0
 
     def __post_init__(self):
         if not (isinstance(self.alpha, (int, float)) and math.isfinite(self.alpha) and self.alpha > 0):
@@ -70,6 +78,12 @@ class RemeshSettings:
             raise ValueError(
                 f"RemeshSettings.min_measure must be in [0, 0.1), got {self.min_measure!r}"
             )
+        if not (math.isfinite(self.remove_distance) and 0 <= self.remove_distance < 0.9):
+            raise ValueError(f"RemeshSettings.remove_distance must be in [0, 0.9), got "
+                             f"{self.remove_distance!r}")
+        if not (math.isfinite(self.insert_factor) and (self.insert_factor == 0 or self.insert_factor > 1.5)):
+            raise ValueError(f"RemeshSettings.insert_factor must be 0 (off) or above 1.5, got "
+                             f"{self.insert_factor!r}")
         if self.backend not in _BACKENDS:
             raise ValueError(f"RemeshSettings.backend must be one of {_BACKENDS}, got {self.backend!r}")
         if self.backend == "triangle" and _triangle_module() is None:

@@ -1,0 +1,416 @@
+"""The PFEM time loop: remesh, solve, move the particles, repeat (Section 2.1).
+
+One step of :class:`Simulation`:
+
+1. keep the cloud healthy: merge fluid particles closer than ``remove_distance * h``,
+   remove fluid particles that close to a wall, insert particles in fluid cells grown
+   too large (state interpolated), all in :class:`~pfem_dolfinx.RemeshSettings`;
+2. alpha shape of the cloud (rank 0), dolfinx mesh of the fluid cells (all ranks);
+3. time step from Eq. (33), ``dt = courant * min_i h_i^min / |v_i|``, capped by
+   ``dt_max``;
+4. the fractional step of Section 3.4; a step that does not converge is retried with
+   half the time step, and logged;
+5. isolated ("flying") particles move ballistically under gravity; they rejoin the
+   fluid when the alpha shape takes them back. Their mass is counted while they fly,
+   so the total fluid volume (mesh plus flying particles) is what is conserved;
+6. diagnostics (CSV), ParaView files and PNG snapshots, checkpoints.
+
+The cloud and the time are the whole state: a run restarted from a checkpoint continues
+exactly as the uninterrupted run on the same number of ranks.
+"""
+
+from __future__ import annotations
+
+import csv
+import io as _io
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import scipy.spatial
+
+from . import io
+from .fem_mesh import create_fem_mesh
+from .fluid import FluidSettings, FractionalStep
+from .mesher import RemeshSettings, alpha_shape, circumradius_and_measure
+from .particles import Kind, ParticleCloud
+
+__all__ = ["TimeSettings", "Simulation", "StepInfo"]
+
+
+@dataclass(frozen=True)
+class TimeSettings:
+    """Time stepping (checked when made).
+
+    Attributes:
+        dt_max: largest time step [s].
+        courant: factor on the time step of Eq. (33), in (0, 1].
+        dt_min: a step that needs a smaller dt than this fails the run.
+        retries: how many times a non-converged step is retried with half the dt.
+    """
+
+    dt_max: float = 5e-3
+    courant: float = 0.5
+    dt_min: float = 1e-7
+    retries: int = 6
+
+    def __post_init__(self):
+        if not (math.isfinite(self.dt_max) and self.dt_max > 0):
+            raise ValueError(f"TimeSettings.dt_max must be positive, got {self.dt_max!r}")
+        if not (0 < self.courant <= 1):
+            raise ValueError(f"TimeSettings.courant must be in (0, 1], got {self.courant!r}")
+        if not (0 < self.dt_min < self.dt_max):
+            raise ValueError(f"TimeSettings.dt_min must be in (0, dt_max), got {self.dt_min!r}")
+        if not (isinstance(self.retries, int) and self.retries >= 0):
+            raise ValueError(f"TimeSettings.retries must be a non-negative integer, got {self.retries!r}")
+
+
+class StepInfo:
+    """What one step did, as written to the diagnostics CSV."""
+
+    __slots__ = ("step", "t", "dt", "iterations", "retries", "particles", "fluid_particles",
+                 "isolated", "removed", "inserted", "escaped", "volume", "total_volume",
+                 "kinetic", "potential", "p_max", "ms", "ms_remesh", "ms_assembly", "ms_solve",
+                 "extra")
+
+    def row(self) -> dict:
+        out = {name: getattr(self, name) for name in self.__slots__ if name != "extra"}
+        out.update(self.extra)
+        return out
+
+
+class Simulation:
+    """A PFEM fluid simulation of a particle cloud.
+
+    Args:
+        comm: MPI communicator.
+        cloud: the particles (fluid and walls); copied, identical on every rank.
+        fluid: fluid parameters.
+        remesh: remeshing parameters (alpha shape, particle removal and insertion).
+        time_settings: time stepping.
+        extractors: callables ``f(sim) -> dict`` of extra diagnostics columns (a front
+            position, a probe), evaluated after every step.
+    """
+
+    __slots__ = ("comm", "cloud", "fluid", "remesh", "time_settings", "solver", "t",
+                 "step_count", "volume0", "extractors", "history", "_series", "_csv",
+                 "_out", "_png_every", "_vtk_every")
+
+    def __init__(self, comm, cloud: ParticleCloud, fluid: FluidSettings | None = None,
+                 remesh: RemeshSettings | None = None, time_settings: TimeSettings | None = None,
+                 extractors=()):
+        self.comm = comm
+        self.fluid = fluid or FluidSettings()
+        self.remesh = remesh or RemeshSettings()
+        self.time_settings = time_settings or TimeSettings()
+        if cloud.gdim != self.fluid.gdim:
+            raise ValueError(f"the cloud is {cloud.gdim}-D but gravity has {self.fluid.gdim} entries")
+        if not (cloud.kind == Kind.FLUID).any():
+            raise ValueError("the cloud has no fluid particles: nothing to simulate")
+        self.cloud = cloud.copy()
+        self.solver = FractionalStep(comm, self.fluid)
+        self.t = 0.0
+        self.step_count = 0
+        self.extractors = list(extractors)
+        self.history: list[dict] = []
+        self._series = self._csv = self._out = None
+        self._png_every = self._vtk_every = 0
+        self.volume0 = self._initialise_mass()
+
+    # -- set-up -------------------------------------------------------------------------
+    def _up(self):
+        g = np.asarray(self.fluid.gravity, dtype=float)
+        norm = np.linalg.norm(g)
+        return None if norm == 0 else -g / norm
+
+    def _alpha_shape(self):
+        return alpha_shape(self.cloud, self.remesh, self._up()) if self.comm.rank == 0 else None
+
+    def _initialise_mass(self) -> float:
+        """Mass of every fluid particle from its share of the initial mesh."""
+        shape = self._alpha_shape()
+        volume, nodal = _volumes(self.cloud, shape) if shape is not None else (None, None)
+        volume, nodal = self.comm.bcast((volume, nodal), root=0)
+        fluid = self.cloud.kind == Kind.FLUID
+        self.cloud.mass[fluid] = self.fluid.rho * np.where(
+            nodal[fluid] > 0, nodal[fluid], self.cloud.h[fluid] ** self.cloud.gdim)
+        return volume + self._flying_volume(np.flatnonzero(fluid & (nodal == 0)))
+
+    def _flying_volume(self, isolated) -> float:
+        return float(self.cloud.mass[isolated].sum() / self.fluid.rho)
+
+    def output(self, folder, every: int = 10, png_every: int = 0, name: str = "pfem") -> None:
+        """Write ParaView files every ``every`` steps (and PNGs in 2-D every
+        ``png_every``), and the diagnostics CSV every step, to ``folder``."""
+        self._out = Path(folder)
+        self._vtk_every, self._png_every = int(every), int(png_every)
+        self._series = io.ParaViewSeries(self._out, name, self.comm)
+        self._csv = self._out / f"{name}_diagnostics.csv"
+        if self.comm.rank == 0:
+            self._out.mkdir(parents=True, exist_ok=True)
+            if self._csv.exists() and self.step_count == 0:
+                self._csv.unlink()
+
+    # -- the loop -----------------------------------------------------------------------
+    def run(self, t_end: float, max_steps: int | None = None, progress_every: int = 10,
+            checkpoint_every: int = 0, checkpoint_path=None, log=print) -> None:
+        """Advance to ``t_end`` (or ``max_steps`` steps), printing progress on rank 0."""
+        steps = 0
+        while self.t < t_end - 1e-12 and (max_steps is None or steps < max_steps):
+            info = self.step(t_end)
+            steps += 1
+            if progress_every and self.step_count % progress_every == 0 and self.comm.rank == 0:
+                log(f"step {info.step:5d}  t={info.t:.4f}  dt={info.dt:.2e}  "
+                    f"particles={info.particles} (isolated {info.isolated})  "
+                    f"iterations={info.iterations}  volume drift="
+                    f"{100 * (info.total_volume / self.volume0 - 1):+.3f} %  "
+                    f"p_max={info.p_max:.0f} Pa  {info.ms:.1f} ms/step", flush=True)
+            if checkpoint_every and checkpoint_path and self.step_count % checkpoint_every == 0:
+                self.checkpoint(checkpoint_path)
+
+    def step(self, t_end: float = math.inf) -> StepInfo:
+        """One PFEM step; returns its :class:`StepInfo`."""
+        start = time.perf_counter()
+        shape = self._alpha_shape()
+        fem = create_fem_mesh(self.comm, self.cloud, shape)
+        remesh_time = time.perf_counter() - start
+        flags = self.comm.bcast(None if shape is None else (
+            shape.free_surface, shape.isolated, _nearest_distance(self.cloud, shape)), root=0)
+        free_surface, isolated, h_min = flags
+        dt = min(self._time_step(h_min), t_end - self.t)
+
+        fixed = self.cloud.kind != Kind.FLUID
+        surface = np.zeros(self.cloud.n, dtype=bool)
+        surface[free_surface] = True
+        retries, projection = 0, None
+        solver_time = {"assembly": 0.0, "solve": 0.0, "total": 0.0}
+        while True:
+            x, v, p, result = self.solver.solve(fem, self.cloud.x, self.cloud.v, self.cloud.p,
+                                                fixed, surface, dt, projection)
+            for key in solver_time:
+                solver_time[key] += result.timings[key]
+            if result.converged:
+                break
+            if retries >= self.time_settings.retries or dt / 2 < self.time_settings.dt_min:
+                raise RuntimeError(
+                    f"step {self.step_count + 1} at t={self.t:.6g} did not converge "
+                    f"({result.failure}) even with dt={dt:.3g}")
+            fem.move_geometry(self.cloud.x)
+            retries += 1
+            if projection is None and self.fluid.projection == "implicit":
+                projection = "lagged"   # first the paper's own Step 2, same dt
+                change = "with the lagged projection"
+            else:
+                dt /= 2
+                change = f"with dt={dt:.3g}"
+            if self.comm.rank == 0:
+                print(f"step {self.step_count + 1}: {result.failure}; retrying {change}",
+                      flush=True)
+        del fem
+        self.cloud.x, self.cloud.v, self.cloud.p = x, v, p
+        self._fly(isolated, dt)
+        self.t += dt
+        self.step_count += 1
+
+        info = self._diagnostics(shape, isolated, dt, result, retries)
+        self._write_fields(info, shape)
+        # Health last, from this step's mesh: the cloud alone is then the state to restart.
+        info.removed, info.inserted = self._keep_cloud_healthy(shape)
+        elapsed = time.perf_counter() - start
+        phases = np.array([elapsed, remesh_time, solver_time["assembly"], solver_time["solve"]])
+        self.comm.Allreduce(_in_place(), phases, op=_max_op())
+        phases *= 1e3
+        info.ms, info.ms_remesh, info.ms_assembly, info.ms_solve = (float(v) for v in phases)
+        self._write_row(info)
+        return info
+
+    def _time_step(self, h_min: np.ndarray) -> float:
+        """Eq. (33): the smallest h_i^min / |v_i| over fluid nodes, times the Courant factor."""
+        ts = self.time_settings
+        fluid = self.cloud.kind == Kind.FLUID
+        speed = np.linalg.norm(self.cloud.v[fluid], axis=1)
+        with np.errstate(divide="ignore"):
+            limit = np.min(np.where(speed > 0, h_min[fluid] / speed, np.inf), initial=np.inf)
+        return float(min(ts.dt_max, ts.courant * limit))
+
+    def _fly(self, isolated: np.ndarray, dt: float) -> None:
+        """Ballistic motion of isolated particles: gravity only, pressure atmospheric."""
+        g = np.asarray(self.fluid.gravity, dtype=float)
+        self.cloud.v[isolated] += dt * g
+        self.cloud.x[isolated] += dt * self.cloud.v[isolated]
+        self.cloud.p[isolated] = 0.0
+
+    # -- cloud health ---------------------------------------------------------------------
+    def _keep_cloud_healthy(self, shape) -> tuple[int, int]:
+        decision = None
+        if self.comm.rank == 0:
+            decision = _health_decision(self.cloud, self.remesh, shape)
+        remove, new = self.comm.bcast(decision, root=0)
+        if new is not None and new.n:
+            self.cloud.add(new)
+        if remove.size:
+            self.cloud.remove(remove)
+        return int(remove.size), int(0 if new is None else new.n)
+
+    # -- diagnostics and output -----------------------------------------------------------
+    def _diagnostics(self, shape, isolated, dt, result, retries) -> StepInfo:
+        cloud, rho = self.cloud, self.fluid.rho
+        volume = None
+        if shape is not None:
+            volume, nodal = _volumes(cloud, shape)
+            mesh_fluid = nodal > 0
+            cloud.mass[mesh_fluid & (cloud.kind == Kind.FLUID)] = rho * nodal[mesh_fluid & (cloud.kind == Kind.FLUID)]
+        volume = self.comm.bcast(volume, root=0)
+        mass = self.comm.bcast(cloud.mass, root=0)
+        cloud.mass[:] = mass
+        fluid = cloud.kind == Kind.FLUID
+        escaped = _escaped(cloud)
+        g = np.asarray(self.fluid.gravity, dtype=float)
+        info = StepInfo()
+        info.step, info.t, info.dt = self.step_count, self.t, dt
+        info.iterations, info.retries = result.iterations, retries
+        info.particles, info.fluid_particles = cloud.n, int(fluid.sum())
+        info.isolated, info.removed, info.inserted = len(isolated), 0, 0
+        info.escaped = int(escaped.sum())
+        info.volume = float(volume)
+        info.total_volume = float(volume + self._flying_volume(isolated))
+        info.kinetic = float(0.5 * (cloud.mass[fluid] * (cloud.v[fluid] ** 2).sum(axis=1)).sum())
+        info.potential = float(-(cloud.mass[fluid] * (cloud.x[fluid] @ g)).sum())
+        info.p_max = float(cloud.p[fluid].max(initial=0.0))
+        info.extra = {}
+        for extractor in self.extractors:
+            info.extra.update(extractor(self))
+        return info
+
+    def _write_row(self, info: StepInfo) -> None:
+        row = info.row()
+        self.history.append(row)
+        if self._out is None or self.comm.rank != 0:
+            return
+        new = not self._csv.exists()
+        with open(self._csv, "a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(row))
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+
+    def _write_fields(self, info: StepInfo, shape) -> None:
+        if self._out is None:
+            return
+        if self._vtk_every and info.step % self._vtk_every == 0:
+            self._series.write(self.t, self.cloud, None if shape is None else shape.cells)
+        if (self._png_every and info.step % self._png_every == 0 and self.cloud.gdim == 2
+                and self.comm.rank == 0):
+            io.plot_flow(self._out / f"{self._series.name}_{info.step:06d}.png", self.cloud,
+                         shape.cells, f"t = {self.t:.3f} s")
+
+    # -- checkpoints ------------------------------------------------------------------------
+    def checkpoint(self, path) -> None:
+        """Write the whole state (cloud, time, step, initial volume) atomically."""
+        if self.comm.rank != 0:
+            self.comm.barrier()
+            return
+        buffer = _io.BytesIO()
+        np.savez(buffer, t=self.t, step=self.step_count, volume0=self.volume0,
+                 **self.cloud.as_dict())
+        io.atomic_write(path, buffer.getvalue())
+        self.comm.barrier()
+
+    def restore(self, path) -> None:
+        """Continue from a checkpoint written by :meth:`checkpoint`."""
+        with np.load(path) as data:
+            self.cloud = ParticleCloud.from_dict(data)
+            self.t = float(data["t"])
+            self.step_count = int(data["step"])
+            self.volume0 = float(data["volume0"])
+
+
+# -- helpers -------------------------------------------------------------------------------
+def _max_op():
+    from mpi4py import MPI
+
+    return MPI.MAX
+
+
+def _in_place():
+    from mpi4py import MPI
+
+    return MPI.IN_PLACE
+
+
+def _volumes(cloud: ParticleCloud, shape) -> tuple[float, np.ndarray]:
+    """Mesh volume and each particle's share of it (a (d+1)-th of its cells)."""
+    measure = circumradius_and_measure(cloud.x, shape.cells)[1]
+    nodal = np.bincount(shape.cells.ravel(), np.repeat(measure / shape.cells.shape[1],
+                                                        shape.cells.shape[1]),
+                        minlength=cloud.n)
+    return float(measure.sum()), nodal
+
+
+def _nearest_distance(cloud: ParticleCloud, shape) -> np.ndarray:
+    """h_i^min of Eq. (33): distance to the closest node in the mesh (h for others)."""
+    h_min = cloud.h.copy()
+    cells = shape.cells
+    nv = cells.shape[1]
+    for a in range(nv):
+        for b in range(a + 1, nv):
+            length = np.linalg.norm(cloud.x[cells[:, a]] - cloud.x[cells[:, b]], axis=1)
+            np.minimum.at(h_min, cells[:, a], length)
+            np.minimum.at(h_min, cells[:, b], length)
+    return h_min
+
+
+def _escaped(cloud: ParticleCloud) -> np.ndarray:
+    """Fluid particles outside the box the wall particles span (through or behind a wall)."""
+    walls = cloud.kind == Kind.WALL
+    if not walls.any():
+        return np.zeros(cloud.n, dtype=bool)
+    lower = cloud.x[walls].min(axis=0)
+    upper = cloud.x[walls].max(axis=0)
+    outside = ((cloud.x < lower) | (cloud.x > upper))
+    outside[:, -1] = cloud.x[:, -1] < lower[-1]   # open at the top
+    return (cloud.kind == Kind.FLUID) & outside.any(axis=1)
+
+
+def _health_decision(cloud: ParticleCloud, settings: RemeshSettings, shape):
+    """Particles to remove and to insert (rank 0 decides, every rank applies)."""
+    fluid = np.flatnonzero(cloud.kind == Kind.FLUID)
+    remove = set()
+    tree = scipy.spatial.cKDTree(cloud.x)
+    radius = settings.remove_distance * cloud.h.max()
+    for i, j in tree.query_pairs(radius, output_type="ndarray"):
+        limit = settings.remove_distance * min(cloud.h[i], cloud.h[j])
+        if np.linalg.norm(cloud.x[i] - cloud.x[j]) >= limit:
+            continue
+        fi, fj = cloud.kind[i] == Kind.FLUID, cloud.kind[j] == Kind.FLUID
+        if fi and fj and i not in remove and j not in remove:
+            remove.add(max(i, j))
+        elif fi != fj:
+            remove.add(i if fi else j)       # fluid too close to a wall goes
+    remove = np.array(sorted(remove), dtype=np.int64)
+    new = None
+    if shape is not None and settings.insert_factor > 0 and fluid.size:
+        new = _insertions(cloud, shape, settings)
+    return remove, new
+
+
+def _insertions(cloud: ParticleCloud, shape, settings: RemeshSettings):
+    """A particle at the centroid of every all-fluid cell grown past the threshold."""
+    cells = shape.cells
+    if cells.size == 0 or cells.max() >= cloud.n:
+        return None
+    gdim = cloud.gdim
+    all_fluid = (cloud.kind[cells] == Kind.FLUID).all(axis=1)
+    h = cloud.h[cells].mean(axis=1)
+    regular = (math.sqrt(3) / 4 * h**2) if gdim == 2 else (h**3 / (6 * math.sqrt(2)))
+    measure = circumradius_and_measure(cloud.x, cells)[1]
+    big = np.flatnonzero(all_fluid & (measure > settings.insert_factor * regular))
+    if big.size == 0:
+        return None
+    nodes = cells[big]
+    new = ParticleCloud(cloud.x[nodes].mean(axis=1), h[big], v=cloud.v[nodes].mean(axis=1),
+                        p=cloud.p[nodes].mean(axis=1))
+    new.mass[:] = 0.0   # set from the mesh at the end of the step
+    return new
