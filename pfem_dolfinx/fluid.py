@@ -99,13 +99,13 @@ class FluidSettings:
             raise ValueError(f"FluidSettings.gravity must have 2 or 3 finite entries, got {self.gravity!r}")
         if self.tau not in _TAU:
             raise ValueError(f"FluidSettings.tau must be one of {_TAU}, got {self.tau!r}")
+        if self.pressure_operator not in _OPERATORS:
+            raise ValueError(f"FluidSettings.pressure_operator must be one of {_OPERATORS}, "
+                             f"got {self.pressure_operator!r}")
         if self.projection not in ("lagged", "implicit"):
             raise ValueError(f"FluidSettings.projection must be 'lagged' or 'implicit', got {self.projection!r}")
         if self.projection == "implicit" and self.pressure_operator != "schur":
             raise ValueError("FluidSettings.projection='implicit' needs pressure_operator='schur'")
-        if self.pressure_operator not in _OPERATORS:
-            raise ValueError(f"FluidSettings.pressure_operator must be one of {_OPERATORS}, "
-                             f"got {self.pressure_operator!r}")
         if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
             raise ValueError(f"FluidSettings.max_iterations must be an integer >= 1, got {self.max_iterations!r}")
         if not (math.isfinite(self.tolerance) and 0 < self.tolerance < 1):

@@ -1,0 +1,167 @@
+# # Dam break: the collapse of a water column (Martin & Moyce 1952)
+#
+# A column of water, width $a$ and height $2a$, stands against the left wall of a tank
+# on a dry floor and is let go at $t = 0$. It collapses under gravity and a surge runs
+# along the floor. Martin & Moyce measured the position $x$ of the surge front; in the
+# scaled variables
+# $$ Z = x / a, \qquad T = t \sqrt{2 g / a} $$
+# the front of every column with $n^2 = 2$ follows one curve, which this demo compares
+# with the table in `../shared/validation/martin_moyce_1952_front_n2_2.csv`.
+#
+# ## The method (Oñate et al. 2008, Sections 2-5)
+#
+# Every node is a particle. Each step the particles are triangulated and the alpha
+# shape keeps the simplices smaller than $\alpha h$; on that mesh the Lagrangian
+# incompressible Navier-Stokes equations are solved with equal-order P1 velocity,
+# pressure and pressure-gradient projection, FIC-stabilised,
+# $$ \rho \frac{Dv}{Dt} = \nabla\cdot\big(2\mu\,\varepsilon'(v)\big) - \nabla p + \rho g,
+#    \qquad \nabla\cdot v - \nabla\cdot\big(\tau(\nabla p + \pi)\big) = 0, $$
+# by the iterative fractional step of Section 3.4; then the particles move with the
+# velocity they were solved for, and the next step meshes them again. Walls are two
+# layers of fixed particles (no slip); the free surface has $p = 0$.
+#
+# The numbers to look at: the RMS relative error of $Z$ at the data points, the volume
+# drift, and the ms per step the run prints. A simulation runs ahead of this
+# experiment (the gate took time to open, the floor was not frictionless): nothing
+# here is tuned to close that gap.
+#
+# Run it: `mpirun -n 2 python3 demos/dam_break.py` (about a/38, 3k fluid particles).
+# It writes to `output/dam_break/`: `dam_break.pvd` for ParaView (mesh and particles,
+# every 20 steps), `dam_break_*.png` snapshots, `dam_break_diagnostics.csv` (t, dt,
+# iterations, volume, energies, front, residual height, timings), and
+# `front.png`, the front against the experiment.
+
+# +
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+from mpi4py import MPI
+
+from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry
+from pfem_dolfinx.fluid import FluidSettings
+from pfem_dolfinx.simulation import Simulation, TimeSettings
+
+REFERENCE = Path(__file__).resolve().parents[1].parent / "shared" / "validation" / \
+    "martin_moyce_1952_front_n2_2.csv"
+G = 9.81
+# -
+
+# ## The cloud
+#
+# The benchmark case: $a = 0.146$ m, tank $5a$ long with walls $3a$ high (long enough
+# for the front to run free to $T = 3.3$), particle spacing $h = a/38$.
+
+
+# +
+def make_cloud(a: float, h: float, length: float = 5.0) -> ParticleCloud:
+    column = geometry.box([h, h], [a, 2 * a], h)
+    walls = geometry.tank([length * a + h, 3 * a], h, layers=2, body=0)
+    return ParticleCloud.concatenate([column, walls])
+
+
+# -
+
+# ## What we measure
+#
+# Extractors run after every step and add columns to the diagnostics: the front is
+# the largest $x$ of the fluid particles that are part of the mesh near the floor,
+# the residual column the highest fluid particle at the left wall.
+
+
+# +
+def front_and_column(a: float, h: float):
+    def extract(sim):
+        c = sim.cloud
+        fluid = c.kind == Kind.FLUID
+        low = fluid & (c.x[:, 1] < 0.5 * a)
+        left = fluid & (c.x[:, 0] < 2 * h)
+        return {"front": float(c.x[low, 0].max(initial=0.0)),
+                "column_height": float(c.x[left, 1].max(initial=0.0))}
+    return extract
+
+
+def front_error(history, a: float, reference=REFERENCE):
+    """RMS relative error of Z at the data points the run reached (T <= 3.3)."""
+    data = np.loadtxt(reference, delimiter=",", comments="#", skiprows=6)
+    T = np.array([r["t"] for r in history]) * np.sqrt(2 * G / a)
+    Z = np.array([r["front"] for r in history]) / a
+    reached = (data[:, 0] <= T.max()) & (data[:, 0] <= 3.3)
+    if not reached.any():
+        return float("nan"), data, T, Z
+    z = np.interp(data[reached, 0], T, Z)
+    return float(np.sqrt(np.mean(((z - data[reached, 1]) / data[reached, 1]) ** 2))), data, T, Z
+
+
+def plot_front(path, history, a: float) -> float:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    error, data, T, Z = front_error(history, a)
+    fig, ax = plt.subplots(figsize=(6, 4.5), dpi=110)
+    ax.plot(T, Z, "-", label=f"pfem-dolfinx (RMS error {100 * error:.1f} %)")
+    ax.plot(data[:, 0], data[:, 1], "o", label="Martin & Moyce (1952), $n^2 = 2$")
+    ax.set_xlabel(r"$T = t\sqrt{2g/a}$")
+    ax.set_ylabel(r"$Z = x/a$")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return error
+
+
+# -
+
+# ## The run
+
+
+# +
+def main(argv=None):
+    parser = argparse.ArgumentParser(description="PFEM dam break (Martin & Moyce 1952)")
+    parser.add_argument("--a", type=float, default=0.146, help="column width [m]")
+    parser.add_argument("--resolution", type=float, default=38, help="h = a / resolution")
+    parser.add_argument("--t-end", type=float, default=0.4, help="end time [s]")
+    parser.add_argument("--dt-max", type=float, default=5e-3)
+    parser.add_argument("--length", type=float, default=5.0, help="tank length / a")
+    parser.add_argument("--out", type=Path, default=Path("output/dam_break"))
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="write a checkpoint here every 100 steps; restart from it if it exists")
+    parser.add_argument("--ci", action="store_true", help="coarse and short, for CI")
+    args = parser.parse_args(argv)
+    if args.ci:
+        args.resolution, args.t_end = 10, 0.06
+
+    comm = MPI.COMM_WORLD
+    a, h = args.a, args.a / args.resolution
+    sim = Simulation(comm, make_cloud(a, h, args.length),
+                     FluidSettings(rho=1000.0, mu=1e-3, gravity=(0.0, -G)),
+                     RemeshSettings(alpha=1.4, backend="auto"),
+                     TimeSettings(dt_max=args.dt_max, courant=1.0),
+                     extractors=[front_and_column(a, h)])
+    if args.checkpoint and args.checkpoint.exists():
+        sim.restore(args.checkpoint)
+    sim.output(args.out, every=4 if args.ci else 20, png_every=2 if args.ci else 40, name="dam_break")
+    if comm.rank == 0:
+        fluid = int((sim.cloud.kind == Kind.FLUID).sum())
+        print(f"dam break: a = {a} m, h = a/{args.resolution:g}, {fluid} fluid particles, "
+              f"{comm.size} rank(s)", flush=True)
+    start = time.perf_counter()
+    sim.run(args.t_end, progress_every=20, checkpoint_every=100 if args.checkpoint else 0,
+            checkpoint_path=args.checkpoint)
+    wall = time.perf_counter() - start
+    if comm.rank == 0:
+        error = plot_front(args.out / "front.png", sim.history, a)
+        drift = max(abs(r["total_volume"] / sim.volume0 - 1) for r in sim.history)
+        print(f"{sim.step_count} steps in {wall:.1f} s ({1e3 * wall / max(len(sim.history), 1):.1f} "
+              f"ms/step); front RMS error {100 * error:.1f} %; largest volume drift "
+              f"{100 * drift:.2f} %; wrote {args.out}", flush=True)
+    return sim
+
+
+if __name__ == "__main__":
+    main()
+# -

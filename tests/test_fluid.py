@@ -1,0 +1,183 @@
+"""The fractional-step fluid solver and the simulation loop: physics with tolerances."""
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry
+from pfem_dolfinx.fluid import FluidSettings
+from pfem_dolfinx.simulation import Simulation, TimeSettings
+
+G = 9.81
+
+
+def _tank(h=0.04, width=0.4, depth=0.32, length=None):
+    fluid = geometry.box([h, h], [width, depth], h)
+    walls = geometry.tank([(length or width) + h, depth + 4 * h], h, layers=2)
+    return ParticleCloud.concatenate([fluid, walls])
+
+
+def _run(comm, cloud, steps, fluid=None, dt=5e-3, **kwargs):
+    sim = Simulation(comm, cloud, fluid or FluidSettings(), RemeshSettings(),
+                     TimeSettings(dt_max=dt, courant=1.0), **kwargs)
+    sim.run(np.inf, max_steps=steps, progress_every=0)
+    return sim
+
+
+@pytest.mark.parametrize("fluid", [
+    FluidSettings(),
+    FluidSettings(projection="lagged"),
+    FluidSettings(pressure_operator="laplacian", projection="lagged", max_iterations=60),
+], ids=["implicit", "lagged", "laplacian"])
+def test_hydrostatic_tank(comm, fluid):
+    h, depth = 0.04, 0.32
+    sim = _run(comm, _tank(h, depth=depth), 20, fluid)
+    c = sim.cloud
+    floor = (c.kind == Kind.WALL) & np.isclose(c.x[:, 1], 0.0) & (c.x[:, 0] > 0.1) & (c.x[:, 0] < 0.3)
+    assert c.p[floor].mean() == pytest.approx(1000 * G * depth, rel=0.02)
+    fluid_v = np.linalg.norm(c.v[c.kind == Kind.FLUID], axis=1)
+    assert fluid_v.max() < 1e-3 * np.sqrt(G * depth)
+
+
+def test_resting_column_keeps_its_volume_over_50_steps(comm):
+    sim = _run(comm, _tank(0.05, width=0.3, depth=0.3), 50, dt=4e-3)
+    drift = max(abs(r["total_volume"] / sim.volume0 - 1) for r in sim.history)
+    assert drift < 1e-3
+    assert all(r["iterations"] <= 3 for r in sim.history[5:])
+
+
+def test_free_falling_blob_keeps_its_shape_and_falls_with_g(comm):
+    h, dt, steps = 0.02, 2e-3, 25
+    blob = geometry.box([0, 0], [0.1, 0.1], h)
+    sim = _run(comm, blob, steps, dt=dt)
+    c = sim.cloud
+    # Semi-implicit Euler (v first, then x) moves by g dt^2 n (n + 1) / 2 after n steps.
+    drop = G * dt**2 * steps * (steps + 1) / 2
+    assert np.allclose(c.x[:, 1] - blob.x[:, 1], -drop, atol=1e-6)
+    assert np.allclose(c.x[:, 0], blob.x[:, 0], atol=1e-6)
+    assert np.abs(c.p).max() < 1e-3 * 1000 * G * h
+
+
+def test_symmetric_dam_break_stays_symmetric(comm):
+    h = 0.02
+    fluid = geometry.box([0.3, h], [0.5, 0.2], h)
+    walls = geometry.tank([0.8, 0.3], h, layers=2)
+    sim = _run(comm, ParticleCloud.concatenate([fluid, walls]), 15, dt=4e-3)
+    x = sim.cloud.x[sim.cloud.kind == Kind.FLUID]
+    left, right = 0.4 - x[:, 0].min(), x[:, 0].max() - 0.4
+    assert right > 0.1 + 0.5 * h          # it did spread
+    assert abs(left - right) < 0.05 * h
+    assert abs(x[:, 0].mean() - 0.4) < 0.01 * h
+
+
+def test_flying_droplet_follows_a_parabola_and_rejoins(comm):
+    h, dt = 0.04, 4e-3
+    pool = _tank(h, width=0.6, depth=0.16)
+    start, velocity = np.array([0.3, 0.45]), np.array([0.5, 0.0])
+    droplet = ParticleCloud([start], h, v=[velocity])
+    sim = Simulation(comm, ParticleCloud.concatenate([pool, droplet]), FluidSettings(),
+                     RemeshSettings(), TimeSettings(dt_max=dt, courant=1.0))
+    index = sim.cloud.n - 1
+    flying_steps = 0
+    for n in range(1, 80):
+        info = sim.step()
+        if info.isolated and index in comm.bcast(_isolated(sim), root=0):
+            flying_steps = n
+            t = n * dt
+            x_exact = start[0] + velocity[0] * t
+            y_exact = start[1] - G * dt**2 * n * (n + 1) / 2
+            assert sim.cloud.x[index] == pytest.approx([x_exact, y_exact], abs=1e-9)
+        elif flying_steps:
+            break
+    assert flying_steps > 10, "the droplet should fly for a while"
+    assert index not in _isolated(sim), "the droplet should have rejoined the pool"
+
+
+def _isolated(sim):
+    from pfem_dolfinx import alpha_shape
+
+    return set(alpha_shape(sim.cloud, sim.remesh, sim._up()).isolated.tolist())
+
+
+def test_one_rank_and_all_ranks_agree(comm):
+    h = 0.025
+    cloud = ParticleCloud.concatenate([geometry.box([h, h], [0.15, 0.3], h),
+                                       geometry.tank([0.5, 0.4], h, layers=2)])
+    here = _run(comm, cloud, 12, dt=4e-3)
+    alone = _run(MPI.COMM_SELF, cloud, 12, dt=4e-3)
+    for a, b in zip(here.history, alone.history):
+        assert a["total_volume"] == pytest.approx(b["total_volume"], rel=1e-8)
+        assert a["iterations"] == b["iterations"]
+    assert np.abs(here.cloud.x - alone.cloud.x).max() < 1e-9
+
+
+def test_restart_continues_exactly(comm, shared_tmp):
+    cloud = _tank(0.04, width=0.16, depth=0.24, length=0.5)
+    whole = _run(comm, cloud, 10, dt=4e-3)
+    first = _run(comm, cloud, 5, dt=4e-3)
+    path = shared_tmp / "state.npz"
+    first.checkpoint(path)
+    second = Simulation(comm, cloud, FluidSettings(), RemeshSettings(),
+                        TimeSettings(dt_max=4e-3, courant=1.0))
+    second.restore(path)
+    second.run(np.inf, max_steps=5, progress_every=0)
+    assert second.step_count == whole.step_count and second.t == whole.t
+    for name, array in whole.cloud.as_dict().items():
+        assert np.array_equal(array, getattr(second.cloud, name)), name
+
+
+def test_checkpoint_is_complete_or_absent(comm, shared_tmp):
+    sim = _run(comm, _tank(0.05, width=0.2, depth=0.2), 2)
+    path = shared_tmp / "ck.npz"
+    sim.checkpoint(path)
+    assert path.exists() and not list(shared_tmp.glob(".ck.npz.tmp*"))
+    with np.load(path) as data:
+        assert int(data["step"]) == 2 and len(data["x"]) == sim.cloud.n
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(rho=0.0), "rho must be a positive"),
+    (dict(mu=-1e-3), "mu must be a positive"),
+    (dict(gravity=(0.0,)), "gravity must have 2 or 3"),
+    (dict(gravity=(0.0, float("nan"))), "gravity must have 2 or 3 finite"),
+    (dict(tau="kratos"), "tau must be one of"),
+    (dict(pressure_operator="exact"), "pressure_operator must be one of"),
+    (dict(max_iterations=0), "max_iterations must be an integer"),
+    (dict(tolerance=2.0), "tolerance must be in"),
+    (dict(projection="none"), "projection must be"),
+    (dict(pressure_operator="laplacian"), "projection='implicit' needs"),
+])
+def test_bad_fluid_settings_name_the_problem(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        FluidSettings(**kwargs)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(dt_max=0.0), "dt_max must be positive"),
+    (dict(courant=1.5), "courant must be in"),
+    (dict(dt_min=1.0), "dt_min must be in"),
+    (dict(retries=-1), "retries must be"),
+])
+def test_bad_time_settings_name_the_problem(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        TimeSettings(**kwargs)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(remove_distance=-0.1), "remove_distance"),
+    (dict(remove_distance=1.0), "remove_distance"),
+    (dict(insert_factor=1.0), "insert_factor"),
+])
+def test_bad_cloud_health_settings_name_the_problem(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        RemeshSettings(**kwargs)
+
+
+def test_no_fluid_is_a_clear_error(comm):
+    with pytest.raises(ValueError, match="no fluid particles"):
+        Simulation(comm, geometry.tank([1.0, 1.0], 0.1))
+
+
+def test_gravity_of_the_wrong_dimension_is_a_clear_error(comm):
+    with pytest.raises(ValueError, match="2-D but gravity has 3"):
+        Simulation(comm, _tank(), FluidSettings(gravity=(0.0, 0.0, -G)))
