@@ -100,10 +100,16 @@ def plot_front(path, history, a: float) -> float:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    error, data, T, Z = front_error(history, a)
     fig, ax = plt.subplots(figsize=(6, 4.5), dpi=110)
+    if REFERENCE.exists():
+        error, data, T, Z = front_error(history, a)
+        ax.plot(data[:, 0], data[:, 1], "o", label="Martin & Moyce (1952), $n^2 = 2$")
+    else:  # a clone without ../shared: plot the run alone, say so
+        print(f"reference data {REFERENCE} not found: front plotted without it")
+        error = float("nan")
+        T = np.array([r["t"] for r in history]) * np.sqrt(2 * G / a)
+        Z = np.array([r["front"] for r in history]) / a
     ax.plot(T, Z, "-", label=f"pfem-dolfinx (RMS error {100 * error:.1f} %)")
-    ax.plot(data[:, 0], data[:, 1], "o", label="Martin & Moyce (1952), $n^2 = 2$")
     ax.set_xlabel(r"$T = t\sqrt{2g/a}$")
     ax.set_ylabel(r"$Z = x/a$")
     ax.legend()

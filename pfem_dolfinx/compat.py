@@ -208,6 +208,8 @@ class CompiledForm:
     def __init__(self, comm, ufl_form, jit_options: dict | None = None):
         self.ufl_form = ufl_form
         jit_options = jit_options or {}
+        self._coefficients = list(ufl_form.coefficients())
+        self._constants = list(ufl_form.constants())
         if DOLFINX_VERSION >= (0, 8, 0):
             self._compiled = dolfinx.fem.compile_form(comm, ufl_form, jit_options=jit_options)
             return
@@ -220,7 +222,6 @@ class CompiledForm:
         original = ufl_form.coefficients()
         self._coefficients = [original[self._ufcx.original_coefficient_position[i]]
                               for i in range(self._ufcx.num_coefficients)]
-        self._constants = list(ufl_form.constants())
         self._formcls = type("Form", (FormMetaClass, dolfinx.cpp.fem.Form_float64), {})
 
     def bind(self, mesh, spaces: list, coefficients: dict, constants: dict):
@@ -233,8 +234,10 @@ class CompiledForm:
             constants: abstract ``ufl.Constant`` -> dolfinx Constant on ``mesh``.
         """
         if self._compiled is not None:
-            return dolfinx.fem.create_form(self._compiled, spaces, mesh, {},
-                                           coefficients, constants)
+            # create_form takes only what the form uses.
+            used = {c: coefficients[c] for c in self._coefficients}
+            used_constants = {c: constants[c] for c in self._constants}
+            return dolfinx.fem.create_form(self._compiled, spaces, mesh, {}, used, used_constants)
         cpp = dolfinx.cpp.fem
         subdomains = {cpp.IntegralType.cell: None, cpp.IntegralType.exterior_facet: None,
                       cpp.IntegralType.interior_facet: None, cpp.IntegralType.vertex: None}
