@@ -86,8 +86,8 @@ class FluidSettings:
     max_iterations: int = 20
     tolerance: float = 1e-4
     petsc_options: dict = field(default_factory=lambda: {
-        "ksp_type": "gmres", "pc_type": "hypre", "pc_hypre_type": "boomeramg",
-        "ksp_rtol": 1e-10, "ksp_atol": 1e-14, "ksp_max_it": 500})
+        "ksp_type": "cg", "pc_type": "bjacobi", "sub_pc_type": "icc",
+        "ksp_rtol": 1e-8, "ksp_atol": 1e-14, "ksp_max_it": 1000})
     petsc_prefix: str = "pfem_pressure_"
 
     def __post_init__(self):

@@ -72,8 +72,8 @@ class StepInfo:
 
     __slots__ = ("step", "t", "dt", "iterations", "retries", "particles", "fluid_particles",
                  "isolated", "removed", "inserted", "escaped", "volume", "total_volume",
-                 "kinetic", "potential", "p_max", "ms", "ms_remesh", "ms_assembly", "ms_solve",
-                 "extra")
+                 "volume_solve", "volume_remesh", "kinetic", "potential", "p_max", "ms",
+                 "ms_remesh", "ms_assembly", "ms_solve", "extra")
 
     def row(self) -> dict:
         out = {name: getattr(self, name) for name in self.__slots__ if name != "extra"}
@@ -96,7 +96,7 @@ class Simulation:
 
     __slots__ = ("comm", "cloud", "fluid", "remesh", "time_settings", "solver", "t",
                  "step_count", "volume0", "extractors", "history", "_series", "_csv",
-                 "_out", "_png_every", "_vtk_every")
+                 "_out", "_png_every", "_vtk_every", "_previous_volume")
 
     def __init__(self, comm, cloud: ParticleCloud, fluid: FluidSettings | None = None,
                  remesh: RemeshSettings | None = None, time_settings: TimeSettings | None = None,
@@ -136,6 +136,7 @@ class Simulation:
         fluid = self.cloud.kind == Kind.FLUID
         self.cloud.mass[fluid] = self.fluid.rho * np.where(
             nodal[fluid] > 0, nodal[fluid], self.cloud.h[fluid] ** self.cloud.gdim)
+        self._previous_volume = volume
         return volume + self._flying_volume(np.flatnonzero(fluid & (nodal == 0)))
 
     def _flying_volume(self, isolated) -> float:
@@ -176,6 +177,7 @@ class Simulation:
         shape = self._alpha_shape()
         fem = create_fem_mesh(self.comm, self.cloud, shape)
         remesh_time = time.perf_counter() - start
+        volume_start = self.comm.bcast(None if shape is None else _volumes(self.cloud, shape)[0])
         flags = self.comm.bcast(None if shape is None else (
             shape.free_surface, shape.isolated, _nearest_distance(self.cloud, shape)), root=0)
         free_surface, isolated, h_min = flags
@@ -215,6 +217,11 @@ class Simulation:
         self.step_count += 1
 
         info = self._diagnostics(shape, isolated, dt, result, retries)
+        # Where the volume went: the solve (same cells, moved nodes) or the remesh
+        # (new cells, and particles merged or inserted) since the last step ended.
+        info.volume_solve = info.volume - volume_start
+        info.volume_remesh = volume_start - self._previous_volume
+        self._previous_volume = info.volume
         self._write_fields(info, shape)
         # Health last, from this step's mesh: the cloud alone is then the state to restart.
         info.removed, info.inserted = self._keep_cloud_healthy(shape)
@@ -325,6 +332,7 @@ class Simulation:
             self.t = float(data["t"])
             self.step_count = int(data["step"])
             self.volume0 = float(data["volume0"])
+        self._previous_volume = math.nan   # a diagnostic only: unknown after a restart
 
 
 # -- helpers -------------------------------------------------------------------------------

@@ -11,8 +11,8 @@ from pfem_dolfinx.simulation import Simulation, TimeSettings
 G = 9.81
 
 
-def _tank(h=0.04, width=0.4, depth=0.32, length=None):
-    fluid = geometry.box([h, h], [width, depth], h)
+def _tank(h=0.04, width=0.4, depth=0.32, length=None, jitter=0.0):
+    fluid = geometry.box([h, h], [width, depth], h, jitter=jitter, seed=3)
     walls = geometry.tank([(length or width) + h, depth + 4 * h], h, layers=2)
     return ParticleCloud.concatenate([fluid, walls])
 
@@ -40,7 +40,10 @@ def test_hydrostatic_tank(comm, fluid):
 
 
 def test_resting_column_keeps_its_volume_over_50_steps(comm):
-    sim = _run(comm, _tank(0.05, width=0.3, depth=0.3), 50, dt=4e-3)
+    # A little jitter: on an exact lattice the fluid particle at the tank's corner lies
+    # on the circle of the three corner wall particles, and which way Delaunay breaks
+    # that tie (wall-only cell dropped or not) changes the volume by h^2/2.
+    sim = _run(comm, _tank(0.05, width=0.3, depth=0.3, jitter=0.02), 50, dt=4e-3)
     drift = max(abs(r["total_volume"] / sim.volume0 - 1) for r in sim.history)
     assert drift < 1e-3
     assert all(r["iterations"] <= 3 for r in sim.history[5:])
