@@ -11,7 +11,7 @@ setup:
 	@bash scripts/setup.sh
 
 demo: setup
-	$(MPIRUN) -n 2 $(PY) demos/water_column.py
+	$(MPIRUN) -n 2 $(PY) demos/dam_break.py
 
 test: setup test-serial test-parallel
 

@@ -77,8 +77,12 @@ def front_and_column(a: float, h: float):
         fluid = c.kind == Kind.FLUID
         low = fluid & (c.x[:, 1] < 0.5 * a)
         left = fluid & (c.x[:, 0] < 2 * h)
+        # The largest nodal pressure against the hydrostatic pressure of the column:
+        # a single node far above it is a defect to find, not a value to filter.
+        p_ratio = float(c.p[fluid].max(initial=0.0) / (1000.0 * G * 2 * a))
         return {"front": float(c.x[low, 0].max(initial=0.0)),
-                "column_height": float(c.x[left, 1].max(initial=0.0))}
+                "column_height": float(c.x[left, 1].max(initial=0.0)),
+                "p_max_over_rho_g_2a": p_ratio}
     return extract
 
 
@@ -100,7 +104,7 @@ def plot_front(path, history, a: float) -> float:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4.5), dpi=110)
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 4.5), dpi=110)
     if REFERENCE.exists():
         error, data, T, Z = front_error(history, a)
         ax.plot(data[:, 0], data[:, 1], "o", label="Martin & Moyce (1952), $n^2 = 2$")
@@ -114,6 +118,12 @@ def plot_front(path, history, a: float) -> float:
     ax.set_ylabel(r"$Z = x/a$")
     ax.legend()
     ax.grid(alpha=0.3)
+    ax2.plot(T, np.array([r["column_height"] for r in history]) / a, label="residual column")
+    ax2.plot(T, np.array([r["p_max_over_rho_g_2a"] for r in history]), label=r"$p_{max} / \rho g 2a$")
+    ax2.set_xlabel(r"$T = t\sqrt{2g/a}$")
+    ax2.set_ylabel(r"column height / a;  $p_{max} / \rho g 2a$")
+    ax2.legend()
+    ax2.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
