@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import time
 
+import dolfinx
 import numpy as np
 from mpi4py import MPI
 
@@ -52,7 +53,9 @@ class FemMesh:
             # A vertex owned twice would be a node cut in two: the maps would lie.
             raise RuntimeError(
                 f"the distributed mesh owns {self._gather_counts.sum()} nodes for "
-                f"{particles.size} particles: shared vertices were not matched")
+                f"{particles.size} particles: shared vertices were not matched (a known "
+                f"defect of dolfinx {dolfinx.__version__} < 0.6 with 3-D alpha shapes on "
+                f"several ranks; run on one rank or on dolfinx >= 0.9)")
 
     @property
     def comm(self):

@@ -277,7 +277,6 @@ class FractionalStep:
         v_fixed = v_j.x.array.copy()
         x_start = x_n[fem.node_particle].copy()
         node_fixed = fixed[fem.node_particle]
-        v_geom = np.zeros(len(fem.node_particle) * bs)
 
         vec = lambda f: compat.petsc_vec(f)
         mass, mhat, res, tmp_w, rhs, qpi = (fn(W), fn(W), fn(W), fn(W), fn(V), fn(V))
