@@ -358,15 +358,12 @@ def _volumes(cloud: ParticleCloud, shape) -> tuple[float, np.ndarray]:
 
 
 def _nearest_distance(cloud: ParticleCloud, shape) -> np.ndarray:
-    """h_i^min of Eq. (33): distance to the closest node in the mesh (h for others)."""
+    """h_i^min of Eq. (33): distance to the closest other node of the mesh (h elsewhere)."""
     h_min = cloud.h.copy()
-    cells = shape.cells
-    nv = cells.shape[1]
-    for a in range(nv):
-        for b in range(a + 1, nv):
-            length = np.linalg.norm(cloud.x[cells[:, a]] - cloud.x[cells[:, b]], axis=1)
-            np.minimum.at(h_min, cells[:, a], length)
-            np.minimum.at(h_min, cells[:, b], length)
+    nodes = np.flatnonzero(shape.in_mesh)
+    if nodes.size > 1:
+        distance, _ = scipy.spatial.cKDTree(cloud.x[nodes]).query(cloud.x[nodes], k=2)
+        h_min[nodes] = distance[:, 1]
     return h_min
 
 
