@@ -108,8 +108,8 @@ def create_mesh(comm, cells: np.ndarray, x: np.ndarray, domain: ufl.Mesh, destin
         partitioner = _destination_partitioner(destinations, cells.shape[1])
     if DOLFINX_VERSION < (0, 6, 0):
         # Known 0.5 defect: on more than one rank a vertex that two ranks share only
-        # through a pinch of a 3-D alpha shape can come out twice (with any ghost mode);
-        # FemMesh refuses such a mesh. 0.9 matches it.
+        # through a pinch (cells touching at that vertex alone) can come out twice, with
+        # any ghost mode; FemMesh warns and keeps one value. 0.9 matches it.
         return dolfinx.mesh.create_mesh(comm, cells, x, domain,
                                         ghost_mode=dolfinx.mesh.GhostMode.none,
                                         partitioner=partitioner)

@@ -49,13 +49,20 @@ class FemMesh:
         self.particles = particles
         counts = mesh.comm.allgather(num_owned)
         self._gather_counts = np.asarray(counts, dtype=np.int64)
-        if self._gather_counts.sum() != particles.size:
+        duplicated = int(self._gather_counts.sum() - particles.size)
+        if duplicated > 0 and compat.DOLFINX_VERSION < (0, 6, 0):
+            # dolfinx 0.5 on several ranks can cut a vertex where two groups of cells
+            # touch only there (a pinch) and give each rank its own copy. The groups are
+            # then not joined at that point; gather keeps the lowest rank's value.
+            if mesh.comm.rank == 0:
+                print(f"warning: dolfinx {dolfinx.__version__} split {duplicated} pinched "
+                      "vertex(es) between ranks; results there differ from one rank",
+                      flush=True)
+        elif duplicated:
             # A vertex owned twice would be a node cut in two: the maps would lie.
             raise RuntimeError(
                 f"the distributed mesh owns {self._gather_counts.sum()} nodes for "
-                f"{particles.size} particles: shared vertices were not matched (a known "
-                f"defect of dolfinx {dolfinx.__version__} < 0.6 with 3-D alpha shapes on "
-                f"several ranks; run on one rank or on dolfinx >= 0.9)")
+                f"{particles.size} particles: shared vertices were not matched")
 
     @property
     def comm(self):
@@ -95,6 +102,9 @@ class FemMesh:
         comm.Allgatherv(np.ascontiguousarray(self.owned_particles, dtype=np.int64), [ids, counts])
         vals = np.empty((counts.sum(), bs), dtype=np.float64)
         comm.Allgatherv(np.ascontiguousarray(owned, dtype=np.float64), [vals, counts * bs])
+        if ids.size > self.particles.size:   # split pinch vertices (dolfinx 0.5)
+            ids, first = np.unique(ids, return_index=True)
+            vals = vals[first]
         return ids, (vals[:, 0] if bs == 1 else vals)
 
     def from_function(self, function, out: np.ndarray) -> None:

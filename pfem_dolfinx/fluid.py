@@ -279,6 +279,8 @@ class FractionalStep:
         node_fixed = fixed[fem.node_particle]
 
         vec = lambda f: compat.petsc_vec(f)
+        timings = {"assembly": 0.0, "solve": 0.0}
+        tic = time.perf_counter()
         mass, mhat, res, tmp_w, rhs, qpi = (fn(W), fn(W), fn(W), fn(W), fn(V), fn(V))
         G = dolfinx.fem.petsc.create_matrix(forms["gradient"])
         Lmat = dolfinx.fem.petsc.create_matrix(forms["stabilised_laplacian"])
@@ -286,6 +288,7 @@ class FractionalStep:
         projection = projection or s.projection
         Q = dolfinx.fem.petsc.create_matrix(forms["projection_matrix"]) if projection == "implicit" else None
         G_scaled, A, Q_scaled, QMQ = None, None, None, None
+        timings["assembly"] += time.perf_counter() - tic
         owned_p = np.flatnonzero(p_zero[: fem.num_owned])
         rstart = V.dofmap.index_map.local_range[0]
         zero_rows = (owned_p + rstart).astype(PETSc.IntType)
@@ -304,7 +307,6 @@ class FractionalStep:
         converged, dv_rel, dp_rel, ksp_its, it = False, np.inf, np.inf, 0, 0
         failure = ""
         history = []
-        timings = {"assembly": 0.0, "solve": 0.0}
         start = time.perf_counter()
         try:
             for it in range(1, s.max_iterations + 1):
@@ -323,9 +325,9 @@ class FractionalStep:
                     M.assemble()
                 minv = 1.0 / mass.x.array
                 minv_free = np.where(fixed_rows, 0.0, minv)
-                timings["assembly"] += time.perf_counter() - tic
                 if it == 1:  # pi^1 is the projection of p^n on this mesh (Step 4 at j = 0)
                     _project(pi_j, forms["divergence"], mhat, tmp_w)
+                timings["assembly"] += time.perf_counter() - tic
 
                 # Step 1: v* = v^n - dt M_d^-1 (K v^j - G p^j - f).
                 G.mult(vec(p_j), vec(tmp_w))
@@ -337,6 +339,7 @@ class FractionalStep:
                 v_star.x.array[fixed_rows] = v_fixed[fixed_rows]
 
                 # Step 2: (L + dt S) dp = -(G^T v* + Q pi^j + L p^j), p = 0 on the free surface.
+                tic = time.perf_counter()
                 _zero(vec(qpi))
                 dolfinx.fem.petsc.assemble_vector(vec(qpi), forms["projection_rhs"])
                 qpi_vec = vec(qpi)
@@ -349,7 +352,6 @@ class FractionalStep:
                 b.axpy(1.0, Lp)
                 Lp.destroy()
                 b.scale(-1.0)
-                tic = time.perf_counter()
                 if s.pressure_operator == "schur":
                     with vec(tmp_w).localForm() as local:
                         local.array[:] = minv_free
@@ -405,7 +407,9 @@ class FractionalStep:
 
                 # Step 4: pi^{j+1} = -M^_d^-1 Q^T p^{j+1}.
                 p_j.x.array[:] = p_new
+                tic = time.perf_counter()
                 _project(pi_j, forms["divergence"], mhat, tmp_w)
+                timings["assembly"] += time.perf_counter() - tic
 
                 # Step 6 (measured before the move): change of v and p.
                 dv_rel = _relative_change(self.comm, v_new - v_j.x.array, v_new,
@@ -435,6 +439,10 @@ class FractionalStep:
             for obj in (G, Lmat, Lap, G_scaled, A, Q, Q_scaled, QMQ, ksp):
                 if obj is not None:
                     obj.destroy()
+            # On 0.5 the PETSc vector of a Function outlives it unless destroyed: about
+            # 1 MB a step at 20k particles otherwise.
+            for f in (v_j, v_star, v_old, p_j, dp, pi_j, mass, mhat, res, tmp_w, rhs, qpi):
+                compat.petsc_vec(f).destroy()
         if inverted:
             converged = False
 

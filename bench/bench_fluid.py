@@ -1,0 +1,257 @@
+"""Benchmark of whole PFEM steps on the dam break, on 1 and 2 MPI ranks.
+
+Each case is the collapsing water column of ``demos/dam_break.py`` (a = 0.146 m, the
+column against the left wall of a tank, h = a / resolution), run for a fixed number of
+steps with dt = 5e-4 s. The first ``--warmup`` steps are left out (form compilation,
+first AMG set-up); over the others the benchmark reports:
+
+* ms per step and fractional-step iterations per step (``Simulation.history``);
+* the share of each phase of the step, as ``Simulation`` times them (max over ranks):
+  ``remesh`` (alpha shape and dolfinx mesh), ``assembly`` (vectors, matrices and the
+  Schur product), ``solve`` (pressure KSP with its AMG set-up) and ``rest`` (the other
+  fractional-step work, diagnostics, particle removal and insertion; also the sparsity
+  patterns and the Step 2 and Step 4 projection vectors, which the solver's assembly
+  timer leaves out);
+* memory: the peak resident set (``ru_maxrss``, max over ranks) and the growth of the
+  current resident set from the first to the last measured step. Every step builds a
+  new mesh, so that growth should stay near zero.
+
+The 3-D case is an a x a x 2a column (a jittered lattice) in a 3a x a x 2.5a tank.
+Every case and rank count runs in a process of its own, so the peak memory is that
+case's own. A case that fails is reported and the others still run; the exit status
+is then 1. Usage::
+
+    python bench/bench_fluid.py                    # 1 and 2 ranks, table + JSON
+    python bench/bench_fluid.py --quick            # one small case, a few steps
+    mpirun -n 2 python bench/bench_fluid.py --worker out.json --case 2d-5k
+
+The JSON (``bench/results/fluid.json``) holds every row of the table and, per case,
+the measured steps one by one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+A = 0.146                     # column width of the dam break [m]
+DT = 5e-4
+# name: (dimension, h = A / resolution r): about 1k, 5k and 20k fluid particles in 2-D
+# (2 r^2 of them) and 5k in 3-D (2 r^3).
+CASES = {"2d-1k": (2, 22), "2d-5k": (2, 50), "2d-20k": (2, 100), "3d-5k": (3, 14)}
+FULL = ["2d-1k", "2d-5k", "2d-20k", "3d-5k"]
+QUICK = ["2d-1k"]
+PHASES = ["remesh", "assembly", "solve", "rest"]
+PAPER = {"remesh": 30, "assembly": 20, "solve": 40}   # Oñate et al. (2008), Section 4
+HISTORY_KEYS = ["ms", "ms_remesh", "ms_assembly", "ms_solve", "iterations", "retries", "dt",
+                "fluid_particles", "rss_mb", "peak_rss_mb"]
+
+
+def _cloud(gdim: int, resolution: float):
+    from pfem_dolfinx import ParticleCloud, geometry
+
+    h = A / resolution
+    if gdim == 2:
+        path = Path(__file__).resolve().parents[1] / "demos" / "dam_break.py"
+        spec = importlib.util.spec_from_file_location("dam_break", path)
+        demo = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(demo)
+        return demo.make_cloud(A, h)
+    # As make_cloud: the column starts h from the walls it stands against. Jittered: on
+    # an exact cubic lattice Qhull adds flat tetrahedra, the alpha shape drops them and
+    # nearly every fluid particle ends up on a "free surface" (p = 0).
+    column = geometry.box([h, h, h], [A, A, 2 * A], h, jitter=0.1, seed=0)
+    walls = geometry.tank([3 * A + h, A + h, 2.5 * A], h, layers=2)
+    return ParticleCloud.concatenate([column, walls])
+
+
+def _memory(sim) -> dict:
+    """Current and peak resident set of this rank [MB], an extractor of every step."""
+    current = os.sysconf("SC_PAGE_SIZE") * int(Path("/proc/self/statm").read_text().split()[1])
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024   # KiB on Linux
+    return {"rss_mb": current / 2**20, "peak_rss_mb": peak / 2**20}
+
+
+def _summary(steps: list[dict]) -> dict:
+    """Means and phase shares over the measured steps (shares of the summed time)."""
+    total = sum(s["ms"] for s in steps)
+    share = {p: 100 * sum(s[f"ms_{p}"] for s in steps) / total for p in PHASES[:3]}
+    share["rest"] = 100 - sum(share.values())
+    ms = total / len(steps)
+    fluid = float(np.mean([s["fluid_particles"] for s in steps]))
+    return {"ms_per_step": ms, "iterations_per_step": float(np.mean([s["iterations"] for s in steps])),
+            "share": share, "ms_per_1k_particles": 1e3 * ms / fluid,
+            "mean_dt": float(np.mean([s["dt"] for s in steps])),
+            "retried_steps": sum(s["retries"] > 0 for s in steps),
+            "peak_rss_mb": steps[-1]["peak_rss_mb"],
+            "rss_first_mb": steps[0]["rss_mb"], "rss_last_mb": steps[-1]["rss_mb"],
+            "rss_growth_mb": steps[-1]["rss_mb"] - steps[0]["rss_mb"]}
+
+
+def worker(out: Path, case: str, warmup: int, steps: int) -> None:
+    """Run one case on every rank of ``MPI.COMM_WORLD``; rank 0 writes the JSON.
+
+    Args:
+        out: where the row (or its error) goes.
+        case: a key of ``CASES``.
+        warmup: steps run first and left out.
+        steps: steps measured after them.
+    """
+    import dolfinx
+    from mpi4py import MPI
+
+    from pfem_dolfinx import Kind, RemeshSettings
+    from pfem_dolfinx.fluid import FluidSettings
+    from pfem_dolfinx.simulation import Simulation, TimeSettings
+
+    comm = MPI.COMM_WORLD
+    gdim, resolution = CASES[case]
+    cloud = _cloud(gdim, resolution)
+    row = {"case": case, "gdim": gdim, "resolution": resolution, "ranks": comm.size,
+           "particles": cloud.n, "fluid_particles": int((cloud.kind == Kind.FLUID).sum()),
+           "warmup": warmup, "steps": steps}
+    info = {"dolfinx": dolfinx.__version__, "python": platform.python_version(),
+            "machine": platform.machine(), "cpus": os.cpu_count(), "dt_max": DT}
+    try:
+        gravity = (0.0, -9.81) if gdim == 2 else (0.0, 0.0, -9.81)
+        sim = Simulation(comm, cloud, FluidSettings(gravity=gravity),
+                         RemeshSettings(alpha=1.4, backend="auto"),
+                         TimeSettings(dt_max=DT, courant=1.0), extractors=[_memory])
+        sim.run(1.0, max_steps=warmup + steps, progress_every=0)
+        measured = [{k: r[k] for k in HISTORY_KEYS} for r in sim.history[warmup:]]
+        # Timings are already the max over ranks; memory is per rank until here.
+        for key in ("rss_mb", "peak_rss_mb"):
+            per_rank = comm.allgather([s[key] for s in measured])
+            for s, value in zip(measured, np.max(per_rank, axis=0)):
+                s[key] = float(value)
+        row.update(_summary(measured), history=measured)
+    except Exception as err:  # noqa: BLE001  the driver reports it and goes on
+        row["error"] = f"{type(err).__name__}: {err} (rank {comm.rank})"
+        if comm.size > 1:
+            # The other ranks may wait in a collective for ever: write, then end them all.
+            _write(out, info, row, comm.rank)
+            comm.Abort(1)
+    if comm.rank == 0:
+        _write(out, info, row, comm.rank)
+
+
+def _write(out: Path, info: dict, row: dict, rank: int) -> None:
+    """Write atomically: two failing ranks may both write the file."""
+    tmp = out.with_suffix(f".{rank}.tmp")
+    tmp.write_text(json.dumps({"info": info, "row": row}, indent=1))
+    os.replace(tmp, out)
+
+
+def table(rows: list[dict]) -> str:
+    """The rows as a fixed-width text table; a failed case gets its error instead."""
+    head = (f"{'dim':>3} {'fluid':>6} {'ranks':>5} {'ms/step':>8} {'its/step':>8} "
+            + " ".join(f"{p + ' %':>10}" for p in PHASES)
+            + f" {'ms/1k':>6} {'peak MB':>8} {'growth MB':>9}")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        start = f"{r['gdim']:>3} {r.get('fluid_particles', '?'):>6} {r['ranks']:>5} "
+        if "error" in r:
+            lines.append(start + f"failed: {r['error'].splitlines()[0][:80]}")
+            continue
+        lines.append(start + f"{r['ms_per_step']:>8.1f} {r['iterations_per_step']:>8.2f} "
+                     + " ".join(f"{r['share'][p]:>10.1f}" for p in PHASES)
+                     + f" {r['ms_per_1k_particles']:>6.1f} {r['peak_rss_mb']:>8.0f}"
+                     f" {r['rss_growth_mb']:>9.1f}")
+    return "\n".join(lines)
+
+
+def _run_case(case: str, ranks: int, warmup: int, steps: int, timeout: float) -> tuple[dict, dict]:
+    """One case on ``ranks`` ranks in a fresh process; a crash becomes an error row."""
+    gdim, resolution = CASES[case]
+    with tempfile.TemporaryDirectory() as tmp:
+        part = Path(tmp) / "part.json"
+        cmd = [sys.executable, __file__, "--worker", str(part), "--case", case,
+               "--warmup", str(warmup), "--steps", str(steps)]
+        if ranks > 1:
+            cmd = ["mpirun", "--allow-run-as-root", "--oversubscribe", "-n", str(ranks)] + cmd
+        print(f"running: {' '.join(cmd)}", flush=True)
+        start = time.perf_counter()
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
+                                  env={**os.environ, "OMP_NUM_THREADS": "1"})
+            # A worker that caught its error wrote it; otherwise stderr tells.
+            error = None if part.exists() else \
+                f"exit code {proc.returncode}: {(proc.stderr or proc.stdout).strip()[-2000:]}"
+        except subprocess.TimeoutExpired:
+            error = f"timed out after {timeout:.0f} s"
+        wall = time.perf_counter() - start
+        if error:
+            return {"case": case, "gdim": gdim, "resolution": resolution, "ranks": ranks,
+                    "error": error, "wall_s": wall}, {}
+        data = json.loads(part.read_text())
+    row = {**data["row"], "wall_s": wall}
+    result = row.get("error") or f"{row['ms_per_step']:.1f} ms/step"
+    print(f"  {result}  ({wall:.0f} s)", flush=True)
+    return row, data["info"]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--worker", type=Path, help="run one case under the current MPI world, write JSON here")
+    parser.add_argument("--case", choices=list(CASES), help="the case of a worker")
+    parser.add_argument("--cases", nargs="+", choices=list(CASES), help="cases to run (default: all)")
+    parser.add_argument("--quick", action="store_true", help="the smallest case, a few steps")
+    parser.add_argument("--warmup", type=int, default=None, help="steps left out (default 5, quick 2)")
+    parser.add_argument("--steps", type=int, default=None, help="measured steps (default 20, quick 3)")
+    parser.add_argument("--ranks", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--timeout", type=float, default=1800, help="seconds per case and rank count")
+    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "fluid.json")
+    args = parser.parse_args()
+    warmup = args.warmup if args.warmup is not None else (2 if args.quick else 5)
+    steps = args.steps or (3 if args.quick else 20)
+    if args.worker:
+        worker(args.worker, args.case, warmup, steps)
+        return
+
+    start = time.perf_counter()
+    rows, info = [], {}
+    for case in args.cases or (QUICK if args.quick else FULL):
+        for ranks in args.ranks:
+            row, case_info = _run_case(case, ranks, warmup, steps, args.timeout)
+            rows.append(row)
+            info = case_info or info
+    wall = time.perf_counter() - start
+    print(f"\nPFEM dam break, {warmup} warm-up steps left out, dt_max = {DT}; phases as shares "
+          f"of the step (each the max over ranks); growth: current RSS, last minus first "
+          f"measured step; dolfinx {info.get('dolfinx', '?')}, Python {platform.python_version()}, "
+          f"{os.cpu_count()} CPUs\n")
+    print(table(rows))
+    print("\npaper (Oñate et al. 2008, Section 4): " +
+          ", ".join(f"{p} {s} %" for p, s in PAPER.items()) + f", rest {100 - sum(PAPER.values())} %")
+    done = [r for r in rows if "error" not in r]
+    cut = [r for r in done if r["retried_steps"] or abs(r["mean_dt"] - DT) > 1e-3 * DT]
+    if done and not cut:
+        print(f"every measured step took dt = {DT:g}, none was retried")
+    for r in cut:
+        print(f"{r['case']} on {r['ranks']} rank(s): {r['retried_steps']} step(s) retried, "
+              f"mean dt {r['mean_dt']:.3g}")
+    failed = [r for r in rows if "error" in r]
+    for r in failed:
+        print(f"\n{r['case']} on {r['ranks']} rank(s) failed:\n{r['error']}")
+    print(f"\ntotal {wall:.0f} s")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"info": info, "paper_share": PAPER, "wall_s": wall, "rows": rows},
+                                   indent=1))
+    print(f"wrote {args.out}")
+    # Every case ran and is reported; the exit status still tells CI that one failed.
+    sys.exit(1 if failed else 0)
+
+
+if __name__ == "__main__":
+    main()
