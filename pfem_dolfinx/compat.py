@@ -77,11 +77,40 @@ def _destination_partitioner(destinations, width: int):
 
     if DOLFINX_VERSION < (0, 6, 0):
         def partitioner(comm, nparts, tdim, cells, ghost_mode):
-            return as_adjacency(np.asarray(cells.array).reshape(-1, width))
+            cells_2d = np.asarray(cells.array).reshape(-1, width)
+            owner = np.ascontiguousarray(destinations(cells_2d), dtype=np.int32)
+            if nparts == 1:
+                return AdjacencyList(owner)
+            return _with_vertex_neighbour_ranks(cells_2d, owner, nparts)
     else:
         def partitioner(comm, nparts, cell_types, cells):
             return as_adjacency(np.asarray(cells[0]).reshape(-1, width))
     return partitioner
+
+
+def _with_vertex_neighbour_ranks(cells: np.ndarray, owner: np.ndarray, nparts: int):
+    """Each cell's owner followed by every other rank owning a cell that shares a vertex.
+
+    dolfinx 0.5 finds the vertices two ranks share through these extra destinations
+    (without them it duplicates every shared vertex; with ghost cells by facet it still
+    duplicates a vertex where cells of two ranks touch only there). With
+    ``GhostMode.none`` no ghost cells are kept. The vertex-to-rank map is built from
+    this rank's cells, which hold every cell as long as rank 0 triangulates alone.
+    """
+    AdjacencyList = dolfinx.cpp.graph.AdjacencyList_int32
+    touch = np.zeros((int(cells.max(initial=-1)) + 1, nparts), dtype=bool)
+    touch[cells.ravel(), np.repeat(owner, cells.shape[1])] = True
+    others = touch[cells].any(axis=1)
+    others[np.arange(len(cells)), owner] = False
+    counts = 1 + others.sum(axis=1)
+    offsets = np.zeros(len(cells) + 1, dtype=np.int32)
+    np.cumsum(counts, out=offsets[1:])
+    data = np.empty(offsets[-1], dtype=np.int32)
+    data[offsets[:-1]] = owner
+    cell, rank = np.nonzero(others)
+    first = np.searchsorted(cell, cell)          # where each cell's extras start
+    data[offsets[cell] + 1 + np.arange(cell.size) - first] = rank
+    return AdjacencyList(data, offsets)
 
 
 def create_mesh(comm, cells: np.ndarray, x: np.ndarray, domain: ufl.Mesh, destinations=None):
@@ -94,22 +123,18 @@ def create_mesh(comm, cells: np.ndarray, x: np.ndarray, domain: ufl.Mesh, destin
         x: ``(num_nodes, gdim)`` float64 coordinates this rank contributes.
         domain: the UFL domain from :func:`coordinate_domain`.
         destinations: optional ``f(cells) -> ranks`` choosing the rank of every cell of
-            this rank; None uses dolfinx's graph partitioner. Ignored on dolfinx < 0.6
-            with more than one rank: there ``create_mesh`` finds the shared vertices
-            through the ghost cells the partitioner returns, which this one does not.
+            this rank; None uses dolfinx's graph partitioner.
     """
     cells = np.ascontiguousarray(cells, dtype=np.int64)
     x = np.ascontiguousarray(x, dtype=np.float64)
-    if DOLFINX_VERSION < (0, 6, 0) and comm.size > 1:
-        destinations = None
     if destinations is None:
         partitioner = _none_ghost_partitioner()
     else:
         partitioner = _destination_partitioner(destinations, cells.shape[1])
     if DOLFINX_VERSION < (0, 6, 0):
-        # Known 0.5 defect: on more than one rank a vertex that two ranks share only
-        # through a pinch (cells touching at that vertex alone) can come out twice, with
-        # any ghost mode; FemMesh warns and keeps one value. 0.9 matches it.
+        # With the graph partitioner, 0.5 on several ranks can give a vertex where cells
+        # of two ranks touch only there (a pinch) to both; FemMesh warns and keeps one
+        # value. The slab partitioner names those ranks and avoids it.
         return dolfinx.mesh.create_mesh(comm, cells, x, domain,
                                         ghost_mode=dolfinx.mesh.GhostMode.none,
                                         partitioner=partitioner)

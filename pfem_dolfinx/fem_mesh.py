@@ -127,7 +127,9 @@ def create_fem_mesh(comm, cloud: ParticleCloud, shape: AlphaShape | None,
         shape: this rank's alpha shape (or None for no cells).
         partition: ``"slab"`` cuts the fluid into slabs of equal particle count along
             its longest side (cheap, and a PFEM mesh is new every step, so a cheap cut
-            beats a good one); ``"graph"`` uses dolfinx's graph partitioner.
+            beats a good one; on dolfinx 0.5 each cell also names the other ranks
+            whose cells share a vertex with it, so shared vertices match);
+            ``"graph"`` uses dolfinx's graph partitioner.
         timings: if given, seconds spent in ``create_mesh``, ``spaces`` and ``maps`` are
             added to it under those keys.
     """

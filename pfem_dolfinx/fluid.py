@@ -391,6 +391,12 @@ class FractionalStep:
                 ksp.getPC().setReusePreconditioner(it > 1 and s.reuse_preconditioner)
                 _zero(vec(dp))
                 ksp.solve(b, vec(dp))
+                if ksp.getConvergedReason() < 0 and ksp.getType() == "cg":
+                    # CG breaks down when rounding makes the semi-definite operator
+                    # slightly indefinite; GMRES does not mind.
+                    ksp.setType("gmres")
+                    _zero(vec(dp))
+                    ksp.solve(b, vec(dp))
                 ksp_its += ksp.getIterationNumber()
                 timings["solve"] += time.perf_counter() - tic
                 if ksp.getConvergedReason() < 0:

@@ -105,15 +105,20 @@ class AlphaShape:
         in_mesh: boolean mask of the particles that are nodes of ``cells``.
         solid_cells: kept simplices with no fluid node joining different walls or bodies:
             the candidates for the contact layer of Section 6.2.
+        atmospheric: the nodes where the pressure is atmospheric: the free surface, and
+            wall or body nodes in no cell with an interior fluid node (wetted only by
+            free-surface particles, nothing fixes their pressure otherwise: the pressure
+            matrix is singular there).
     """
 
     __slots__ = (
         "cells", "boundary_facets", "free_surface_facets", "free_surface",
-        "isolated", "in_mesh", "solid_cells",
+        "isolated", "in_mesh", "solid_cells", "atmospheric",
     )
 
     def __init__(self, cells, boundary_facets, free_surface_facets, free_surface,
-                 isolated, in_mesh, solid_cells):
+                 isolated, in_mesh, solid_cells, atmospheric=None):
+        self.atmospheric = free_surface if atmospheric is None else atmospheric
         self.cells = cells
         self.boundary_facets = boundary_facets
         self.free_surface_facets = free_surface_facets
@@ -311,5 +316,10 @@ def filter_simplices(cloud: ParticleCloud, simplices: np.ndarray, neighbors: np.
     is_fluid = cloud.kind == Kind.FLUID
     free_surface = np.flatnonzero(on_boundary & is_fluid)
     isolated = np.flatnonzero(is_fluid & ~in_mesh)
+    interior_fluid = is_fluid & ~on_boundary
+    supported = np.zeros(cloud.n, dtype=bool)
+    supported[cells[interior_fluid[cells].any(axis=1)].ravel()] = True
+    unsupported = np.flatnonzero(in_mesh & ~is_fluid & ~supported)
+    atmospheric = np.union1d(free_surface, unsupported)
     return AlphaShape(cells, boundary_facets, free_surface_facets, free_surface,
-                      isolated, in_mesh, solid_cells)
+                      isolated, in_mesh, solid_cells, atmospheric)

@@ -179,7 +179,7 @@ class Simulation:
         remesh_time = time.perf_counter() - start
         volume_start = self.comm.bcast(None if shape is None else _volumes(self.cloud, shape)[0])
         flags = self.comm.bcast(None if shape is None else (
-            shape.free_surface, shape.isolated, _nearest_distance(self.cloud, shape)), root=0)
+            shape.atmospheric, shape.isolated, _nearest_distance(self.cloud, shape)), root=0)
         free_surface, isolated, h_min = flags
         dt = min(self._time_step(h_min), t_end - self.t)
 

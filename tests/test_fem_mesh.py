@@ -143,7 +143,7 @@ def test_partitions_cover_the_mesh_once(comm, partition):
     assert comm.allreduce(cells.size_local) == comm.bcast(
         len(alpha_shape(cloud).cells) if comm.rank == 0 else None)
     assert comm.allreduce(fm.num_owned) == len(fm.particles)
-    if comm.size > 1 and partition == "slab" and compat.DOLFINX_VERSION >= (0, 6, 0):
+    if comm.size > 1 and partition == "slab":
         # Slabs along x: every rank's cells lie in its own band.
         x = fm.mesh.geometry.x[compat.geometry_dofmap(fm.mesh)[: cells.size_local], 0].mean(axis=1)
         bands = comm.allgather((x.min(), x.max()))

@@ -138,3 +138,23 @@ def test_duplicate_particles_in_a_cloud_are_reported():
 def test_bad_settings_name_the_problem(kwargs, message):
     with pytest.raises(ValueError, match=message):
         RemeshSettings(**kwargs)
+
+
+def test_walls_wetted_only_by_the_free_surface_are_atmospheric():
+    # One fluid particle resting on a floor: nothing but p = 0 can fix the pressure of
+    # the floor nodes under it.
+    h = 0.1
+    floor = geometry.wall([[0, 0], [1, 0]], h, layers=2)
+    drop = ParticleCloud([[0.5, 0.09]], h)
+    cloud = ParticleCloud.concatenate([floor, drop])
+    shape = alpha_shape(cloud, up=(0, 1))
+    assert len(shape.cells) >= 1
+    wetted = np.unique(shape.cells)
+    assert set(wetted.tolist()) <= set(shape.atmospheric.tolist())
+    # In a pool the floor under interior water is not atmospheric.
+    pool = ParticleCloud.concatenate([geometry.tank([1.0, 0.6], h, layers=2),
+                                      geometry.box([h, h], [0.9, 0.4], h)])
+    shape = alpha_shape(pool, up=(0, 1))
+    floor_nodes = np.flatnonzero((pool.kind == Kind.WALL) & np.isclose(pool.x[:, 1], 0)
+                                 & (pool.x[:, 0] > 0.15) & (pool.x[:, 0] < 0.85))
+    assert not set(floor_nodes.tolist()) & set(shape.atmospheric.tolist())

@@ -1,0 +1,106 @@
+"""Surge front of the dam break against Martin & Moyce (1952), n^2 = 2.
+
+Runs ``demos/dam_break.py`` at h = a/38 (and at a/77 with ``--fine``) to t = 0.4 s and
+prints, per resolution, the RMS relative error of the front Z = x/a at the measured
+points the run reached (the demo's ``front_error``), the largest volume drift and the
+cost. Writes ``front.png`` (every resolution against the experiment) to ``--out``.
+
+The reference data is ``../shared/validation/martin_moyce_1952_front_n2_2.csv``
+(read through the demo, never copied here); its provenance is in its header and in
+validation/README.md.
+
+Run it: ``mpirun -n 2 python3 validation/dam_break_front.py`` (a few minutes).
+"""
+
+import argparse
+import importlib.util
+import time
+from pathlib import Path
+
+import numpy as np
+from mpi4py import MPI
+
+DEMO = Path(__file__).resolve().parents[1] / "demos" / "dam_break.py"
+A = 0.146   # the demo's column width [m]
+
+
+def load_demo():
+    spec = importlib.util.spec_from_file_location("dam_break", DEMO)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def run(demo, resolution: float, t_end: float, out: Path):
+    """The demo at h = a/resolution; returns (simulation or None, wall seconds, failure)."""
+    start = time.perf_counter()
+    try:
+        sim = demo.main(["--a", str(A), "--resolution", f"{resolution:g}",
+                         "--t-end", f"{t_end:g}", "--out", str(out)])
+        failure = ""
+    except RuntimeError as err:   # a step that did not converge, raised on every rank
+        sim, failure = None, str(err)
+    return sim, time.perf_counter() - start, failure
+
+
+def summary(demo, resolution, sim, wall, failure) -> str:
+    if sim is None:
+        return f"a/{resolution:g}: FAILED after {wall:.0f} s: {failure}"
+    error = demo.front_error(sim.history, A)[0]
+    drift = max(abs(r["total_volume"] / sim.volume0 - 1) for r in sim.history)
+    fluid = sim.history[0]["fluid_particles"]
+    return (f"a/{resolution:g}: {fluid} fluid particles, {sim.step_count} steps to "
+            f"t = {sim.t:.3f} s in {wall:.0f} s ({1e3 * wall / max(sim.step_count, 1):.0f} "
+            f"ms/step): front RMS relative error {100 * error:.1f} %, largest volume drift "
+            f"{100 * drift:.2f} %")
+
+
+def plot(path, demo, results: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.5), dpi=110)
+    data = None
+    for resolution, (sim, _, _) in results.items():
+        if sim is None:
+            continue
+        error, data, T, Z = demo.front_error(sim.history, A)
+        ax.plot(T, Z, "-", label=f"h = a/{resolution:g}: RMS error {100 * error:.1f} %")
+    if data is not None:
+        ax.plot(data[:, 0], data[:, 1], "ko", ms=4, label="Martin & Moyce (1952), $n^2 = 2$")
+    ax.set_xlabel(r"$T = t\sqrt{2g/a}$")
+    ax.set_ylabel(r"$Z = x/a$")
+    ax.set_title(f"dam break, a = {A} m")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--fine", action="store_true", help="also run h = a/77 (long)")
+    parser.add_argument("--t-end", type=float, default=0.4, help="end time [s]")
+    parser.add_argument("--out", type=Path, default=Path("output/validation/dam_break"))
+    args = parser.parse_args(argv)
+
+    demo = load_demo()
+    comm = MPI.COMM_WORLD
+    resolutions = [38, 77] if args.fine else [38]
+    results = {r: run(demo, r, args.t_end, args.out / f"a{r}") for r in resolutions}
+    if comm.rank == 0:
+        print("\ndam break against Martin & Moyce (1952):")
+        for r, result in results.items():
+            print(summary(demo, r, *result))
+        if any(sim is not None for sim, _, _ in results.values()):
+            args.out.mkdir(parents=True, exist_ok=True)
+            plot(args.out / "front.png", demo, results)
+            print(f"wrote {args.out / 'front.png'}", flush=True)
+    return results
+
+
+if __name__ == "__main__":
+    main()

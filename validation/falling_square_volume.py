@@ -1,0 +1,109 @@
+"""Volume conservation of the falling water square (Oñate et al. 2008, Section 5, Fig. 10).
+
+Runs ``demos/falling_square.py`` at the element sizes of the paper (0.05, 0.025 and
+0.01 m, alpha = 1.4) and prints one line per size: particles, steps, ms per step, the
+largest |V(t)/V(0) - 1| (V = fluid mesh plus flying particles) and where the change
+came from: the solve (same cells, nodes moved: the discrete incompressibility), the
+remesh (new cells: the alpha shape, merged and inserted particles) and the particles
+in flight. Writes ``volume.png`` (Fig. 10 and the shares) to ``--out``.
+
+Run it: ``mpirun -n 2 python3 validation/falling_square_volume.py`` (the demo's
+default end time; see validation/README.md for the run times and measured numbers).
+"""
+
+import argparse
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+from mpi4py import MPI
+
+from pfem_dolfinx import Kind
+
+DEMO = Path(__file__).resolve().parents[1] / "demos" / "falling_square.py"
+
+
+def load_demo():
+    spec = importlib.util.spec_from_file_location("falling_square", DEMO)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def volume_shares(sim) -> dict:
+    """Cumulative volume change by cause, relative to V(0), at every recorded step.
+
+    The solve and remesh shares are the Simulation's ``volume_solve`` and
+    ``volume_remesh`` columns; what the mesh lost to flying particles is the total
+    minus the mesh volume. The three add up to V(t)/V(0) - 1.
+    """
+    rows = sim.history
+    share = lambda key: np.cumsum([r.get(key, np.nan) for r in rows]) / sim.volume0
+    flying = np.array([r["total_volume"] - r["volume"] for r in rows]) / sim.volume0
+    return {"t": np.array([r["t"] for r in rows]), "solve": share("volume_solve"),
+            "remesh": share("volume_remesh"), "flying": flying}
+
+
+def summary(h: float, sim, failure: str, demo) -> str:
+    shares = volume_shares(sim)
+    ms = np.mean([r["ms"] for r in sim.history]) if sim.history else float("nan")
+    last = lambda key: 100 * shares[key][-1] if sim.history else float("nan")
+    walls = int((sim.cloud.kind != Kind.FLUID).sum())
+    line = (f"h = {h:<6g} {demo.fluid_particles(sim):5d} fluid + {walls:4d} wall particles, "
+            f"{sim.step_count:5d} steps "
+            f"to t = {sim.t:.3f} s, {ms:6.1f} ms/step: largest |volume drift| "
+            f"{100 * demo.largest_drift(sim):6.2f} %, final {100 * demo.final_drift(sim):+6.2f} % "
+            f"= solve {last('solve'):+.2f} % + remesh {last('remesh'):+.2f} % "
+            f"+ flying {last('flying'):+.2f} %")
+    return line + (f"  STOPPED: {failure}" if failure else "")
+
+
+def plot(path, runs: dict, demo) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(12, 4.5), dpi=110)
+    colours = ("C0", "C1", "C2", "C3")
+    for (h, (sim, _)), colour in zip(sorted(runs.items(), reverse=True), colours):
+        t, v = demo.relative_volume(sim)
+        left.plot(t, 100 * (v - 1), color=colour, label=f"h = {h} m")
+        shares = volume_shares(sim)
+        right.plot(shares["t"], 100 * shares["solve"], "-", color=colour, label=f"h = {h} m: solve")
+        right.plot(shares["t"], 100 * shares["remesh"], "--", color=colour, label="remesh")
+        right.plot(shares["t"], 100 * shares["flying"], ":", color=colour, label="flying")
+    left.set_ylabel(r"$V/V_0 - 1$ [%]")
+    left.set_title("total fluid volume (Fig. 10)")
+    right.set_ylabel(r"cumulative change / $V_0$ [%]")
+    right.set_title("where it came from")
+    for ax in (left, right):
+        ax.set_xlabel("t [s]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=1 if ax is left else 3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def main(argv=None):
+    demo = load_demo()
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=float, nargs="+", default=list(demo.SIZES))
+    parser.add_argument("--t-end", type=float, default=1.5, help="end time [s]")
+    parser.add_argument("--out", type=Path, default=Path("output/validation/falling_square"))
+    args = parser.parse_args(argv)
+
+    comm = MPI.COMM_WORLD
+    runs = {h: demo.simulate(comm, h, args.t_end, args.out) for h in args.sizes}
+    if comm.rank == 0:
+        print("\nfalling square, alpha = 1.4, V = fluid mesh + flying particles:")
+        for h, (sim, failure) in runs.items():
+            print(summary(h, sim, failure, demo))
+        plot(args.out / "volume.png", runs, demo)
+        print(f"wrote {args.out / 'volume.png'}", flush=True)
+    return runs
+
+
+if __name__ == "__main__":
+    main()
