@@ -43,6 +43,11 @@ class RemeshSettings:
     Attributes:
         alpha: alpha-shape parameter; a simplex is kept when its circumradius is below
             ``alpha * h`` (the mean h of its nodes). The paper uses 1.3-1.5.
+        contact_alpha: alpha for cells of a wall (or body) facet and one fluid node,
+            the fluid-wall contact: R < contact_alpha * h. With 1.4 such a cell forms
+            at a gap of 2.7 h, with 0.75 at 1.3 h; but then the water is not held off
+            the walls soon enough and the solve loses the volume the remesh no longer
+            gains (falling square: -16 to -28 % from the solve), so it stays at 1.4.
         min_measure: simplices with area (volume) below ``min_measure * h**gdim`` are
             dropped as flat; they carry no volume and ruin the conditioning.
         backend: Delaunay backend in 2-D: ``"qhull"`` (scipy), ``"triangle"``
@@ -60,6 +65,7 @@ class RemeshSettings:
     """
 
     alpha: float = 1.4
+    contact_alpha: float = 1.4
     min_measure: float = 1e-6
     backend: str = "qhull"
     keep_dry_wall_cells: bool = False
@@ -69,6 +75,8 @@ class RemeshSettings:
     def __post_init__(self):
         if not (isinstance(self.alpha, (int, float)) and math.isfinite(self.alpha) and self.alpha > 0):
             raise ValueError(f"RemeshSettings.alpha must be a positive number, got {self.alpha!r}")
+        if not (isinstance(self.contact_alpha, (int, float)) and 0.5 <= self.contact_alpha <= 10):
+            raise ValueError(f"RemeshSettings.contact_alpha must be in [0.5, 10], got {self.contact_alpha!r}")
         if self.alpha < 0.5 or self.alpha > 10:
             raise ValueError(
                 f"RemeshSettings.alpha={self.alpha} is outside [0.5, 10]: below 0.5 even a "
@@ -272,10 +280,14 @@ def filter_simplices(cloud: ParticleCloud, simplices: np.ndarray, neighbors: np.
     gdim = cloud.gdim
     h_mean = cloud.h[simplices].mean(axis=1)
     radius, measure = circumradius_and_measure(cloud.x, simplices)
-    keep = (radius < settings.alpha * h_mean) & (measure > settings.min_measure * h_mean**gdim)
-
     kind = cloud.kind[simplices]
     fluid_node = kind == Kind.FLUID
+    # A cell of a wall facet and one fluid node is the fluid-wall contact (Section
+    # 6.1); with the fluid's alpha it forms when the particle is still 2.7 h from the
+    # wall, and the gap it bridges is volume gained at once.
+    alpha = np.where((~fluid_node).sum(axis=1) >= gdim, settings.contact_alpha, settings.alpha)
+    keep = (radius < alpha * h_mean) & (measure > settings.min_measure * h_mean**gdim)
+
     has_fluid = fluid_node.any(axis=1)
     # A simplex of nodes of one wall or one body is inside that solid, never fluid.
     owner = cloud.body[simplices].astype(np.int64) * 8 + kind
