@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 MPIRUN := mpirun --allow-run-as-root --oversubscribe
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: setup demo test test-serial test-parallel demos-ci bench clean
+.PHONY: setup demo test test-serial test-parallel bench clean
 
 setup:
 	@bash scripts/setup.sh
@@ -22,7 +22,7 @@ test-parallel:
 	$(MPIRUN) -n 2 $(PY) -m pytest -q -p no:cacheprovider --color=no tests
 
 bench: setup
-	$(PY) bench/bench_remesh.py
+	$(PY) bench/bench_remesh.py && $(PY) bench/bench_fluid.py
 
 clean:
 	rm -rf output bench/results .pytest_cache
