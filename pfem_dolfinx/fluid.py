@@ -353,26 +353,12 @@ class FractionalStep:
                 Lp.destroy()
                 b.scale(-1.0)
                 if s.pressure_operator == "schur":
-                    with vec(tmp_w).localForm() as local:
-                        local.array[:] = minv_free
-                    if G_scaled is None:
-                        G_scaled = G.duplicate(copy=True)
-                    else:
-                        G.copy(G_scaled, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
-                    G_scaled.diagonalScale(L=vec(tmp_w))
-                    A = G.transposeMatMult(G_scaled, result=A)
+                    G_scaled, A = _weighted_gram(G, minv_free, tmp_w, G_scaled, A)   # S
                     A.scale(dt)
                     A.axpy(1.0, Lmat, structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
                     if Q is not None:
                         # -Q M^_d^-1 Q^T (Q holds Q^T): pi^{j+1} in Step 2, not lagged.
-                        with vec(tmp_w).localForm() as local:
-                            local.array[:] = 1.0 / mhat.x.array
-                        if Q_scaled is None:
-                            Q_scaled = Q.duplicate(copy=True)
-                        else:
-                            Q.copy(Q_scaled, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
-                        Q_scaled.diagonalScale(L=vec(tmp_w))
-                        QMQ = Q.transposeMatMult(Q_scaled, result=QMQ)
+                        Q_scaled, QMQ = _weighted_gram(Q, 1.0 / mhat.x.array, tmp_w, Q_scaled, QMQ)
                         A.axpy(-1.0, QMQ, structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
                 else:
                     if A is None:
@@ -470,6 +456,22 @@ class FractionalStep:
 
 class _Diverged(RuntimeError):
     pass
+
+
+def _weighted_gram(B, weights: np.ndarray, work, scaled=None, result=None):
+    """``B^T diag(weights) B`` in PETSc, reusing ``scaled`` and ``result`` when given.
+
+    Returns ``(scaled, result)``; ``work`` is a Function of B's row space.
+    """
+    vec = compat.petsc_vec(work)
+    with vec.localForm() as local:
+        local.array[:] = weights
+    if scaled is None:
+        scaled = B.duplicate(copy=True)
+    else:
+        B.copy(scaled, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+    scaled.diagonalScale(L=vec)
+    return scaled, B.transposeMatMult(scaled, result=result)
 
 
 def _project(pi, divergence_form, mhat, work) -> None:
