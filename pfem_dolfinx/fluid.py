@@ -159,6 +159,10 @@ class _Forms:
         w, dv = ufl.TestFunction(Ws), ufl.TrialFunction(Ws)
         q, dp = ufl.TestFunction(Vs), ufl.TrialFunction(Vs)
         dx = ufl.dx(domain=domain)
+        # tau is constant on each cell and P1 gradients are too, so these integrands
+        # are of degree 1 at most: one quadrature point is exact. Left to itself, UFL
+        # sees a non-polynomial tau and picks a high degree (3 times the assembly).
+        dx_tau = ufl.dx(domain=domain, metadata={"quadrature_degree": 1})
 
         h = ufl.CellVolume(domain) ** (1.0 / gdim)
         if settings.tau == "paper":
@@ -177,12 +181,12 @@ class _Forms:
         self.residual = compile_((ufl.inner(deviatoric, eps(w))
                                   - self.rho * ufl.inner(self.g, w)) * dx)
         self.gradient = compile_(dp * ufl.div(w) * dx)                       # G
-        self.stabilised_laplacian = compile_(tau * ufl.inner(ufl.grad(dp), ufl.grad(q)) * dx)  # L
-        self.projection_rhs = compile_(tau * ufl.inner(self.pi_j, ufl.grad(q)) * dx)         # Q pi
-        self.projection_matrix = compile_(tau * ufl.inner(w, ufl.grad(dp)) * dx)              # Q^T
-        self.projection_mass = compile_(tau * ufl.inner(ones, w) * dx)       # M^ lumped
+        self.stabilised_laplacian = compile_(tau * ufl.inner(ufl.grad(dp), ufl.grad(q)) * dx_tau)  # L
+        self.projection_rhs = compile_(tau * ufl.inner(self.pi_j, ufl.grad(q)) * dx_tau)         # Q pi
+        self.projection_matrix = compile_(tau * ufl.inner(w, ufl.grad(dp)) * dx_tau)              # Q^T
+        self.projection_mass = compile_(tau * ufl.inner(ones, w) * dx_tau)       # M^ lumped
         self.plain_laplacian = compile_(ufl.inner(ufl.grad(dp), ufl.grad(q)) / self.rho * dx)
-        self.divergence = compile_(tau * ufl.inner(w, ufl.grad(self.p_j)) * dx)  # Q^T p
+        self.divergence = compile_(tau * ufl.inner(w, ufl.grad(self.p_j)) * dx_tau)  # Q^T p
         self.kinetic = compile_(0.5 * self.rho * ufl.inner(self.v_j, self.v_j) * dx)
 
 
