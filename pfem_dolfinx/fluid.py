@@ -160,8 +160,8 @@ class _Forms:
         q, dp = ufl.TestFunction(Vs), ufl.TrialFunction(Vs)
         dx = ufl.dx(domain=domain)
         # tau is constant on each cell and P1 gradients are too, so these integrands
-        # are of degree 1 at most: one quadrature point is exact. Left to itself, UFL
-        # sees a non-polynomial tau and picks a high degree (3 times the assembly).
+        # are of degree 1 at most: one quadrature point is exact, whatever degree UFL
+        # would estimate for the non-polynomial tau.
         dx_tau = ufl.dx(domain=domain, metadata={"quadrature_degree": 1})
 
         h = ufl.CellVolume(domain) ** (1.0 / gdim)
