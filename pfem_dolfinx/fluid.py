@@ -244,7 +244,7 @@ class FractionalStep:
             x_n, v_n, p_n: per-particle positions, velocities and pressures at t_n.
             fixed: boolean mask of particles whose velocity is prescribed (walls,
                 bodies); their velocity is ``v_n`` and they do not move here.
-            free_surface: boolean mask of free-surface particles (p = 0 there when
+            free_surface: boolean mask of the particles where p = 0 (when
                 ``free_surface_pressure``).
             dt: the time step.
             projection: overrides ``settings.projection`` for this step (the simulation
@@ -255,207 +255,241 @@ class FractionalStep:
             ``(x, v, p, result)``: per-particle arrays at t_n + dt for the mesh particles
             (other rows copied from the input) and a :class:`StepResult`.
         """
-        s, F = self.settings, self.forms
+        s = self.settings
+        start = time.perf_counter()
+        step = _Step(self, fem, v_n, p_n, fixed, free_surface, dt, projection or s.projection)
+        x_start = x_n[fem.node_particle].copy()
+        node_fixed = fixed[fem.node_particle][:, None]
+        converged, dv_rel, dp_rel, it, failure, history = False, np.inf, np.inf, 0, "", []
+        try:
+            for it in range(1, s.max_iterations + 1):
+                minv = step.assemble(first=it == 1)            # on the configuration x^j
+                step.predict_velocity(minv)                    # Step 1
+                dp = step.pressure_increment(minv, reuse=it > 1)   # Step 2
+                p_new = step.p_j.x.array + dp
+                p_new[step.p_zero] = 0.0
+                v_new = step.correct_velocity(minv)            # Step 3
+                step.p_j.x.array[:] = p_new
+                step.project()                                 # Step 4
+                # Step 6, measured before the move: the change of v and p.
+                dv_rel = _relative_change(self.comm, v_new - step.v_j.x.array, v_new,
+                                          step.owned_rows, step.v_scale)
+                dp_rel = _relative_change(self.comm, dp, p_new, fem.num_owned, step.p_scale)
+                step.v_j.x.array[:] = v_new
+                history.append((dv_rel, dp_rel))
+                if not (np.isfinite(dv_rel) and np.isfinite(dp_rel)):
+                    raise _Diverged("non-finite velocity or pressure")
+                # Step 5: x^{j+1} = x^n + v^{j+1} dt, fluid nodes only.
+                v_nodes = v_new.reshape(-1, step.bs)[step.node_of_dof]
+                fem.mesh.geometry.x[:, :step.bs] = x_start + dt * np.where(node_fixed, 0.0, v_nodes)
+                if dv_rel < s.tolerance and dp_rel < s.tolerance:
+                    converged = True
+                    break
+            if _has_inverted_cells(fem.mesh, step.orientation):
+                converged, failure = False, "a cell turned inside out"
+            elif not converged:
+                failure = f"not converged in {it} iterations"
+        except _Diverged as err:
+            converged, failure = False, str(err)
+        x, v, p = x_n.copy(), v_n.copy(), p_n.copy()
+        if converged:
+            ids, vals = fem.gather(step.v_j)
+            v[ids] = vals
+            ids, vals = fem.gather(step.p_j)
+            p[ids] = vals
+            moving = ids[~fixed[ids]]
+            x[moving] = x_n[moving] + dt * v[moving]
+        step.destroy()
+        result = StepResult(converged, it, dv_rel, dp_rel, step.ksp_iterations, failure, history)
+        result.timings = dict(step.timings, total=time.perf_counter() - start)
+        return x, v, p, result
+
+
+class _Step:
+    """The functions, forms, matrices and solver of one fractional-step solve.
+
+    Made for one mesh and time step by :meth:`FractionalStep.solve`, which calls the
+    methods below once per iteration, in the order of Section 3.4.
+    """
+
+    def __init__(self, solver: FractionalStep, fem: FemMesh, v_n, p_n, fixed, free_surface,
+                 dt: float, projection: str):
+        s, F = solver.settings, solver.forms
+        self.settings, self.dt, self.comm = s, dt, solver.comm
+        self.timings = {"assembly": 0.0, "solve": 0.0}
+        tic = time.perf_counter()
         mesh, V, W = fem.mesh, fem.V, fem.W
-        gdim = mesh.geometry.dim
-        bs = gdim
+        self.bs = mesh.geometry.dim
         consts = {F.dt: dolfinx.fem.Constant(mesh, float(dt)),
                   F.rho: dolfinx.fem.Constant(mesh, float(s.rho)),
                   F.mu: dolfinx.fem.Constant(mesh, float(s.mu)),
                   F.g: dolfinx.fem.Constant(mesh, np.asarray(s.gravity, dtype=float))}
-        fn = lambda space: dolfinx.fem.Function(space)
-        v_j, v_star, v_old, p_j, dp, pi_j = fn(W), fn(W), fn(W), fn(V), fn(V), fn(W)
-        fem.to_function(v_n, v_j)
-        fem.to_function(v_n, v_old)
-        fem.to_function(p_n, p_j)
-        coeffs = {F.v_j: v_j, F.p_j: p_j, F.pi_j: pi_j}
-        bind = lambda cf, spaces: cf.bind(mesh, spaces, coeffs, consts)
-        forms = {name: bind(getattr(F, name), spaces) for name, spaces in (
-            ("lumped_mass", [W]), ("residual", [W]), ("gradient", [W, V]),
-            ("stabilised_laplacian", [V, V]), ("projection_rhs", [V]), ("projection_matrix", [W, V]),
-            ("projection_mass", [W]), ("plain_laplacian", [V, V]), ("divergence", [W]))}
+        fn = dolfinx.fem.Function
+        self.v_j, self.v_star, self.v_old, self.pi_j = fn(W), fn(W), fn(W), fn(W)
+        self.mass, self.mhat, self.res, self.tmp_w = fn(W), fn(W), fn(W), fn(W)
+        self.p_j, self.dp, self.rhs, self.qpi = fn(V), fn(V), fn(V), fn(V)
+        fem.to_function(v_n, self.v_j)
+        fem.to_function(v_n, self.v_old)
+        fem.to_function(p_n, self.p_j)
+        coeffs = {F.v_j: self.v_j, F.p_j: self.p_j, F.pi_j: self.pi_j}
+        self.forms = {name: getattr(F, name).bind(mesh, spaces, coeffs, consts)
+                      for name, spaces in (
+                          ("lumped_mass", [W]), ("residual", [W]), ("gradient", [W, V]),
+                          ("stabilised_laplacian", [V, V]), ("projection_rhs", [V]),
+                          ("projection_matrix", [W, V]), ("projection_mass", [W]),
+                          ("plain_laplacian", [V, V]), ("divergence", [W]))}
+        create = lambda name: dolfinx.fem.petsc.create_matrix(self.forms[name])
+        self.G = create("gradient")
+        self.L = create("stabilised_laplacian")
+        self.lap = create("plain_laplacian") if s.pressure_operator == "laplacian" else None
+        self.Q = create("projection_matrix") if projection == "implicit" else None  # Q^T
+        self.G_scaled = self.A = self.Q_scaled = self.QMQ = None
+        self.timings["assembly"] += time.perf_counter() - tic
 
-        fixed_dof = fixed[fem.dof_particle]
-        fixed_rows = np.repeat(fixed_dof, bs)
-        p_zero = free_surface[fem.dof_particle] if s.free_surface_pressure else np.zeros(len(fem.dof_particle), bool)
-        v_fixed = v_j.x.array.copy()
-        x_start = x_n[fem.node_particle].copy()
-        node_fixed = fixed[fem.node_particle]
-
-        vec = lambda f: compat.petsc_vec(f)
-        timings = {"assembly": 0.0, "solve": 0.0}
-        tic = time.perf_counter()
-        mass, mhat, res, tmp_w, rhs, qpi = (fn(W), fn(W), fn(W), fn(W), fn(V), fn(V))
-        G = dolfinx.fem.petsc.create_matrix(forms["gradient"])
-        Lmat = dolfinx.fem.petsc.create_matrix(forms["stabilised_laplacian"])
-        Lap = dolfinx.fem.petsc.create_matrix(forms["plain_laplacian"]) if s.pressure_operator == "laplacian" else None
-        projection = projection or s.projection
-        Q = dolfinx.fem.petsc.create_matrix(forms["projection_matrix"]) if projection == "implicit" else None
-        G_scaled, A, Q_scaled, QMQ = None, None, None, None
-        timings["assembly"] += time.perf_counter() - tic
-        owned_p = np.flatnonzero(p_zero[: fem.num_owned])
-        rstart = V.dofmap.index_map.local_range[0]
-        zero_rows = (owned_p + rstart).astype(PETSc.IntType)
-        any_zero_rows = self.comm.allreduce(zero_rows.size) > 0
-        node_of_dof = _node_of_dof(fem)
-        orientation = _orientation(mesh)
+        self.fixed_rows = np.repeat(fixed[fem.dof_particle], self.bs)
+        self.v_fixed = self.v_j.x.array.copy()
+        self.owned_rows = fem.num_owned * self.bs
+        self.p_zero = (free_surface[fem.dof_particle] if s.free_surface_pressure
+                       else np.zeros(len(fem.dof_particle), bool))
+        self.p_j.x.array[self.p_zero] = 0.0
+        self.owned_p = np.flatnonzero(self.p_zero[: fem.num_owned])
+        start = V.dofmap.index_map.local_range[0]
+        self.zero_rows = (self.owned_p + start).astype(PETSc.IntType)
+        self.any_zero_rows = self.comm.allreduce(self.zero_rows.size) > 0
+        self.node_of_dof = _node_of_dof(fem)
+        self.orientation = _orientation(mesh)
         # Changes are measured against the field or, when it is near zero (water at
         # rest), against what gravity makes in one step: |g| dt and rho |g| h.
         g_norm = float(np.linalg.norm(s.gravity)) or 1.0
-        h_mean = _mean_cell_size(self.comm, orientation, gdim)
-        v_scale, p_scale = g_norm * dt, s.rho * g_norm * h_mean
-        # A KSP per step: GAMG keeps its coarse solvers' sizes across KSPReset.
-        ksp = self._pressure_ksp()
-        p_j.x.array[p_zero] = 0.0
+        self.v_scale = g_norm * dt
+        self.p_scale = s.rho * g_norm * _mean_cell_size(self.comm, self.orientation, self.bs)
+        # A KSP per step: the operator's sizes change with every mesh, and GAMG keeps
+        # its coarse solvers' sizes across KSPReset.
+        self.ksp = solver._pressure_ksp()
+        self.ksp_iterations = 0
 
-        converged, dv_rel, dp_rel, ksp_its, it = False, np.inf, np.inf, 0, 0
-        failure = ""
-        history = []
-        start = time.perf_counter()
-        try:
-            for it in range(1, s.max_iterations + 1):
-                # Assemble everything on the configuration x^j.
-                tic = time.perf_counter()
-                for f, name in ((mass, "lumped_mass"), (mhat, "projection_mass"), (res, "residual")):
-                    _zero(vec(f))
-                    dolfinx.fem.petsc.assemble_vector(vec(f), forms[name])
-                    _finish(vec(f))
-                for M, name in ((G, "gradient"), (Lmat, "stabilised_laplacian"),
-                                (Lap, "plain_laplacian"), (Q, "projection_matrix")):
-                    if M is None:
-                        continue
-                    M.zeroEntries()
-                    dolfinx.fem.petsc.assemble_matrix(M, forms[name])
-                    M.assemble()
-                minv = 1.0 / mass.x.array
-                minv_free = np.where(fixed_rows, 0.0, minv)
-                if it == 1:  # pi^1 is the projection of p^n on this mesh (Step 4 at j = 0)
-                    _project(pi_j, forms["divergence"], mhat, tmp_w)
-                timings["assembly"] += time.perf_counter() - tic
+    def assemble(self, first: bool) -> np.ndarray:
+        """M_d, M^, K v - f, G, L (and Q^T) where the nodes are; returns M_d^-1."""
+        tic = time.perf_counter()
+        for f, name in ((self.mass, "lumped_mass"), (self.mhat, "projection_mass"),
+                        (self.res, "residual")):
+            vec = compat.petsc_vec(f)
+            _zero(vec)
+            dolfinx.fem.petsc.assemble_vector(vec, self.forms[name])
+            _finish(vec)
+        for M, name in ((self.G, "gradient"), (self.L, "stabilised_laplacian"),
+                        (self.lap, "plain_laplacian"), (self.Q, "projection_matrix")):
+            if M is not None:
+                M.zeroEntries()
+                dolfinx.fem.petsc.assemble_matrix(M, self.forms[name])
+                M.assemble()
+        if first:   # pi^1 is the projection of p^n on this mesh (Step 4 at j = 0)
+            _project(self.pi_j, self.forms["divergence"], self.mhat, self.tmp_w)
+        self.timings["assembly"] += time.perf_counter() - tic
+        return 1.0 / self.mass.x.array
 
-                # Step 1: v* = v^n - dt M_d^-1 (K v^j - G p^j - f).
-                G.mult(vec(p_j), vec(tmp_w))
-                _forward(vec(tmp_w))
-                v_star.x.array[:] = v_old.x.array - dt * minv * (res.x.array - tmp_w.x.array)
-                # Fixed dofs carry their prescribed value into G^T v*: that is what
-                # removing their rows from M_d^-1 in S assumes. Left free, G^T v* and
-                # dt S p^j disagree at the walls and the iterations blow up.
-                v_star.x.array[fixed_rows] = v_fixed[fixed_rows]
+    def predict_velocity(self, minv: np.ndarray) -> None:
+        """Step 1: v* = v^n - dt M_d^-1 (K v^j - G p^j - f)."""
+        vec = compat.petsc_vec
+        self.G.mult(vec(self.p_j), vec(self.tmp_w))
+        _forward(vec(self.tmp_w))
+        self.v_star.x.array[:] = self.v_old.x.array - self.dt * minv * (
+            self.res.x.array - self.tmp_w.x.array)
+        # Fixed dofs carry their prescribed value into G^T v*: that is what removing
+        # their rows from M_d^-1 in S assumes. Left free, G^T v* and dt S p^j disagree
+        # at the walls and the iterations blow up.
+        self.v_star.x.array[self.fixed_rows] = self.v_fixed[self.fixed_rows]
 
-                # Step 2: (L + dt S) dp = -(G^T v* + Q pi^j + L p^j), p = 0 on the free surface.
-                tic = time.perf_counter()
-                _zero(vec(qpi))
-                dolfinx.fem.petsc.assemble_vector(vec(qpi), forms["projection_rhs"])
-                qpi_vec = vec(qpi)
-                qpi_vec.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
-                b = vec(rhs)
-                G.multTranspose(vec(v_star), b)
-                b.axpy(1.0, qpi_vec)
-                Lp = b.duplicate()
-                Lmat.mult(vec(p_j), Lp)
-                b.axpy(1.0, Lp)
-                Lp.destroy()
-                b.scale(-1.0)
-                if s.pressure_operator == "schur":
-                    G_scaled, A = _weighted_gram(G, minv_free, tmp_w, G_scaled, A)   # S
-                    A.scale(dt)
-                    A.axpy(1.0, Lmat, structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
-                    if Q is not None:
-                        # -Q M^_d^-1 Q^T (Q holds Q^T): pi^{j+1} in Step 2, not lagged.
-                        Q_scaled, QMQ = _weighted_gram(Q, 1.0 / mhat.x.array, tmp_w, Q_scaled, QMQ)
-                        A.axpy(-1.0, QMQ, structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
-                else:
-                    if A is None:
-                        A = Lmat.duplicate(copy=True)
-                    else:
-                        Lmat.copy(A, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
-                    A.axpy(dt, Lap, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
-                if any_zero_rows:  # collective: every rank calls it
-                    # Dirichlet rows get a diagonal of the matrix's own size, or AMG suffers.
-                    A.zeroRowsColumns(zero_rows, diag=dt / s.rho)
-                    b.array[owned_p] = 0.0
-                timings["assembly"] += time.perf_counter() - tic
-                tic = time.perf_counter()
-                ksp.setOperators(A)
-                # The operator changes little within a step: keep the first AMG hierarchy.
-                ksp.getPC().setReusePreconditioner(it > 1 and s.reuse_preconditioner)
-                _zero(vec(dp))
-                ksp.solve(b, vec(dp))
-                if ksp.getConvergedReason() < 0 and ksp.getType() == "cg":
-                    # CG breaks down when rounding makes the semi-definite operator
-                    # slightly indefinite; GMRES does not mind.
-                    ksp.setType("gmres")
-                    _zero(vec(dp))
-                    ksp.solve(b, vec(dp))
-                ksp_its += ksp.getIterationNumber()
-                timings["solve"] += time.perf_counter() - tic
-                if ksp.getConvergedReason() < 0:
-                    raise _Diverged(f"pressure KSP failed (reason {ksp.getConvergedReason()})")
-                _forward(vec(dp))
-                p_new = p_j.x.array + dp.x.array
-                p_new[p_zero] = 0.0
+    def pressure_increment(self, minv: np.ndarray, reuse: bool) -> np.ndarray:
+        """Step 2: (L + dt S) dp = -(G^T v* + Q pi^j + L p^j), dp = 0 where p = 0."""
+        s, dt, vec = self.settings, self.dt, compat.petsc_vec
+        tic = time.perf_counter()
+        qpi = vec(self.qpi)
+        _zero(qpi)
+        dolfinx.fem.petsc.assemble_vector(qpi, self.forms["projection_rhs"])
+        qpi.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+        b = vec(self.rhs)
+        self.G.multTranspose(vec(self.v_star), b)
+        b.axpy(1.0, qpi)
+        Lp = b.duplicate()
+        self.L.mult(vec(self.p_j), Lp)
+        b.axpy(1.0, Lp)
+        Lp.destroy()
+        b.scale(-1.0)
+        A = self._operator(np.where(self.fixed_rows, 0.0, minv))
+        if self.any_zero_rows:   # collective: every rank calls it
+            # Dirichlet rows get a diagonal of the matrix's own size, or AMG suffers.
+            A.zeroRowsColumns(self.zero_rows, diag=dt / s.rho)
+            b.array[self.owned_p] = 0.0
+        self.timings["assembly"] += time.perf_counter() - tic
+        tic = time.perf_counter()
+        ksp, dp = self.ksp, vec(self.dp)
+        ksp.setOperators(A)
+        # The operator changes little within a step: keep the first preconditioner.
+        ksp.getPC().setReusePreconditioner(reuse and s.reuse_preconditioner)
+        _zero(dp)
+        ksp.solve(b, dp)
+        if ksp.getConvergedReason() < 0 and ksp.getType() == "cg":
+            # CG breaks down when rounding makes the semi-definite operator slightly
+            # indefinite; GMRES does not mind.
+            ksp.setType("gmres")
+            _zero(dp)
+            ksp.solve(b, dp)
+        self.ksp_iterations += ksp.getIterationNumber()
+        self.timings["solve"] += time.perf_counter() - tic
+        if ksp.getConvergedReason() < 0:
+            raise _Diverged(f"pressure KSP failed (reason {ksp.getConvergedReason()})")
+        _forward(dp)
+        return self.dp.x.array.copy()
 
-                # Step 3: v^{j+1} = v* + dt M_d^-1 G dp; prescribed velocities on walls.
-                G.mult(vec(dp), vec(tmp_w))
-                _forward(vec(tmp_w))
-                v_new = v_star.x.array + dt * minv * tmp_w.x.array
-                v_new[fixed_rows] = v_fixed[fixed_rows]
+    def _operator(self, minv_free: np.ndarray):
+        """L + dt S, with S = G^T M_d^-1 G (minus Q M^-1 Q^T) or the Laplacian."""
+        dt, subset = self.dt, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN
+        if self.settings.pressure_operator == "schur":
+            self.G_scaled, self.A = _weighted_gram(self.G, minv_free, self.tmp_w,
+                                                   self.G_scaled, self.A)
+            self.A.scale(dt)
+            self.A.axpy(1.0, self.L, structure=subset)
+            if self.Q is not None:
+                # -Q M^_d^-1 Q^T (self.Q holds Q^T): pi^{j+1} in Step 2, not lagged.
+                self.Q_scaled, self.QMQ = _weighted_gram(self.Q, 1.0 / self.mhat.x.array,
+                                                         self.tmp_w, self.Q_scaled, self.QMQ)
+                self.A.axpy(-1.0, self.QMQ, structure=subset)
+            return self.A
+        same = PETSc.Mat.Structure.SAME_NONZERO_PATTERN
+        if self.A is None:
+            self.A = self.L.duplicate(copy=True)
+        else:
+            self.L.copy(self.A, structure=same)
+        self.A.axpy(dt, self.lap, structure=same)
+        return self.A
 
-                # Step 4: pi^{j+1} = -M^_d^-1 Q^T p^{j+1}.
-                p_j.x.array[:] = p_new
-                tic = time.perf_counter()
-                _project(pi_j, forms["divergence"], mhat, tmp_w)
-                timings["assembly"] += time.perf_counter() - tic
+    def correct_velocity(self, minv: np.ndarray) -> np.ndarray:
+        """Step 3: v^{j+1} = v* + dt M_d^-1 G dp, prescribed velocities on fixed dofs."""
+        vec = compat.petsc_vec
+        self.G.mult(vec(self.dp), vec(self.tmp_w))
+        _forward(vec(self.tmp_w))
+        v_new = self.v_star.x.array + self.dt * minv * self.tmp_w.x.array
+        v_new[self.fixed_rows] = self.v_fixed[self.fixed_rows]
+        return v_new
 
-                # Step 6 (measured before the move): change of v and p.
-                dv_rel = _relative_change(self.comm, v_new - v_j.x.array, v_new,
-                                          fem.num_owned * bs, v_scale)
-                dp_rel = _relative_change(self.comm, dp.x.array, p_new, fem.num_owned, p_scale)
-                v_j.x.array[:] = v_new
-                history.append((dv_rel, dp_rel))
-                if not (np.isfinite(dv_rel) and np.isfinite(dp_rel)):
-                    raise _Diverged("non-finite velocity or pressure")
+    def project(self) -> None:
+        """Step 4: pi^{j+1} = -M^_d^-1 Q^T p^{j+1}."""
+        tic = time.perf_counter()
+        _project(self.pi_j, self.forms["divergence"], self.mhat, self.tmp_w)
+        self.timings["assembly"] += time.perf_counter() - tic
 
-                # Step 5: x^{j+1} = x^n + v^{j+1} dt, fluid nodes only.
-                v_nodes = v_new.reshape(-1, bs)[node_of_dof]
-                x_new = x_start + dt * np.where(node_fixed[:, None], 0.0, v_nodes)
-                mesh.geometry.x[:, :gdim] = x_new
-                if dv_rel < s.tolerance and dp_rel < s.tolerance:
-                    converged = True
-                    break
-            inverted = _has_inverted_cells(mesh, orientation)
-            if inverted:
-                failure = "a cell turned inside out"
-            elif not converged:
-                failure = f"not converged in {it} iterations"
-        except _Diverged as err:
-            failure = str(err)
-            converged, inverted = False, True
-        finally:
-            for obj in (G, Lmat, Lap, G_scaled, A, Q, Q_scaled, QMQ, ksp):
-                if obj is not None:
-                    obj.destroy()
-            # On 0.5 the PETSc vector of a Function outlives it unless destroyed: about
-            # 1 MB a step at 20k particles otherwise.
-            for f in (v_j, v_star, v_old, p_j, dp, pi_j, mass, mhat, res, tmp_w, rhs, qpi):
-                compat.petsc_vec(f).destroy()
-        if inverted:
-            converged = False
-
-        x = x_n.copy()
-        v = v_n.copy()
-        p = p_n.copy()
-        if converged:
-            ids, vals = fem.gather(v_j)
-            v[ids] = vals
-            ids, vals = fem.gather(p_j)
-            p[ids] = vals
-            moving = ids[~fixed[ids]]
-            x[moving] = x_n[moving] + dt * v[moving]
-        timings["total"] = time.perf_counter() - start
-        result = StepResult(converged, it, dv_rel, dp_rel, ksp_its, failure, history)
-        result.timings = timings
-        return x, v, p, result
+    def destroy(self) -> None:
+        """Free every PETSc object: with a new mesh each step, leaks add up."""
+        for obj in (self.G, self.L, self.lap, self.G_scaled, self.A, self.Q, self.Q_scaled,
+                    self.QMQ, self.ksp):
+            if obj is not None:
+                obj.destroy()
+        # On 0.5 the PETSc vector of a Function outlives it unless destroyed: about
+        # 1 MB a step at 20k particles otherwise.
+        for f in (self.v_j, self.v_star, self.v_old, self.pi_j, self.mass, self.mhat,
+                  self.res, self.tmp_w, self.p_j, self.dp, self.rhs, self.qpi):
+            compat.petsc_vec(f).destroy()
 
 
 class _Diverged(RuntimeError):
