@@ -57,8 +57,11 @@ class RemeshSettings:
             fluid node (dropped by default when the caller gives the up direction:
             they glue the free surface to the dry wall above it).
         remove_distance: a fluid particle closer than ``remove_distance * h`` to another
-            fluid particle is merged into it, and one that close to a wall or body
-            particle is removed (near-coincident particles ruin the conditioning).
+            fluid particle is merged into it (near-coincident particles ruin the
+            conditioning).
+        wall_distance: a fluid particle closer than ``wall_distance * h`` to a wall or
+            body particle is removed (dam break a/38: 0.5 gave 2.9 % volume drift
+            against 4.0 %, but a front error of 14.6 % against 14.1 %).
         insert_factor: a particle is inserted at the centroid of an all-fluid cell whose
             measure exceeds ``insert_factor`` times that of the regular simplex of edge
             h (0 disables insertion).
@@ -70,6 +73,7 @@ class RemeshSettings:
     backend: str = "qhull"
     keep_dry_wall_cells: bool = False
     remove_distance: float = 0.2
+    wall_distance: float = 0.2
     insert_factor: float = 3.0
 
     def __post_init__(self):
@@ -89,6 +93,9 @@ class RemeshSettings:
         if not (math.isfinite(self.remove_distance) and 0 <= self.remove_distance < 0.9):
             raise ValueError(f"RemeshSettings.remove_distance must be in [0, 0.9), got "
                              f"{self.remove_distance!r}")
+        if not (math.isfinite(self.wall_distance) and 0 <= self.wall_distance < 0.9):
+            raise ValueError(f"RemeshSettings.wall_distance must be in [0, 0.9), got "
+                             f"{self.wall_distance!r}")
         if not (math.isfinite(self.insert_factor) and (self.insert_factor == 0 or self.insert_factor > 1.5)):
             raise ValueError(f"RemeshSettings.insert_factor must be 0 (off) or above 1.5, got "
                              f"{self.insert_factor!r}")

@@ -384,12 +384,14 @@ def _health_decision(cloud: ParticleCloud, settings: RemeshSettings, shape):
     fluid = np.flatnonzero(cloud.kind == Kind.FLUID)
     remove = set()
     tree = scipy.spatial.cKDTree(cloud.x)
-    radius = settings.remove_distance * cloud.h.max()
-    for i, j in tree.query_pairs(radius, output_type="ndarray"):
-        limit = settings.remove_distance * min(cloud.h[i], cloud.h[j])
-        if np.linalg.norm(cloud.x[i] - cloud.x[j]) >= limit:
-            continue
+    factor = max(settings.remove_distance, settings.wall_distance)
+    for i, j in tree.query_pairs(factor * cloud.h.max(), output_type="ndarray"):
         fi, fj = cloud.kind[i] == Kind.FLUID, cloud.kind[j] == Kind.FLUID
+        if not (fi or fj):
+            continue
+        limit = (settings.remove_distance if fi and fj else settings.wall_distance)
+        if np.linalg.norm(cloud.x[i] - cloud.x[j]) >= limit * min(cloud.h[i], cloud.h[j]):
+            continue
         if fi and fj and i not in remove and j not in remove:
             remove.add(max(i, j))
         elif fi != fj:

@@ -170,6 +170,7 @@ def test_bad_time_settings_name_the_problem(kwargs, message):
     (dict(remove_distance=-0.1), "remove_distance"),
     (dict(remove_distance=1.0), "remove_distance"),
     (dict(insert_factor=1.0), "insert_factor"),
+    (dict(wall_distance=-0.5), "wall_distance"),
 ])
 def test_bad_cloud_health_settings_name_the_problem(kwargs, message):
     with pytest.raises(ValueError, match=message):
