@@ -39,6 +39,7 @@ import dolfinx
 import dolfinx.fem.petsc
 import numpy as np
 import ufl
+from mpi4py import MPI
 from petsc4py import PETSc
 
 from . import compat
@@ -123,8 +124,9 @@ class StepResult:
                  "ksp_iterations", "failure", "history", "timings")
 
     def __init__(self, converged, iterations, velocity_change, pressure_change, ksp_iterations,
-                 failure="", history=()):
+                 failure="", history=(), timings=None):
         self.failure = failure
+        self.timings = timings or {}  # seconds: assembly, solve, total
         self.history = list(history)  # (velocity change, pressure change) per iteration
         self.converged = converged
         self.iterations = iterations
@@ -144,7 +146,7 @@ class _Forms:
     __slots__ = ("v_j", "p_j", "pi_j", "dt", "rho", "mu", "g", "lumped_mass", "residual",
                  "gradient", "stabilised_laplacian", "projection_rhs", "projection_mass",
                  "projection_matrix",
-                 "plain_laplacian", "divergence", "kinetic")
+                 "plain_laplacian", "divergence")
 
     def __init__(self, comm, settings: FluidSettings, jit_options=None):
         gdim = settings.gdim
@@ -187,7 +189,6 @@ class _Forms:
         self.projection_mass = compile_(tau * ufl.inner(ones, w) * dx_tau)       # M^ lumped
         self.plain_laplacian = compile_(ufl.inner(ufl.grad(dp), ufl.grad(q)) / self.rho * dx)
         self.divergence = compile_(tau * ufl.inner(w, ufl.grad(self.p_j)) * dx_tau)  # Q^T p
-        self.kinetic = compile_(0.5 * self.rho * ufl.inner(self.v_j, self.v_j) * dx)
 
 
 def _zero(vec):
@@ -300,9 +301,9 @@ class FractionalStep:
             moving = ids[~fixed[ids]]
             x[moving] = x_n[moving] + dt * v[moving]
         step.destroy()
-        result = StepResult(converged, it, dv_rel, dp_rel, step.ksp_iterations, failure, history)
-        result.timings = dict(step.timings, total=time.perf_counter() - start)
-        return x, v, p, result
+        timings = dict(step.timings, total=time.perf_counter() - start)
+        return x, v, p, StepResult(converged, it, dv_rel, dp_rel, step.ksp_iterations,
+                                   failure, history, timings)
 
 
 class _Step:
@@ -533,8 +534,6 @@ def _node_of_dof(fem: FemMesh) -> np.ndarray:
 def _relative_change(comm, change: np.ndarray, value: np.ndarray, owned: int,
                      floor: float) -> float:
     """RMS of ``change`` over the RMS of ``value`` (at least ``floor``), owned entries only."""
-    from mpi4py import MPI
-
     sums = np.array([np.dot(change[:owned], change[:owned]),
                      np.dot(value[:owned], value[:owned]), float(owned)])
     sums = comm.allreduce(sums, op=MPI.SUM)
@@ -543,8 +542,6 @@ def _relative_change(comm, change: np.ndarray, value: np.ndarray, owned: int,
 
 
 def _mean_cell_size(comm, orientation: np.ndarray, gdim: int) -> float:
-    from mpi4py import MPI
-
     sums = comm.allreduce(np.array([np.abs(orientation).sum() / math.factorial(gdim),
                                     float(orientation.size)]), op=MPI.SUM)
     return float((sums[0] / max(sums[1], 1.0)) ** (1.0 / gdim))
@@ -563,8 +560,6 @@ def _orientation(mesh) -> np.ndarray:
 
 def _has_inverted_cells(mesh, before: np.ndarray) -> bool:
     """True when a cell turned inside out or collapsed while the nodes moved."""
-    from mpi4py import MPI
-
     after = _orientation(mesh)
     bad = bool(np.any(after * before <= 0))
     return mesh.comm.allreduce(bad, op=MPI.LOR)

@@ -2,18 +2,19 @@
 
 One step of :class:`Simulation`:
 
-1. keep the cloud healthy: merge fluid particles closer than ``remove_distance * h``,
-   remove fluid particles that close to a wall, insert particles in fluid cells grown
-   too large (state interpolated), all in :class:`~pfem_dolfinx.RemeshSettings`;
-2. alpha shape of the cloud (rank 0), dolfinx mesh of the fluid cells (all ranks);
-3. time step from Eq. (33), ``dt = courant * min_i h_i^min / |v_i|``, capped by
+1. alpha shape of the cloud (rank 0), dolfinx mesh of the fluid cells (all ranks);
+2. time step from Eq. (33), ``dt = courant * min_i h_i^min / |v_i|``, capped by
    ``dt_max``;
-4. the fractional step of Section 3.4; a step that does not converge is retried with
-   half the time step, and logged;
-5. isolated ("flying") particles move ballistically under gravity; they rejoin the
+3. the fractional step of Section 3.4; a step that does not converge is retried, first
+   with the paper's lagged projection, then with half the time step, and logged;
+4. isolated ("flying") particles move ballistically under gravity; they rejoin the
    fluid when the alpha shape takes them back. Their mass is counted while they fly,
    so the total fluid volume (mesh plus flying particles) is what is conserved;
-6. diagnostics (CSV), ParaView files and PNG snapshots, checkpoints.
+5. diagnostics (CSV), ParaView files and PNG snapshots;
+6. keep the cloud healthy, from this step's mesh: merge fluid particles closer than
+   ``remove_distance * h``, remove fluid particles closer than ``wall_distance * h``
+   to a wall, insert particles in fluid cells grown too large (state interpolated),
+   all in :class:`~pfem_dolfinx.RemeshSettings`.
 
 The cloud and the time are the whole state: a run restarted from a checkpoint continues
 exactly as the uninterrupted run on the same number of ranks.
@@ -30,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import scipy.spatial
+from mpi4py import MPI
 
 from . import io
 from .fem_mesh import create_fem_mesh
@@ -48,7 +50,8 @@ class TimeSettings:
         dt_max: largest time step [s].
         courant: factor on the time step of Eq. (33), in (0, 1].
         dt_min: a step that needs a smaller dt than this fails the run.
-        retries: how many times a non-converged step is retried with half the dt.
+        retries: how many times a non-converged step is retried (first with the lagged
+            projection, then with half the dt each time).
     """
 
     dt_max: float = 5e-3
@@ -177,15 +180,16 @@ class Simulation:
         shape = self._alpha_shape()
         fem = create_fem_mesh(self.comm, self.cloud, shape)
         remesh_time = time.perf_counter() - start
-        volume_start = self.comm.bcast(None if shape is None else _volumes(self.cloud, shape)[0])
+        volume_start = self.comm.bcast(None if shape is None else _volumes(self.cloud, shape)[0],
+                                       root=0)
         flags = self.comm.bcast(None if shape is None else (
             shape.atmospheric, shape.isolated, _nearest_distance(self.cloud, shape)), root=0)
-        free_surface, isolated, h_min = flags
+        atmospheric, isolated, h_min = flags
         dt = min(self._time_step(h_min), t_end - self.t)
 
         fixed = self.cloud.kind != Kind.FLUID
         surface = np.zeros(self.cloud.n, dtype=bool)
-        surface[free_surface] = True
+        surface[atmospheric] = True
         retries, projection = 0, None
         solver_time = {"assembly": 0.0, "solve": 0.0, "total": 0.0}
         while True:
@@ -227,7 +231,7 @@ class Simulation:
         info.removed, info.inserted = self._keep_cloud_healthy(shape)
         elapsed = time.perf_counter() - start
         phases = np.array([elapsed, remesh_time, solver_time["assembly"], solver_time["solve"]])
-        self.comm.Allreduce(_in_place(), phases, op=_max_op())
+        self.comm.Allreduce(MPI.IN_PLACE, phases, op=MPI.MAX)
         phases *= 1e3
         info.ms, info.ms_remesh, info.ms_assembly, info.ms_solve = (float(v) for v in phases)
         self._write_row(info)
@@ -267,8 +271,8 @@ class Simulation:
         volume = None
         if shape is not None:
             volume, nodal = _volumes(cloud, shape)
-            mesh_fluid = nodal > 0
-            cloud.mass[mesh_fluid & (cloud.kind == Kind.FLUID)] = rho * nodal[mesh_fluid & (cloud.kind == Kind.FLUID)]
+            in_mesh = (nodal > 0) & (cloud.kind == Kind.FLUID)
+            cloud.mass[in_mesh] = rho * nodal[in_mesh]
         volume = self.comm.bcast(volume, root=0)
         mass = self.comm.bcast(cloud.mass, root=0)
         cloud.mass[:] = mass
@@ -336,18 +340,6 @@ class Simulation:
 
 
 # -- helpers -------------------------------------------------------------------------------
-def _max_op():
-    from mpi4py import MPI
-
-    return MPI.MAX
-
-
-def _in_place():
-    from mpi4py import MPI
-
-    return MPI.IN_PLACE
-
-
 def _volumes(cloud: ParticleCloud, shape) -> tuple[float, np.ndarray]:
     """Mesh volume and each particle's share of it (a (d+1)-th of its cells)."""
     measure = circumradius_and_measure(cloud.x, shape.cells)[1]
