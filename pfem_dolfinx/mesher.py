@@ -210,8 +210,7 @@ def delaunay(x: np.ndarray, backend: str = "qhull") -> tuple[np.ndarray, np.ndar
             raise ValueError(f"Delaunay triangulation failed (degenerate point set): {err}") from None
         simplices = tri.simplices.astype(np.int64)
         neighbors = tri.neighbors.astype(np.int64)
-    used = np.zeros(x.shape[0], dtype=bool)
-    used[simplices.ravel()] = True
+    used = _mask(x.shape[0], simplices)
     if not used.all():
         _report_duplicates(x, np.flatnonzero(~used))
     return simplices, neighbors
@@ -246,6 +245,13 @@ def circumradius_and_measure(x: np.ndarray, simplices: np.ndarray) -> tuple[np.n
         measure = np.abs(det) / 6.0
     radius[~np.isfinite(radius)] = np.inf
     return radius, measure
+
+
+def _mask(n: int, indices: np.ndarray) -> np.ndarray:
+    """Boolean mask of length n, True at every index in ``indices`` (any shape)."""
+    mask = np.zeros(n, dtype=bool)
+    mask[np.asarray(indices).ravel()] = True
+    return mask
 
 
 def _open_facets(neighbors: np.ndarray, fluid_cell: np.ndarray) -> np.ndarray:
@@ -289,10 +295,11 @@ def filter_simplices(cloud: ParticleCloud, simplices: np.ndarray, neighbors: np.
     radius, measure = circumradius_and_measure(cloud.x, simplices)
     kind = cloud.kind[simplices]
     fluid_node = kind == Kind.FLUID
+    solid_nodes = (~fluid_node).sum(axis=1)
     # A cell of a wall facet and one fluid node is the fluid-wall contact (Section
-    # 6.1); with the fluid's alpha it forms when the particle is still 2.7 h from the
-    # wall, and the gap it bridges is volume gained at once.
-    alpha = np.where((~fluid_node).sum(axis=1) >= gdim, settings.contact_alpha, settings.alpha)
+    # 6.1); with alpha = 1.4 it forms while the particle is still 2.7 h from the wall,
+    # which is why its alpha is a setting of its own.
+    alpha = np.where(solid_nodes >= gdim, settings.contact_alpha, settings.alpha)
     keep = (radius < alpha * h_mean) & (measure > settings.min_measure * h_mean**gdim)
 
     has_fluid = fluid_node.any(axis=1)
@@ -308,10 +315,8 @@ def filter_simplices(cloud: ParticleCloud, simplices: np.ndarray, neighbors: np.
         # wedge of air, not water: its weight has no pressure to carry it and the water
         # climbs the wall there. Cells of a wall facet below or beside the node are the
         # fluid-wall contact of Section 6.1 and stay.
-        on_surface = np.zeros(cloud.n, dtype=bool)
-        on_surface[_facets_where(simplices, open_facet).ravel()] = True
-        wall_nodes = (~fluid_node).sum(axis=1)
-        lone = (wall_nodes == gdim) & fluid_cell
+        on_surface = _mask(cloud.n, _facets_where(simplices, open_facet))
+        lone = (solid_nodes == gdim) & fluid_cell
         lone &= ~(fluid_node & ~on_surface[simplices]).any(axis=1)
         if lone.any():
             rows = np.flatnonzero(lone)
@@ -328,16 +333,13 @@ def filter_simplices(cloud: ParticleCloud, simplices: np.ndarray, neighbors: np.
 
     solid_facet = (cloud.kind[boundary_facets] != Kind.FLUID).all(axis=1)
     free_surface_facets = boundary_facets[~solid_facet]
-    on_boundary = np.zeros(cloud.n, dtype=bool)
-    on_boundary[boundary_facets.ravel()] = True
-    in_mesh = np.zeros(cloud.n, dtype=bool)
-    in_mesh[cells.ravel()] = True
+    on_boundary = _mask(cloud.n, boundary_facets)
+    in_mesh = _mask(cloud.n, cells)
     is_fluid = cloud.kind == Kind.FLUID
     free_surface = np.flatnonzero(on_boundary & is_fluid)
     isolated = np.flatnonzero(is_fluid & ~in_mesh)
     interior_fluid = is_fluid & ~on_boundary
-    supported = np.zeros(cloud.n, dtype=bool)
-    supported[cells[interior_fluid[cells].any(axis=1)].ravel()] = True
+    supported = _mask(cloud.n, cells[interior_fluid[cells].any(axis=1)])
     unsupported = np.flatnonzero(in_mesh & ~is_fluid & ~supported)
     atmospheric = np.union1d(free_surface, unsupported)
     return AlphaShape(cells, boundary_facets, free_surface_facets, free_surface,
