@@ -65,6 +65,16 @@ class RemeshSettings:
         insert_factor: a particle is inserted at the centroid of an all-fluid cell whose
             measure exceeds ``insert_factor`` times that of the regular simplex of edge
             h (0 disables insertion).
+        volume_recovery: before every solve, move the fluid free-surface particles
+            along their normals so that the mesh measure is the initial fluid volume
+            minus the flying particles' (:mod:`pfem_dolfinx.volume`). The alpha shape
+            makes volume from nothing wherever water advances over a dry wall (the
+            cells between the first fluid row and the wall row, one spacing apart) or
+            falls towards one (the last gap is bridged in one step): +4 % in the dam
+            break at a/38 without it. A no-op when the volume is right.
+        volume_recovery_offset: the largest move of a particle per step in the
+            recovery, as a fraction of its h, so a large event is given back over
+            several steps instead of inverting cells.
     """
 
     alpha: float = 1.4
@@ -75,6 +85,8 @@ class RemeshSettings:
     remove_distance: float = 0.2
     wall_distance: float = 0.2
     insert_factor: float = 3.0
+    volume_recovery: bool = True
+    volume_recovery_offset: float = 0.1
 
     def __post_init__(self):
         if not (isinstance(self.alpha, (int, float)) and math.isfinite(self.alpha) and self.alpha > 0):
@@ -99,6 +111,13 @@ class RemeshSettings:
         if not (math.isfinite(self.insert_factor) and (self.insert_factor == 0 or self.insert_factor > 1.5)):
             raise ValueError(f"RemeshSettings.insert_factor must be 0 (off) or above 1.5, got "
                              f"{self.insert_factor!r}")
+        if not isinstance(self.volume_recovery, bool):
+            raise ValueError(f"RemeshSettings.volume_recovery must be True or False, got "
+                             f"{self.volume_recovery!r}")
+        if not (isinstance(self.volume_recovery_offset, (int, float))
+                and 0 < self.volume_recovery_offset <= 0.5):
+            raise ValueError(f"RemeshSettings.volume_recovery_offset must be in (0, 0.5], got "
+                             f"{self.volume_recovery_offset!r}")
         if self.backend not in _BACKENDS:
             raise ValueError(f"RemeshSettings.backend must be one of {_BACKENDS}, got {self.backend!r}")
         if self.backend == "triangle" and _triangle_module() is None:

@@ -2,7 +2,12 @@
 
 One step of :class:`Simulation`:
 
-1. alpha shape of the cloud (rank 0), dolfinx mesh of the fluid cells (all ranks);
+1. alpha shape of the cloud (rank 0); volume recovery (rank 0, the positions
+   broadcast): the fluid free-surface particles move along their normals so that the
+   mesh measure is the initial volume minus the flying particles', at most
+   ``volume_recovery_offset * h`` per step (the alpha shape makes volume from nothing
+   where water advances over a dry wall; see :mod:`pfem_dolfinx.volume`); then the
+   dolfinx mesh of the fluid cells (all ranks);
 2. time step from Eq. (33), ``dt = courant * min_i h_i^min / |v_i|``, capped by
    ``dt_max``;
 3. the fractional step of Section 3.4; a step that does not converge is retried, first
@@ -38,6 +43,7 @@ from .fem_mesh import create_fem_mesh
 from .fluid import FluidSettings, FractionalStep
 from .mesher import RemeshSettings, alpha_shape, circumradius_and_measure
 from .particles import Kind, ParticleCloud
+from .volume import recover_volume
 
 __all__ = ["TimeSettings", "Simulation", "StepInfo"]
 
@@ -71,11 +77,18 @@ class TimeSettings:
 
 
 class StepInfo:
-    """What one step did, as written to the diagnostics CSV."""
+    """What one step did, as written to the diagnostics CSV.
+
+    ``volume`` and ``total_volume`` are measured after the solve (mesh, and mesh plus
+    flying particles): the honest measure, the drift shows there. ``volume_remesh`` is
+    the change of the mesh volume from the end of the last step to the start of the
+    solve (new cells, merged and inserted particles, and the volume recovery);
+    ``volume_recovered`` the part of it the volume recovery made.
+    """
 
     __slots__ = ("step", "t", "dt", "iterations", "retries", "particles", "fluid_particles",
                  "isolated", "removed", "inserted", "escaped", "volume", "total_volume",
-                 "volume_solve", "volume_remesh", "kinetic", "potential", "p_max", "ms",
+                 "volume_solve", "volume_remesh", "volume_recovered", "kinetic", "potential", "p_max", "ms",
                  "ms_remesh", "ms_assembly", "ms_solve", "extra")
 
     def row(self) -> dict:
@@ -178,6 +191,7 @@ class Simulation:
         """One PFEM step; returns its :class:`StepInfo`."""
         start = time.perf_counter()
         shape = self._alpha_shape()
+        recovered = self._recover_volume(shape)
         fem = create_fem_mesh(self.comm, self.cloud, shape)
         remesh_time = time.perf_counter() - start
         volume_start = self.comm.bcast(None if shape is None else _volumes(self.cloud, shape)[0],
@@ -221,6 +235,7 @@ class Simulation:
         self.step_count += 1
 
         info = self._diagnostics(shape, isolated, dt, result, retries)
+        info.volume_recovered = recovered
         # Where the volume went: the solve (same cells, moved nodes) or the remesh
         # (new cells, and particles merged or inserted) since the last step ended.
         info.volume_solve = info.volume - volume_start
@@ -252,6 +267,26 @@ class Simulation:
         self.cloud.v[isolated] += dt * g
         self.cloud.x[isolated] += dt * self.cloud.v[isolated]
         self.cloud.p[isolated] = 0.0
+
+    def _recover_volume(self, shape) -> float:
+        """Move the free surface to the target volume (rank 0); the signed volume moved.
+
+        The target is the initial fluid volume minus what flies: the cells of this
+        step's shape should hold the rest. Rank 0 decides and broadcasts the moved
+        positions, so every rank's cloud stays identical (as for the cloud's health).
+        """
+        if not self.remesh.volume_recovery:
+            return 0.0
+        decision = None
+        if shape is not None:
+            target = self.volume0 - self._flying_volume(shape.isolated)
+            x, recovery = recover_volume(self.cloud, shape, target,
+                                         self.remesh.volume_recovery_offset)
+            moved = np.flatnonzero((x != self.cloud.x).any(axis=1))
+            decision = (moved, x[moved], recovery.moved)
+        moved, positions, volume = self.comm.bcast(decision, root=0)
+        self.cloud.x[moved] = positions
+        return float(volume)
 
     # -- cloud health ---------------------------------------------------------------------
     def _keep_cloud_healthy(self, shape) -> tuple[int, int]:

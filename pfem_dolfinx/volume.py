@@ -1,0 +1,255 @@
+"""Volume recovery: give back to the free surface the volume the remesh made or lost.
+
+The alpha shape (Section 5 of Oñate et al. 2008) does not conserve volume: fluid
+particles start one spacing h away from the wall particles, and every time water
+advances over a dry wall, the cells between the first fluid row and the wall row join
+the fluid, a layer about h thick made from nothing; when water falls towards a wall the
+alpha shape bridges the last gap (up to 2.7 h for alpha = 1.4) in one step. The solve
+cannot give that volume back: the velocity is (nearly) divergence free.
+
+The counter-measure used by the method's own group (Kratos PfemApplication) is to move
+the free surface along its normal by ``offset = (target - current) / area`` a few times
+until the mesh measure matches the target. This module writes that idea on our alpha
+shape: the cells stay the same, only the fluid free-surface particles move, walls never
+do. Pure numpy, no MPI: the caller runs it on one rank and broadcasts the positions.
+
+The measure of a mesh depends on a node only through the boundary facets at that node:
+``dV/dx_i = sum_f |f|/d n_f`` over the boundary facets f at i (n_f the outward unit
+normal). That is the area-weighted normal of :func:`free_surface_normals`, so a move of
+``delta_i`` along the unit normal changes the volume by ``sum_i delta_i |g_i|`` to first
+order; a few iterations take care of the curvature.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .mesher import circumradius_and_measure
+from .particles import Kind, ParticleCloud
+
+__all__ = ["free_surface_normals", "signed_measure", "recover_volume", "Recovery"]
+
+
+# -- geometry --------------------------------------------------------------------------------
+def signed_measure(x: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """Signed area (volume) of every simplex: its sign is its orientation."""
+    p0 = x[cells[:, 0]]
+    edges = [x[cells[:, k]] - p0 for k in range(1, cells.shape[1])]
+    if x.shape[1] == 2:
+        a, b = edges
+        return 0.5 * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
+    a, b, c = edges
+    return (a * np.cross(b, c)).sum(axis=1) / 6.0
+
+
+def _facet_normals(x: np.ndarray, facets: np.ndarray) -> np.ndarray:
+    """Normal of every facet with length equal to the facet's measure (unoriented)."""
+    if x.shape[1] == 2:
+        t = x[facets[:, 1]] - x[facets[:, 0]]
+        return np.stack([t[:, 1], -t[:, 0]], axis=1)
+    a = x[facets[:, 1]] - x[facets[:, 0]]
+    b = x[facets[:, 2]] - x[facets[:, 0]]
+    return 0.5 * np.cross(a, b)
+
+
+def _row_keys(rows: np.ndarray) -> np.ndarray:
+    """One hashable (void) key per row of sorted indices, for exact row matching."""
+    rows = np.ascontiguousarray(np.sort(rows, axis=1).astype(np.int64))
+    return rows.view(np.dtype((np.void, rows.dtype.itemsize * rows.shape[1]))).ravel()
+
+
+def _opposite_vertices(facets: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """The vertex of the cell owning each boundary facet that is not on the facet.
+
+    A boundary facet belongs to exactly one cell of the mesh (that is what makes it a
+    boundary facet), so matching the facet against the facets of every cell finds its
+    owner. The facet arrays of the alpha shape do not keep their owner, nor a
+    consistent orientation, so this is how the outward side is found.
+    """
+    nv = cells.shape[1]
+    cell_facets = np.concatenate([np.delete(cells, k, axis=1) for k in range(nv)])
+    opposite = np.concatenate([cells[:, k] for k in range(nv)])
+    keys = _row_keys(cell_facets)
+    order = np.argsort(keys, kind="stable")
+    wanted = _row_keys(facets)
+    where = np.searchsorted(keys[order], wanted)
+    where = np.minimum(where, len(order) - 1)
+    found = keys[order][where] == wanted
+    if not found.all():
+        raise ValueError(f"{int((~found).sum())} free-surface facet(s) belong to no cell")
+    return opposite[order[where]]
+
+
+def free_surface_normals(x: np.ndarray, free_surface_facets: np.ndarray,
+                         cells: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Area-weighted outward unit normals at the nodes of the free-surface facets.
+
+    Args:
+        x: ``(n, gdim)`` particle positions (gdim 2 or 3).
+        free_surface_facets: ``(nf, gdim)`` boundary facets (``AlphaShape``), any
+            vertex order.
+        cells: ``(nc, gdim+1)`` the mesh cells, to tell the outward side of each facet.
+
+    Returns:
+        ``(nodes, normals, weights)``: the nodes of the facets (sorted), their unit
+        normals ``(len(nodes), gdim)`` and ``weights = |sum_f |f|/gdim n_f|``, the
+        derivative of the mesh measure for a unit move of the node along its normal.
+        A node whose facet normals cancel (a needle tip) gets weight 0 and normal 0.
+    """
+    facets = np.asarray(free_surface_facets, dtype=np.int64)
+    if facets.size == 0:
+        gdim = x.shape[1]
+        return (np.empty(0, dtype=np.int64), np.empty((0, gdim)), np.empty(0))
+    return _node_normals(x, facets, _opposite_vertices(facets, np.asarray(cells, dtype=np.int64)))
+
+
+def _node_normals(x, facets, opposite):
+    """:func:`free_surface_normals` with the owners' opposite vertices already found
+    (they do not change while the nodes move, the cells staying the same)."""
+    gdim = x.shape[1]
+    normal = _facet_normals(x, facets)
+    # Outward: away from the vertex of the owning cell that is not on the facet.
+    inward = x[opposite] - x[facets[:, 0]]
+    normal *= np.where((normal * inward).sum(axis=1) > 0, -1.0, 1.0)[:, None]
+    nodes, local = np.unique(facets.ravel(), return_inverse=True)
+    gradient = np.zeros((nodes.size, gdim))
+    share = np.repeat(normal / gdim, gdim, axis=0)     # each vertex of a facet gets 1/gdim
+    for k in range(gdim):
+        gradient[:, k] = np.bincount(local, share[:, k], minlength=nodes.size)
+    weight = np.linalg.norm(gradient, axis=1)
+    scale = np.where(weight > 0, 1.0 / np.where(weight > 0, weight, 1.0), 0.0)
+    return nodes, gradient * scale[:, None], weight
+
+
+# -- the recovery ------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Recovery:
+    """What one call of :func:`recover_volume` did.
+
+    Attributes:
+        moved: the signed volume the move added to the mesh (negative: removed).
+        before: the mesh measure before, ``after``: after the move.
+        offset: the largest displacement of a particle, as a fraction of its h.
+        iterations: moves made.
+        capped: the offset limit stopped the recovery short of the target.
+        frozen: particles left in place because moving them would squeeze a cell.
+    """
+
+    moved: float = 0.0
+    before: float = 0.0
+    after: float = 0.0
+    offset: float = 0.0
+    iterations: int = 0
+    capped: bool = False
+    frozen: int = 0
+
+
+def _squeezed(x_new: np.ndarray, cells: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Cells that the move inverted or squeezed below half their measure.
+
+    Half, not zero: a cell flattened in one move would ruin the conditioning of the
+    solve that follows (the alpha shape drops flat cells for the same reason), and a
+    cell that loses half its measure to a 0.1 h move was a sliver already.
+    """
+    return signed_measure(x_new, cells) * np.sign(reference) < 0.5 * np.abs(reference)
+
+
+def recover_volume(cloud: ParticleCloud, shape, target: float, max_offset: float = 0.1,
+                   iterations: int = 3, tolerance: float = 1e-12):
+    """Move the fluid free-surface particles along their normals to a target measure.
+
+    The cells of ``shape`` stay as they are; the fluid particles on the free surface
+    move by ``s * h_i`` along their outward normal, s the same for all, so that the
+    measure of the cells becomes ``target``. Walls, bodies and particles in no cell never
+    move. The offset is limited to ``max_offset * h`` per call: a large event (the alpha
+    shape bridging a gap) is given back over several steps instead of inverting cells.
+    A particle whose move would invert or squeeze one of its cells stays in place.
+
+    Args:
+        cloud: the particles (not modified).
+        shape: the ``AlphaShape`` of ``cloud``.
+        target: the measure (area in 2-D, volume in 3-D) the cells should have.
+        max_offset: the largest move of a particle per call, as a fraction of its h.
+        iterations: moves at most (the first is exact to first order; the others
+            correct for the curvature and the particles frozen on the way).
+        tolerance: relative volume error below which nothing moves (water at rest
+            must not be disturbed by round-off).
+
+    Returns:
+        ``(x, recovery)``: the new positions (a copy of ``cloud.x``) and a
+        :class:`Recovery`.
+    """
+    x = cloud.x.copy()
+    cells = shape.cells
+    facets = np.asarray(shape.free_surface_facets, dtype=np.int64)
+    if cells.size == 0 or facets.size == 0:
+        return x, Recovery()
+    reference = signed_measure(x, cells)
+    before = volume = float(circumradius_and_measure(x, cells)[1].sum())
+    if abs(target - volume) <= tolerance * abs(target):
+        return x, Recovery(before=before, after=before)
+    opposite = _opposite_vertices(facets, cells)
+    movable = np.zeros(cloud.n, dtype=bool)
+    movable[shape.free_surface] = True
+    movable &= (cloud.kind == Kind.FLUID) & shape.in_mesh
+    frozen = np.zeros(cloud.n, dtype=bool)
+    used, moves = 0.0, 0
+    for _ in range(iterations):
+        error = target - volume
+        if abs(error) <= tolerance * abs(target) or used >= max_offset:
+            break
+        nodes, normals, weight = _node_normals(x, facets, opposite)
+        step = _limited_step(cloud, nodes, normals, weight, movable & ~frozen, error,
+                             max_offset - used)
+        if step is None:
+            break
+        s, keep, n_keep = step
+        trial, s, newly_frozen = _move_without_squeezing(x, cloud, cells, reference, s,
+                                                        keep, n_keep)
+        frozen[newly_frozen] = True
+        if s == 0.0:
+            break
+        x, used, moves = trial, used + abs(s), moves + 1
+        volume = float(circumradius_and_measure(x, cells)[1].sum())
+    capped = used >= max_offset * (1 - 1e-12) and abs(target - volume) > tolerance * abs(target)
+    return x, Recovery(moved=volume - before, before=before, after=volume, offset=used,
+                       iterations=moves, capped=capped, frozen=int(frozen.sum()))
+
+
+def _limited_step(cloud, nodes, normals, weight, allowed, error, budget):
+    """The common move s (in units of h) that makes up ``error`` to first order, capped."""
+    pick = allowed[nodes] & (weight > 0)
+    if not pick.any():
+        return None
+    keep, n_keep = nodes[pick], normals[pick]
+    rate = float((weight[pick] * cloud.h[keep]).sum())   # dV/ds for moves of s * h_i
+    if rate <= 0:
+        return None
+    s = float(np.clip(error / rate, -budget, budget))
+    return s, keep, n_keep
+
+
+def _move_without_squeezing(x, cloud, cells, reference, s, keep, n_keep, rounds=4):
+    """Move ``keep`` by ``s h`` along ``n_keep``, leaving out the particles of cells the
+    move would squeeze; returns the positions, the move made and the frozen particles.
+
+    Freezing only the offending particles (not scaling the whole move) keeps one sliver
+    at a splash from stopping the recovery everywhere else. The caller's next iteration
+    redistributes what the frozen particles did not move.
+    """
+    active = np.ones(keep.size, dtype=bool)
+    frozen = np.empty(0, dtype=np.int64)
+    for _ in range(rounds):
+        trial = x.copy()
+        trial[keep[active]] += s * cloud.h[keep[active], None] * n_keep[active]
+        bad = _squeezed(trial, cells, reference)
+        if not bad.any():
+            return trial, s, frozen
+        culprits = np.intersect1d(cells[bad].ravel(), keep[active])
+        frozen = np.union1d(frozen, culprits)
+        active &= ~np.isin(keep, culprits)
+        if not active.any():
+            break
+    return x, 0.0, frozen
