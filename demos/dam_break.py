@@ -147,6 +147,8 @@ def main(argv=None):
     parser.add_argument("--checkpoint", type=Path, default=None,
                         help="write a checkpoint here every 100 steps; restart from it if it exists")
     parser.add_argument("--ci", action="store_true", help="coarse and short, for CI")
+    parser.add_argument("--no-volume-recovery", action="store_true",
+                        help="leave the free surface where the alpha shape puts it")
     args = parser.parse_args(argv)
     if args.ci:
         args.resolution, args.t_end = 10, 0.06
@@ -155,7 +157,8 @@ def main(argv=None):
     a, h = args.a, args.a / args.resolution
     sim = Simulation(comm, make_cloud(a, h, args.length),
                      FluidSettings(rho=1000.0, mu=1e-3, gravity=(0.0, -G)),
-                     RemeshSettings(alpha=1.4, backend="auto"),
+                     RemeshSettings(alpha=1.4, backend="auto",
+                                    volume_recovery=not args.no_volume_recovery),
                      TimeSettings(dt_max=args.dt_max, courant=1.0),
                      extractors=[front_and_column(a, h)])
     if args.checkpoint and args.checkpoint.exists():

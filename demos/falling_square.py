@@ -107,18 +107,18 @@ def tag(h: float) -> str:
 
 
 # +
-def make_simulation(comm, h: float) -> Simulation:
+def make_simulation(comm, h: float, volume_recovery: bool = True) -> Simulation:
     return Simulation(comm, make_cloud(h),
                       FluidSettings(rho=1000.0, mu=1e-3, gravity=(0.0, -G)),
-                      RemeshSettings(alpha=1.4, backend="auto"),
+                      RemeshSettings(alpha=1.4, backend="auto", volume_recovery=volume_recovery),
                       TimeSettings(dt_max=5e-3, courant=1.0))
 
 
 def simulate(comm, h: float, t_end: float, out: Path, max_steps=None, vtk_every=None,
-             png_every=None, log=print) -> tuple[Simulation, str]:
+             png_every=None, log=print, volume_recovery=True) -> tuple[Simulation, str]:
     """Run one element size; returns the simulation and why it stopped early ('' if not)."""
     scale = max(1, round(0.05 / h))
-    sim = make_simulation(comm, h)
+    sim = make_simulation(comm, h, volume_recovery)
     sim.output(out, every=vtk_every or 10 * scale, png_every=png_every or 40 * scale,
                name=f"falling_square_{tag(h)}")
     if comm.rank == 0:
@@ -212,13 +212,16 @@ def main(argv=None):
     parser.add_argument("--t-end", type=float, default=1.5, help="end time [s]")
     parser.add_argument("--out", type=Path, default=Path("output/falling_square"))
     parser.add_argument("--ci", action="store_true", help="coarse and short, for CI")
+    parser.add_argument("--no-volume-recovery", action="store_true",
+                        help="leave the free surface where the alpha shape puts it")
     args = parser.parse_args(argv)
     comm = MPI.COMM_WORLD
     steps = vtk_every = png_every = None
     if args.ci:
         args.sizes, args.t_end, steps, vtk_every, png_every = [0.05], 0.05, 10, 5, 5
 
-    runs = {h: simulate(comm, h, args.t_end, args.out, steps, vtk_every, png_every)
+    runs = {h: simulate(comm, h, args.t_end, args.out, steps, vtk_every, png_every,
+                        volume_recovery=not args.no_volume_recovery)
             for h in args.sizes}
     if comm.rank == 0:
         plot_volume(args.out / "volume.png", runs)

@@ -31,12 +31,12 @@ def load_demo():
     return module
 
 
-def run(demo, resolution: float, t_end: float, out: Path):
+def run(demo, resolution: float, t_end: float, out: Path, extra=()):
     """The demo at h = a/resolution; returns (simulation or None, wall seconds, failure)."""
     start = time.perf_counter()
     try:
         sim = demo.main(["--a", str(A), "--resolution", f"{resolution:g}",
-                         "--t-end", f"{t_end:g}", "--out", str(out)])
+                         "--t-end", f"{t_end:g}", "--out", str(out), *extra])
         failure = ""
     except RuntimeError as err:   # a step that did not converge, raised on every rank
         sim, failure = None, str(err)
@@ -85,12 +85,15 @@ def main(argv=None):
     parser.add_argument("--fine", action="store_true", help="also run h = a/77 (long)")
     parser.add_argument("--t-end", type=float, default=0.4, help="end time [s]")
     parser.add_argument("--out", type=Path, default=Path("output/validation/dam_break"))
+    parser.add_argument("--no-volume-recovery", action="store_true",
+                        help="leave the free surface where the alpha shape puts it")
     args = parser.parse_args(argv)
+    extra = ["--no-volume-recovery"] if args.no_volume_recovery else []
 
     demo = load_demo()
     comm = MPI.COMM_WORLD
     resolutions = [38, 77] if args.fine else [38]
-    results = {r: run(demo, r, args.t_end, args.out / f"a{r}") for r in resolutions}
+    results = {r: run(demo, r, args.t_end, args.out / f"a{r}", extra) for r in resolutions}
     if comm.rank == 0:
         print("\ndam break against Martin & Moyce (1952):")
         for r, result in results.items():

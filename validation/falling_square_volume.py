@@ -92,10 +92,13 @@ def main(argv=None):
     parser.add_argument("--sizes", type=float, nargs="+", default=list(demo.SIZES))
     parser.add_argument("--t-end", type=float, default=1.5, help="end time [s]")
     parser.add_argument("--out", type=Path, default=Path("output/validation/falling_square"))
+    parser.add_argument("--no-volume-recovery", action="store_true",
+                        help="leave the free surface where the alpha shape puts it")
     args = parser.parse_args(argv)
 
     comm = MPI.COMM_WORLD
-    runs = {h: demo.simulate(comm, h, args.t_end, args.out) for h in args.sizes}
+    runs = {h: demo.simulate(comm, h, args.t_end, args.out,
+                             volume_recovery=not args.no_volume_recovery) for h in args.sizes}
     if comm.rank == 0:
         print("\nfalling square, alpha = 1.4, V = fluid mesh + flying particles:")
         for h, (sim, failure) in runs.items():
