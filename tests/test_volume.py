@@ -1,0 +1,146 @@
+"""Volume recovery: free-surface normals, the move to a target measure, the dam break."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, alpha_shape, geometry
+from pfem_dolfinx.fluid import FluidSettings
+from pfem_dolfinx.mesher import circumradius_and_measure
+from pfem_dolfinx.simulation import Simulation, TimeSettings
+from pfem_dolfinx.volume import free_surface_normals, recover_volume, signed_measure
+
+
+def _measure(x, cells):
+    return circumradius_and_measure(x, cells)[1].sum()
+
+
+def _disk(h=0.05, radius=0.5):
+    lattice = geometry.box([-radius, -radius], [radius, radius], h, jitter=0.1, seed=2)
+    inside = np.linalg.norm(lattice.x, axis=1) <= radius
+    return ParticleCloud(lattice.x[inside], h)
+
+
+@pytest.mark.parametrize("cloud", [
+    geometry.box([0, 0], [1, 1], 0.05, jitter=0.1, seed=1),
+    geometry.box([0, 0, 0], [1, 1, 1], 0.1, jitter=0.05, seed=1),
+    _disk(),
+], ids=["square", "cube", "disk"])
+def test_normals_are_unit_and_point_outward(cloud):
+    shape = alpha_shape(cloud)
+    nodes, normals, weight = free_surface_normals(cloud.x, shape.free_surface_facets, shape.cells)
+    centre = cloud.x.mean(axis=0)
+    assert set(nodes.tolist()) == set(shape.free_surface.tolist())
+    assert np.allclose(np.linalg.norm(normals, axis=1), 1.0)
+    assert ((cloud.x[nodes] - centre) * normals).sum(axis=1).min() > 0
+
+
+def test_disk_normals_are_radial():
+    cloud = _disk()
+    shape = alpha_shape(cloud)
+    nodes, normals, weight = free_surface_normals(cloud.x, shape.free_surface_facets, shape.cells)
+    radial = cloud.x[nodes] / np.linalg.norm(cloud.x[nodes], axis=1)[:, None]
+    assert (normals * radial).sum(axis=1).mean() > 0.97
+    assert weight.sum() == pytest.approx(np.pi, rel=0.05)
+
+
+def test_weights_are_the_derivative_of_the_measure():
+    cloud = geometry.box([0, 0], [1, 1], 0.05, jitter=0.1, seed=4)
+    shape = alpha_shape(cloud)
+    nodes, normals, weight = free_surface_normals(cloud.x, shape.free_surface_facets, shape.cells)
+    eps = 1e-7
+    moved = cloud.x.copy()
+    moved[nodes] += eps * normals
+    slope = (_measure(moved, shape.cells) - _measure(cloud.x, shape.cells)) / eps
+    assert slope == pytest.approx(weight.sum(), rel=1e-5)
+
+
+def _pool(h=0.05, jitter=0.1):
+    """A jittered box of water in a tank of wall particles."""
+    fluid = geometry.box([h, h], [0.6, 0.4], h, jitter=jitter, seed=5)
+    walls = geometry.tank([0.6 + h, 0.6], h, layers=2)
+    return ParticleCloud.concatenate([fluid, walls])
+
+
+@pytest.mark.parametrize("change", [-0.02, 0.01])
+def test_recover_volume_reaches_the_target_and_never_moves_walls(change):
+    cloud = _pool()
+    shape = alpha_shape(cloud, RemeshSettings())
+    before = _measure(cloud.x, shape.cells)
+    target = (1 + change) * before
+    x, recovery = recover_volume(cloud, shape, target, max_offset=0.5)
+    assert _measure(x, shape.cells) == pytest.approx(target, rel=1e-6)
+    assert recovery.moved == pytest.approx(target - before, rel=1e-5)
+    assert not recovery.capped
+    moved = np.flatnonzero((x != cloud.x).any(axis=1))
+    assert moved.size > 0
+    assert (cloud.kind[moved] == Kind.FLUID).all()
+    assert set(moved.tolist()) <= set(shape.free_surface.tolist())
+    # No cell inverted.
+    assert (np.sign(signed_measure(x, shape.cells)) == np.sign(signed_measure(cloud.x, shape.cells))).all()
+
+
+def test_recover_volume_respects_the_offset_cap():
+    cloud = _pool()
+    shape = alpha_shape(cloud, RemeshSettings())
+    before = _measure(cloud.x, shape.cells)
+    x, recovery = recover_volume(cloud, shape, 0.8 * before, max_offset=0.1)
+    step = np.linalg.norm(x - cloud.x, axis=1) / cloud.h
+    assert step.max() <= 0.1 + 1e-12
+    assert recovery.capped and recovery.offset == pytest.approx(0.1)
+    # It went the right way, as far as the cap let it: about 0.1 h times the free surface.
+    assert 0.5 * 0.1 * 0.05 * 0.6 < before - _measure(x, shape.cells) < 0.1 * 0.05 * 1.5
+
+
+def test_recover_volume_is_a_no_op_when_the_volume_is_right():
+    cloud = _pool()
+    shape = alpha_shape(cloud, RemeshSettings())
+    x, recovery = recover_volume(cloud, shape, _measure(cloud.x, shape.cells))
+    assert np.array_equal(x, cloud.x) and recovery.moved == 0.0 and recovery.iterations == 0
+
+
+def test_particles_not_in_the_mesh_never_move():
+    h = 0.05
+    drop = ParticleCloud([[0.3, 0.55]], h)
+    cloud = ParticleCloud.concatenate([_pool(h), drop])
+    shape = alpha_shape(cloud, RemeshSettings())
+    assert cloud.n - 1 in shape.isolated
+    x, _ = recover_volume(cloud, shape, 0.99 * _measure(cloud.x, shape.cells))
+    assert np.array_equal(x[-1], cloud.x[-1])
+
+
+def test_bad_volume_recovery_settings_name_the_problem():
+    with pytest.raises(ValueError, match="volume_recovery_offset"):
+        RemeshSettings(volume_recovery_offset=0.0)
+    with pytest.raises(ValueError, match="volume_recovery must be"):
+        RemeshSettings(volume_recovery="yes")
+
+
+def _dam_break(comm, recovery: bool, steps: int = 40):
+    """The demo's dam break, coarse (h = a/10) and short."""
+    path = Path(__file__).parents[1] / "demos" / "dam_break.py"
+    spec = importlib.util.spec_from_file_location("dam_break_demo", path)
+    demo = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(demo)
+    a = 0.146
+    cloud = demo.make_cloud(a, a / 10)
+    sim = Simulation(comm, cloud, FluidSettings(rho=1000.0, mu=1e-3, gravity=(0.0, -9.81)),
+                     RemeshSettings(alpha=1.4, volume_recovery=recovery),
+                     TimeSettings(dt_max=5e-3, courant=1.0))
+    sim.run(np.inf, max_steps=steps, progress_every=0)
+    drift = max(abs(r["total_volume"] / sim.volume0 - 1) for r in sim.history)
+    return sim, cloud, drift
+
+
+def test_dam_break_keeps_its_volume_with_recovery_and_not_without(comm):
+    sim, start, drift_with = _dam_break(comm, True)
+    _, _, drift_without = _dam_break(comm, False)
+    assert drift_with < 5e-3
+    assert drift_without > 2e-2
+    # The alpha shape gains volume at the front: the recovery takes it back.
+    assert sum(r["volume_recovered"] for r in sim.history) < -1e-2 * sim.volume0
+    walls = start.kind == Kind.WALL
+    assert np.array_equal(sim.cloud.x[sim.cloud.kind == Kind.WALL], start.x[walls])
+    assert all(r["retries"] == 0 for r in sim.history)
