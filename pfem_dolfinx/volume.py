@@ -157,7 +157,7 @@ def _squeezed(x_new: np.ndarray, cells: np.ndarray, reference: np.ndarray) -> np
 
 
 def recover_volume(cloud: ParticleCloud, shape, target: float, max_offset: float = 0.1,
-                   iterations: int = 3, tolerance: float = 1e-12):
+                   iterations: int = 3, dead_band: float = 1.5, tolerance: float = 1e-12):
     """Move the fluid free-surface particles along their normals to a target measure.
 
     The cells of ``shape`` stay as they are; the fluid particles on the free surface
@@ -174,8 +174,14 @@ def recover_volume(cloud: ParticleCloud, shape, target: float, max_offset: float
         max_offset: the largest move of a particle per call, as a fraction of its h.
         iterations: moves at most (the first is exact to first order; the others
             correct for the curvature and the particles frozen on the way).
-        tolerance: relative volume error below which nothing moves (water at rest
-            must not be disturbed by round-off).
+        dead_band: nothing moves while the error is below ``dead_band * h**gdim`` (h
+            the mean spacing of the free-surface particles). The alpha shape's measure
+            is only defined to about a cell: particles on one circle (a lattice at a
+            wall corner) flip a cell of h^2/2 in and out from one step to the next,
+            and moving the free surface for it disturbs water at rest (2.6e-3 m/s in
+            the hydrostatic tank, against 1e-12 without). Past the band the move goes
+            all the way to the target, so the drift stays within the band.
+        tolerance: the relative error at which the iterations stop.
 
     Returns:
         ``(x, recovery)``: the new positions (a copy of ``cloud.x``) and a
@@ -188,7 +194,9 @@ def recover_volume(cloud: ParticleCloud, shape, target: float, max_offset: float
         return x, Recovery()
     reference = signed_measure(x, cells)
     before = volume = float(circumradius_and_measure(x, cells)[1].sum())
-    if abs(target - volume) <= tolerance * abs(target):
+    band = dead_band * float(np.mean(cloud.h[shape.free_surface])) ** cloud.gdim \
+        if len(shape.free_surface) else 0.0
+    if abs(target - volume) <= max(band, tolerance * abs(target)):
         return x, Recovery(before=before, after=before)
     opposite = _opposite_vertices(facets, cells)
     movable = np.zeros(cloud.n, dtype=bool)

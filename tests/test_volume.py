@@ -70,7 +70,7 @@ def test_recover_volume_reaches_the_target_and_never_moves_walls(change):
     shape = alpha_shape(cloud, RemeshSettings())
     before = _measure(cloud.x, shape.cells)
     target = (1 + change) * before
-    x, recovery = recover_volume(cloud, shape, target, max_offset=0.5)
+    x, recovery = recover_volume(cloud, shape, target, max_offset=0.5, dead_band=0.0)
     assert _measure(x, shape.cells) == pytest.approx(target, rel=1e-6)
     assert recovery.moved == pytest.approx(target - before, rel=1e-5)
     assert not recovery.capped
@@ -94,11 +94,22 @@ def test_recover_volume_respects_the_offset_cap():
     assert 0.5 * 0.1 * 0.05 * 0.6 < before - _measure(x, shape.cells) < 0.1 * 0.05 * 1.5
 
 
-def test_recover_volume_is_a_no_op_when_the_volume_is_right():
+@pytest.mark.parametrize("error", [0.0, 1.4])
+def test_recover_volume_is_a_no_op_within_the_dead_band(error):
+    # 1.4 h^2: what a lattice's cocircular corners flip in and out (water at rest).
     cloud = _pool()
     shape = alpha_shape(cloud, RemeshSettings())
-    x, recovery = recover_volume(cloud, shape, _measure(cloud.x, shape.cells))
+    target = _measure(cloud.x, shape.cells) + error * 0.05**2
+    x, recovery = recover_volume(cloud, shape, target, dead_band=1.5)
     assert np.array_equal(x, cloud.x) and recovery.moved == 0.0 and recovery.iterations == 0
+
+
+def test_recover_volume_goes_all_the_way_past_the_dead_band():
+    cloud = _pool()
+    shape = alpha_shape(cloud, RemeshSettings())
+    target = _measure(cloud.x, shape.cells) + 1.6 * 0.05**2
+    x, recovery = recover_volume(cloud, shape, target, max_offset=0.5, dead_band=1.5)
+    assert _measure(x, shape.cells) == pytest.approx(target, rel=1e-9)
 
 
 def test_particles_not_in_the_mesh_never_move():
@@ -107,7 +118,8 @@ def test_particles_not_in_the_mesh_never_move():
     cloud = ParticleCloud.concatenate([_pool(h), drop])
     shape = alpha_shape(cloud, RemeshSettings())
     assert cloud.n - 1 in shape.isolated
-    x, _ = recover_volume(cloud, shape, 0.99 * _measure(cloud.x, shape.cells))
+    x, recovery = recover_volume(cloud, shape, 0.98 * _measure(cloud.x, shape.cells))
+    assert recovery.moved < 0
     assert np.array_equal(x[-1], cloud.x[-1])
 
 
@@ -118,14 +130,15 @@ def test_bad_volume_recovery_settings_name_the_problem():
         RemeshSettings(volume_recovery="yes")
 
 
-def _dam_break(comm, recovery: bool, steps: int = 40):
-    """The demo's dam break, coarse (h = a/10) and short."""
+def _dam_break(comm, recovery: bool, steps: int = 40, resolution: float = 16):
+    """The demo's dam break, coarse (h = a/16: the dead band of 1.5 h^2 is 0.3 % of
+    the volume there) and short."""
     path = Path(__file__).parents[1] / "demos" / "dam_break.py"
     spec = importlib.util.spec_from_file_location("dam_break_demo", path)
     demo = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(demo)
     a = 0.146
-    cloud = demo.make_cloud(a, a / 10)
+    cloud = demo.make_cloud(a, a / resolution)
     sim = Simulation(comm, cloud, FluidSettings(rho=1000.0, mu=1e-3, gravity=(0.0, -9.81)),
                      RemeshSettings(alpha=1.4, volume_recovery=recovery),
                      TimeSettings(dt_max=5e-3, courant=1.0))
@@ -138,7 +151,7 @@ def test_dam_break_keeps_its_volume_with_recovery_and_not_without(comm):
     sim, start, drift_with = _dam_break(comm, True)
     _, _, drift_without = _dam_break(comm, False)
     assert drift_with < 5e-3
-    assert drift_without > 2e-2
+    assert drift_without > 1.5e-2
     # The alpha shape gains volume at the front: the recovery takes it back.
     assert sum(r["volume_recovered"] for r in sim.history) < -1e-2 * sim.volume0
     walls = start.kind == Kind.WALL
