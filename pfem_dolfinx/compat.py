@@ -202,23 +202,31 @@ def apply_lifting(b, a, bcs, x0=None, alpha: float = 1.0) -> None:
 
 
 # -- forms compiled once, bound to every new mesh --------------------------------------
-def abstract_spaces(gdim: int):
+def abstract_spaces(gdim: int, *vector_sizes: int):
     """UFL domain and P1 scalar and vector spaces not tied to any mesh.
 
     Forms written on these compile once; :class:`CompiledForm` binds them to the dolfinx
     mesh of each step.
+
+    Args:
+        gdim: the dimension.
+        vector_sizes: sizes of further P1 vector spaces to return (default: none).
+
+    Returns:
+        ``(domain, scalar, vector, *further)``: the vector space has ``gdim`` components.
     """
     domain = coordinate_domain(gdim)
     cell = _SIMPLEX_NAME[gdim]
     if DOLFINX_VERSION < (0, 6, 0):
         scalar = ufl.FiniteElement("Lagrange", cell, 1)
-        vector = ufl.VectorElement("Lagrange", cell, 1)
+        vectors = [ufl.VectorElement("Lagrange", cell, 1, dim=n) for n in (gdim, *vector_sizes)]
     else:
         import basix.ufl
 
         scalar = basix.ufl.element("Lagrange", cell, 1)
-        vector = basix.ufl.element("Lagrange", cell, 1, shape=(gdim,))
-    return domain, ufl.FunctionSpace(domain, scalar), ufl.FunctionSpace(domain, vector)
+        vectors = [basix.ufl.element("Lagrange", cell, 1, shape=(n,)) for n in (gdim, *vector_sizes)]
+    return (domain, ufl.FunctionSpace(domain, scalar),
+            *(ufl.FunctionSpace(domain, v) for v in vectors))
 
 
 class CompiledForm:

@@ -17,7 +17,8 @@ with, for test functions w (velocity) and q (pressure),
 
 Each time step iterates Steps 1-6 of Section 3.4 on the updated configuration: the mesh
 keeps its connectivity but its nodes move with the iterate, and every matrix is
-assembled again where the nodes are. The pressure increment solves
+assembled again where the nodes are (the first iterate is placed at x^n + dt v^n, a
+prediction that saves one or two iterations). The pressure increment solves
 ``(L + dt S) dp = -(G^T v* + Q pi^j + L p^j)`` with ``S = G^T M_d^-1 G`` (Eq. 29b; the
 rows of velocity dofs fixed by walls are removed from ``M_d^-1``) or, as the paper's
 alternative, ``S`` a Laplacian, with ``p = 0`` on the free surface.
@@ -141,25 +142,31 @@ class StepResult:
 
 
 class _Forms:
-    """The abstract UFL forms of Eqs. (21)-(23), compiled once for every mesh to come."""
+    """The abstract UFL forms of Eqs. (21)-(23), compiled once for every mesh to come.
 
-    __slots__ = ("v_j", "p_j", "pi_j", "dt", "rho", "mu", "g", "lumped_mass", "residual",
-                 "gradient", "stabilised_laplacian", "projection_rhs", "projection_mass",
-                 "projection_matrix",
-                 "plain_laplacian", "divergence")
+    G and Q^T are one matrix: their rows are the two halves of a P1 vector space of
+    2 d components, the velocity test function w and the projection test function w^,
+    so that ``[G; Q^T] p`` gives G p and Q^T p at once and ``[G; Q^T]^T [v; pi]`` gives
+    G^T v + Q pi. One assembly instead of four, and S + Q M^-1 Q^T comes out of one
+    weighted product. The lumped M_d and M^ are one vector in the same way.
+    """
+
+    __slots__ = ("v_j", "dt", "rho", "mu", "g", "residual", "gradients", "masses",
+                 "stabilised_laplacian", "plain_laplacian")
 
     def __init__(self, comm, settings: FluidSettings, jit_options=None):
         gdim = settings.gdim
-        domain, Vs, Ws = compat.abstract_spaces(gdim)
+        domain, Vs, Ws, Ps = compat.abstract_spaces(gdim, 2 * gdim)
         self.v_j = ufl.Coefficient(Ws)
-        self.p_j = ufl.Coefficient(Vs)
-        self.pi_j = ufl.Coefficient(Ws)
         self.dt = ufl.Constant(domain)
         self.rho = ufl.Constant(domain)
         self.mu = ufl.Constant(domain)
         self.g = ufl.Constant(domain, shape=(gdim,))
-        w, dv = ufl.TestFunction(Ws), ufl.TrialFunction(Ws)
+        w = ufl.TestFunction(Ws)
         q, dp = ufl.TestFunction(Vs), ufl.TrialFunction(Vs)
+        pair = ufl.TestFunction(Ps)
+        w_v = ufl.as_vector([pair[i] for i in range(gdim)])          # velocity rows
+        w_pi = ufl.as_vector([pair[gdim + i] for i in range(gdim)])  # projection rows
         dx = ufl.dx(domain=domain)
         # tau is constant on each cell and P1 gradients are too, so these integrands
         # are of degree 1 at most: one quadrature point is exact, whatever degree UFL
@@ -178,17 +185,15 @@ class _Forms:
         deviatoric = 2 * self.mu * (eps(self.v_j) - ufl.div(self.v_j) * ufl.Identity(gdim) / 3)
         ones = ufl.as_vector([1.0] * gdim)
         compile_ = lambda form: compat.CompiledForm(comm, form, jit_options)
-        self.lumped_mass = compile_(self.rho * ufl.inner(ones, w) * dx)
         # K v^j - f: the explicit part of Eq. (27).
         self.residual = compile_((ufl.inner(deviatoric, eps(w))
                                   - self.rho * ufl.inner(self.g, w)) * dx)
-        self.gradient = compile_(dp * ufl.div(w) * dx)                       # G
+        self.masses = compile_((self.rho * ufl.inner(ones, w_v)                 # M_d
+                                + tau * ufl.inner(ones, w_pi)) * dx_tau)        # M^ lumped
+        self.gradients = compile_((dp * ufl.div(w_v)                            # G
+                                   + tau * ufl.inner(w_pi, ufl.grad(dp))) * dx_tau)  # Q^T
         self.stabilised_laplacian = compile_(tau * ufl.inner(ufl.grad(dp), ufl.grad(q)) * dx_tau)  # L
-        self.projection_rhs = compile_(tau * ufl.inner(self.pi_j, ufl.grad(q)) * dx_tau)         # Q pi
-        self.projection_matrix = compile_(tau * ufl.inner(w, ufl.grad(dp)) * dx_tau)              # Q^T
-        self.projection_mass = compile_(tau * ufl.inner(ones, w) * dx_tau)       # M^ lumped
         self.plain_laplacian = compile_(ufl.inner(ufl.grad(dp), ufl.grad(q)) / self.rho * dx)
-        self.divergence = compile_(tau * ufl.inner(w, ufl.grad(self.p_j)) * dx_tau)  # Q^T p
 
 
 def _zero(vec):
@@ -261,6 +266,11 @@ class FractionalStep:
         step = _Step(self, fem, v_n, p_n, fixed, free_surface, dt, projection or s.projection)
         x_start = x_n[fem.node_particle].copy()
         node_fixed = fixed[fem.node_particle][:, None]
+        # Step 5 before the first iteration, with v^n: the first matrices are then
+        # assembled about where the nodes end up, not at x^n, which saves one or two
+        # iterations a step (dam break: 3.1 instead of 4.5).
+        fem.mesh.geometry.x[:, :step.bs] = x_start + dt * np.where(node_fixed, 0.0,
+                                                                    v_n[fem.node_particle])
         converged, dv_rel, dp_rel, it, failure, history = False, np.inf, np.inf, 0, "", []
         try:
             for it in range(1, s.max_iterations + 1):
@@ -320,36 +330,39 @@ class _Step:
         self.timings = {"assembly": 0.0, "solve": 0.0}
         tic = time.perf_counter()
         mesh, V, W = fem.mesh, fem.V, fem.W
-        self.bs = mesh.geometry.dim
+        self.bs = bs = mesh.geometry.dim
+        P = compat.functionspace(mesh, 1, (2 * bs,))
+        if not np.array_equal(compat.dofmap_list(P), compat.dofmap_list(V)):
+            raise RuntimeError("the pair space numbers its nodes unlike the pressure space")
         consts = {F.dt: dolfinx.fem.Constant(mesh, float(dt)),
                   F.rho: dolfinx.fem.Constant(mesh, float(s.rho)),
                   F.mu: dolfinx.fem.Constant(mesh, float(s.mu)),
                   F.g: dolfinx.fem.Constant(mesh, np.asarray(s.gravity, dtype=float))}
         fn = dolfinx.fem.Function
-        self.v_j, self.v_star, self.v_old, self.pi_j = fn(W), fn(W), fn(W), fn(W)
-        self.mass, self.mhat, self.res, self.tmp_w = fn(W), fn(W), fn(W), fn(W)
-        self.p_j, self.dp, self.rhs, self.qpi = fn(V), fn(V), fn(V), fn(V)
+        self.v_j, self.v_star, self.v_old, self.res = fn(W), fn(W), fn(W), fn(W)
+        self.p_j, self.dp, self.rhs = fn(V), fn(V), fn(V)
+        self.pair, self.pair_mass, self.weights = fn(P), fn(P), fn(P)
         fem.to_function(v_n, self.v_j)
         fem.to_function(v_n, self.v_old)
         fem.to_function(p_n, self.p_j)
-        coeffs = {F.v_j: self.v_j, F.p_j: self.p_j, F.pi_j: self.pi_j}
+        self.pi_j = np.zeros_like(self.v_j.x.array)
+        self.mass = self.mhat = None
+        coeffs = {F.v_j: self.v_j}
         self.forms = {name: getattr(F, name).bind(mesh, spaces, coeffs, consts)
                       for name, spaces in (
-                          ("lumped_mass", [W]), ("residual", [W]), ("gradient", [W, V]),
-                          ("stabilised_laplacian", [V, V]), ("projection_rhs", [V]),
-                          ("projection_matrix", [W, V]), ("projection_mass", [W]),
-                          ("plain_laplacian", [V, V]), ("divergence", [W]))}
+                          ("residual", [W]), ("masses", [P]), ("gradients", [P, V]),
+                          ("stabilised_laplacian", [V, V]), ("plain_laplacian", [V, V]))}
         create = lambda name: dolfinx.fem.petsc.create_matrix(self.forms[name])
-        self.G = create("gradient")
+        self.B = create("gradients")            # [G; Q^T]
         self.L = create("stabilised_laplacian")
         self.lap = create("plain_laplacian") if s.pressure_operator == "laplacian" else None
-        self.Q = create("projection_matrix") if projection == "implicit" else None  # Q^T
-        self.G_scaled = self.A = self.Q_scaled = self.QMQ = None
+        self.implicit = projection == "implicit"
+        self.B_scaled = self.A = None
         self.timings["assembly"] += time.perf_counter() - tic
 
-        self.fixed_rows = np.repeat(fixed[fem.dof_particle], self.bs)
+        self.fixed_rows = np.repeat(fixed[fem.dof_particle], bs)
         self.v_fixed = self.v_j.x.array.copy()
-        self.owned_rows = fem.num_owned * self.bs
+        self.owned_rows = fem.num_owned * bs
         self.p_zero = (free_surface[fem.dof_particle] if s.free_surface_pressure
                        else np.zeros(len(fem.dof_particle), bool))
         self.p_j.x.array[self.p_zero] = 0.0
@@ -363,39 +376,49 @@ class _Step:
         # rest), against what gravity makes in one step: |g| dt and rho |g| h.
         g_norm = float(np.linalg.norm(s.gravity)) or 1.0
         self.v_scale = g_norm * dt
-        self.p_scale = s.rho * g_norm * _mean_cell_size(self.comm, self.orientation, self.bs)
+        self.p_scale = s.rho * g_norm * _mean_cell_size(self.comm, self.orientation, bs)
         # A KSP per step: the operator's sizes change with every mesh, and GAMG keeps
         # its coarse solvers' sizes across KSPReset.
         self.ksp = solver._pressure_ksp()
         self.ksp_iterations = 0
 
+    def _halves(self, function) -> np.ndarray:
+        """The pair-space array as ``(nodes, 2, d)``: [:, 0] velocity, [:, 1] projection rows."""
+        return function.x.array.reshape(-1, 2, self.bs)
+
+    def _gradients(self, p) -> tuple[np.ndarray, np.ndarray]:
+        """``(G p, Q^T p)`` from one product with [G; Q^T], ghosts included."""
+        vec = compat.petsc_vec
+        self.B.mult(vec(p), vec(self.pair))
+        _forward(vec(self.pair))
+        halves = self._halves(self.pair)
+        return halves[:, 0].ravel(), halves[:, 1].ravel()
+
     def assemble(self, first: bool) -> np.ndarray:
-        """M_d, M^, K v - f, G, L (and Q^T) where the nodes are; returns M_d^-1."""
+        """M_d, M^, K v - f, [G; Q^T], L where the nodes are; returns M_d^-1."""
         tic = time.perf_counter()
-        for f, name in ((self.mass, "lumped_mass"), (self.mhat, "projection_mass"),
-                        (self.res, "residual")):
+        for f, name in ((self.pair_mass, "masses"), (self.res, "residual")):
             vec = compat.petsc_vec(f)
             _zero(vec)
             dolfinx.fem.petsc.assemble_vector(vec, self.forms[name])
             _finish(vec)
-        for M, name in ((self.G, "gradient"), (self.L, "stabilised_laplacian"),
-                        (self.lap, "plain_laplacian"), (self.Q, "projection_matrix")):
+        for M, name in ((self.B, "gradients"), (self.L, "stabilised_laplacian"),
+                        (self.lap, "plain_laplacian")):
             if M is not None:
                 M.zeroEntries()
                 dolfinx.fem.petsc.assemble_matrix(M, self.forms[name])
                 M.assemble()
+        halves = self._halves(self.pair_mass)
+        self.mass, self.mhat = halves[:, 0].ravel(), halves[:, 1].ravel()
         if first:   # pi^1 is the projection of p^n on this mesh (Step 4 at j = 0)
-            _project(self.pi_j, self.forms["divergence"], self.mhat, self.tmp_w)
+            self.pi_j = -self._gradients(self.p_j)[1] / self.mhat
         self.timings["assembly"] += time.perf_counter() - tic
-        return 1.0 / self.mass.x.array
+        return 1.0 / self.mass
 
     def predict_velocity(self, minv: np.ndarray) -> None:
         """Step 1: v* = v^n - dt M_d^-1 (K v^j - G p^j - f)."""
-        vec = compat.petsc_vec
-        self.G.mult(vec(self.p_j), vec(self.tmp_w))
-        _forward(vec(self.tmp_w))
-        self.v_star.x.array[:] = self.v_old.x.array - self.dt * minv * (
-            self.res.x.array - self.tmp_w.x.array)
+        grad_p = self._gradients(self.p_j)[0]
+        self.v_star.x.array[:] = self.v_old.x.array - self.dt * minv * (self.res.x.array - grad_p)
         # Fixed dofs carry their prescribed value into G^T v*: that is what removing
         # their rows from M_d^-1 in S assumes. Left free, G^T v* and dt S p^j disagree
         # at the walls and the iterations blow up.
@@ -405,13 +428,11 @@ class _Step:
         """Step 2: (L + dt S) dp = -(G^T v* + Q pi^j + L p^j), dp = 0 where p = 0."""
         s, dt, vec = self.settings, self.dt, compat.petsc_vec
         tic = time.perf_counter()
-        qpi = vec(self.qpi)
-        _zero(qpi)
-        dolfinx.fem.petsc.assemble_vector(qpi, self.forms["projection_rhs"])
-        qpi.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+        halves = self._halves(self.pair)
+        halves[:, 0] = self.v_star.x.array.reshape(-1, self.bs)
+        halves[:, 1] = self.pi_j.reshape(-1, self.bs)
         b = vec(self.rhs)
-        self.G.multTranspose(vec(self.v_star), b)
-        b.axpy(1.0, qpi)
+        self.B.multTranspose(vec(self.pair), b)       # G^T v* + Q pi^j
         Lp = b.duplicate()
         self.L.mult(vec(self.p_j), Lp)
         b.axpy(1.0, Lp)
@@ -445,17 +466,15 @@ class _Step:
 
     def _operator(self, minv_free: np.ndarray):
         """L + dt S, with S = G^T M_d^-1 G (minus Q M^-1 Q^T) or the Laplacian."""
-        dt, subset = self.dt, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN
+        dt = self.dt
         if self.settings.pressure_operator == "schur":
-            self.G_scaled, self.A = _weighted_gram(self.G, minv_free, self.tmp_w,
-                                                   self.G_scaled, self.A)
-            self.A.scale(dt)
-            self.A.axpy(1.0, self.L, structure=subset)
-            if self.Q is not None:
-                # -Q M^_d^-1 Q^T (self.Q holds Q^T): pi^{j+1} in Step 2, not lagged.
-                self.Q_scaled, self.QMQ = _weighted_gram(self.Q, 1.0 / self.mhat.x.array,
-                                                         self.tmp_w, self.Q_scaled, self.QMQ)
-                self.A.axpy(-1.0, self.QMQ, structure=subset)
+            # L + [G; Q^T]^T diag(dt M_d^-1, -M^^-1) [G; Q^T]: dt S - Q M^^-1 Q^T in one
+            # product (the projection rows weigh nothing when pi is lagged).
+            halves = self._halves(self.weights)
+            halves[:, 0] = dt * minv_free.reshape(-1, self.bs)
+            halves[:, 1] = (-1.0 / self.mhat if self.implicit else 0.0 * self.mhat).reshape(-1, self.bs)
+            self.B_scaled, self.A = _weighted_gram(self.B, self.weights, self.B_scaled, self.A)
+            self.A.axpy(1.0, self.L, structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
             return self.A
         same = PETSc.Mat.Structure.SAME_NONZERO_PATTERN
         if self.A is None:
@@ -467,29 +486,24 @@ class _Step:
 
     def correct_velocity(self, minv: np.ndarray) -> np.ndarray:
         """Step 3: v^{j+1} = v* + dt M_d^-1 G dp, prescribed velocities on fixed dofs."""
-        vec = compat.petsc_vec
-        self.G.mult(vec(self.dp), vec(self.tmp_w))
-        _forward(vec(self.tmp_w))
-        v_new = self.v_star.x.array + self.dt * minv * self.tmp_w.x.array
+        grad_dp = self._gradients(self.dp)[0]
+        v_new = self.v_star.x.array + self.dt * minv * grad_dp
         v_new[self.fixed_rows] = self.v_fixed[self.fixed_rows]
         return v_new
 
     def project(self) -> None:
         """Step 4: pi^{j+1} = -M^_d^-1 Q^T p^{j+1}."""
-        tic = time.perf_counter()
-        _project(self.pi_j, self.forms["divergence"], self.mhat, self.tmp_w)
-        self.timings["assembly"] += time.perf_counter() - tic
+        self.pi_j = -self._gradients(self.p_j)[1] / self.mhat
 
     def destroy(self) -> None:
         """Free every PETSc object: with a new mesh each step, leaks add up."""
-        for obj in (self.G, self.L, self.lap, self.G_scaled, self.A, self.Q, self.Q_scaled,
-                    self.QMQ, self.ksp):
+        for obj in (self.B, self.L, self.lap, self.B_scaled, self.A, self.ksp):
             if obj is not None:
                 obj.destroy()
         # On 0.5 the PETSc vector of a Function outlives it unless destroyed: about
         # 1 MB a step at 20k particles otherwise.
-        for f in (self.v_j, self.v_star, self.v_old, self.pi_j, self.mass, self.mhat,
-                  self.res, self.tmp_w, self.p_j, self.dp, self.rhs, self.qpi):
+        for f in (self.v_j, self.v_star, self.v_old, self.res, self.p_j, self.dp, self.rhs,
+                  self.pair, self.pair_mass, self.weights):
             compat.petsc_vec(f).destroy()
 
 
@@ -497,29 +511,18 @@ class _Diverged(RuntimeError):
     pass
 
 
-def _weighted_gram(B, weights: np.ndarray, work, scaled=None, result=None):
+def _weighted_gram(B, weights, scaled=None, result=None):
     """``B^T diag(weights) B`` in PETSc, reusing ``scaled`` and ``result`` when given.
 
-    Returns ``(scaled, result)``; ``work`` is a Function of B's row space.
+    Returns ``(scaled, result)``; ``weights`` is a Function of B's row space.
     """
-    vec = compat.petsc_vec(work)
-    with vec.localForm() as local:
-        local.array[:] = weights
+    vec = compat.petsc_vec(weights)
     if scaled is None:
         scaled = B.duplicate(copy=True)
     else:
         B.copy(scaled, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
     scaled.diagonalScale(L=vec)
     return scaled, B.transposeMatMult(scaled, result=result)
-
-
-def _project(pi, divergence_form, mhat, work) -> None:
-    """pi = -M^_d^-1 Q^T p, with Q^T p assembled from the form's pressure coefficient."""
-    vec = compat.petsc_vec(work)
-    _zero(vec)
-    dolfinx.fem.petsc.assemble_vector(vec, divergence_form)
-    _finish(vec)
-    pi.x.array[:] = -work.x.array / mhat.x.array
 
 
 def _node_of_dof(fem: FemMesh) -> np.ndarray:

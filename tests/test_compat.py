@@ -69,3 +69,11 @@ def test_linear_poisson_is_exact_through_compat(comm):
     assert np.abs(values[fm.particles] - exact(cloud.x[fm.particles].T)).max() < 1e-10
     for obj in (ksp, A, b):
         obj.destroy()
+
+
+@pytest.mark.parametrize("gdim", [2, 3])
+def test_abstract_spaces_with_further_vector_sizes(gdim):
+    domain, scalar, vector, pair = compat.abstract_spaces(gdim, 2 * gdim)
+    assert ufl.TestFunction(scalar).ufl_shape == ()
+    assert ufl.TestFunction(vector).ufl_shape == (gdim,)
+    assert ufl.TestFunction(pair).ufl_shape == (2 * gdim,)
