@@ -3,6 +3,11 @@
 All functions return a :class:`~pfem_dolfinx.particles.ParticleCloud` whose particles
 carry the spacing ``h`` they were made with, which the alpha shape later measures
 simplices against. Combine them with :meth:`ParticleCloud.concatenate`.
+
+:func:`wall` and :func:`tank` also set the wall normal of every particle (pointing into
+the fluid side; every layer carries the normal of the surface) and, with ``slip=True``,
+the slip flag. A corner (or a 3-D edge) has no single wall direction: its particles get
+the normalised average of the normals of the faces that meet there and are never slip.
 """
 
 from __future__ import annotations
@@ -92,11 +97,51 @@ def polygon(vertices, h, kind=Kind.FLUID, body=-1) -> ParticleCloud:
     return ParticleCloud(np.vstack([edge, inner]), h, kind=kind, body=body)
 
 
-def wall(points, h, layers=1, body=0, kind=Kind.WALL) -> ParticleCloud:
-    """Fixed particles along a 2-D polyline, ``layers`` deep.
+def _polyline_normals(vertices: np.ndarray, h: float):
+    """Unit normals on the left of travel at the points of :func:`_polyline_points`.
 
-    Extra layers are laid on the right of the direction of travel: walk a tank's walls
-    with the fluid on your left (down the left wall, along the floor, up the right wall).
+    Returns ``(normal, corner)``: an interior vertex where the direction changes is a
+    corner, with the normalised average of its two segments' normals.
+    """
+    step = np.diff(vertices, axis=0)
+    length = np.linalg.norm(step, axis=1)
+    if (length == 0).any():
+        raise ValueError(f"wall segment {int(np.argmin(length))} has zero length "
+                         "(two consecutive points coincide)")
+    tangent = step / length[:, None]
+    left = np.column_stack([-tangent[:, 1], tangent[:, 0]])
+    # Same point counts as _polyline_points, so the arrays line up point for point.
+    counts = np.maximum(np.round(length / h).astype(int), 1)
+    normal = np.vstack([np.repeat(left, counts, axis=0), left[-1:]])
+    corner = np.zeros(len(normal), dtype=bool)
+    for s, start in enumerate(np.cumsum(counts)[:-1], start=1):
+        average = left[s - 1] + left[s]
+        size = np.linalg.norm(average)
+        if size < 1e-12:
+            raise ValueError(f"wall turns back on itself at point {s}: no fluid side there")
+        normal[start] = average / size
+        corner[start] = left[s - 1] @ left[s] < 1.0 - 1e-12
+    return normal, corner
+
+
+def wall(points, h, layers=1, body=0, kind=Kind.WALL, slip=False) -> ParticleCloud:
+    """Fixed particles along a 2-D polyline, ``layers`` deep, with their wall normals.
+
+    The fluid side is the left of the direction of travel: walk a tank's walls with the
+    fluid on your left (down the left wall, along the floor, up the right wall), an
+    obstacle clockwise. Extra layers are laid on the right, behind the first.
+
+    Args:
+        points: ``(m, 2)`` polyline vertices, m >= 2.
+        h: particle spacing.
+        layers: number of particle layers.
+        body, kind: the wall's id and kind.
+        slip: mark the particles slip (only the normal velocity prescribed), except at
+            corners, which have no single slip direction.
+
+    Every particle's ``normal`` is the unit normal on the fluid side, the same for every
+    layer; a corner particle (all layers) gets the normalised average of its two
+    segments' normals.
     """
     h = _spacing_check(h)
     points = np.asarray(points, dtype=float)
@@ -105,34 +150,52 @@ def wall(points, h, layers=1, body=0, kind=Kind.WALL) -> ParticleCloud:
     if int(layers) < 1:
         raise ValueError(f"wall needs at least one layer, got {layers}")
     line = _polyline_points(points, h, closed=False)
+    normal, corner = _polyline_normals(points, h)
+    # The layers are offset along the central-difference direction (at a corner it
+    # weighs the two segments by their spacings): positions as they have always been.
     tangent = np.gradient(line, axis=0)
     tangent /= np.linalg.norm(tangent, axis=1)[:, None]
     right = np.column_stack([tangent[:, 1], -tangent[:, 0]])
-    x = np.vstack([line + k * h * right for k in range(int(layers))])
-    return ParticleCloud(x, h, kind=kind, body=body)
+    layers = int(layers)
+    x = np.vstack([line + k * h * right for k in range(layers)])
+    return ParticleCloud(x, h, kind=kind, body=body, normal=np.tile(normal, (layers, 1)),
+                         slip=np.tile(bool(slip) & ~corner, layers))
 
 
-def tank(size, h, layers=1, body=0) -> ParticleCloud:
+def tank(size, h, layers=1, body=0, slip=False) -> ParticleCloud:
     """An open-topped rectangular tank of wall particles, 2-D ``(L, H)`` or 3-D ``(L, W, H)``.
 
-    The inner faces are at 0 and ``size``; extra layers lie outside.
+    The inner faces are at 0 and ``size``; extra layers lie outside. The normals point
+    into the tank; with ``slip=True`` every particle of a face is slip, the particles
+    of the edges and corners (averaged normals) are not.
     """
     h = _spacing_check(h)
     size = np.asarray(size, dtype=float)
     if size.size == 2:
         length, height = size
-        return wall([[0, height], [0, 0], [length, 0], [length, height]], h, layers, body)
+        return wall([[0, height], [0, 0], [length, 0], [length, height]], h, layers, body,
+                    slip=slip)
     if size.size != 3:
         raise ValueError(f"tank size must be (L, H) or (L, W, H), got {size}")
-    pieces = []
+    points, normals, faces = [], [], []
     for k in range(int(layers)):
         lower = -k * h * np.ones(3)
         upper = size + k * h * np.array([1, 1, 0])
         shell = _lattice(lower, upper, h)
-        on_side = np.isclose(shell[:, :2], lower[:2]) | np.isclose(shell[:, :2], upper[:2])
-        on_floor = np.isclose(shell[:, 2], lower[2])
-        pieces.append(shell[on_side.any(axis=1) | on_floor])
-    return ParticleCloud(np.unique(np.vstack(pieces), axis=0), h, kind=Kind.WALL, body=body)
+        # Each face a point lies on adds its inward unit normal; there is no lid.
+        at_lower = np.isclose(shell, lower)
+        at_upper = np.isclose(shell, upper)
+        at_upper[:, 2] = False
+        inward = at_lower.astype(float) - at_upper
+        on_wall = inward.any(axis=1)
+        points.append(shell[on_wall])
+        normals.append(inward[on_wall])
+        faces.append((at_lower | at_upper)[on_wall].sum(axis=1))
+    x, first = np.unique(np.vstack(points), axis=0, return_index=True)
+    normal = np.vstack(normals)[first]
+    normal /= np.linalg.norm(normal, axis=1)[:, None]
+    flat = np.concatenate(faces)[first] == 1
+    return ParticleCloud(x, h, kind=Kind.WALL, body=body, normal=normal, slip=bool(slip) & flat)
 
 
 def _gmsh_initialized(gmsh) -> bool:

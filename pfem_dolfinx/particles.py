@@ -24,7 +24,12 @@ class Kind(IntEnum):
     BED = 3
 
 
-_FIELDS = ("x", "v", "p", "kind", "body", "h", "mass", "work")
+_FIELDS = ("x", "v", "p", "kind", "body", "h", "mass", "work", "normal", "slip")
+
+# How far from 1 the length of a wall normal may be: normals are made by the geometry
+# functions or the user, and a silently rescaled wrong normal would prescribe a wrong
+# slip direction, so a bad one is an error rather than normalised here.
+_UNIT_TOLERANCE = 1e-6
 
 
 def _finite(name: str, array: np.ndarray) -> None:
@@ -51,11 +56,18 @@ class ParticleCloud:
             body share an id so that a simplex made only of them can be recognised.
         mass: ``(n,)`` masses (zero by default; the solver that knows the density sets them).
         work: ``(n,)`` accumulated frictional work (for erosion, Eq. 34).
+        normal: ``(n, gdim)`` unit normal of the wall surface at a wall particle,
+            pointing into the fluid side; zero for other particles and where unknown
+            (zero by default). Layers behind the first carry the normal of the surface.
+        slip: ``(n,)`` bool, True where the wall is a slip wall (only the normal velocity
+            is prescribed), False for no-slip (the default); only particles with a
+            nonzero normal may slip.
     """
 
     __slots__ = _FIELDS
 
-    def __init__(self, x, h, v=None, p=None, kind=Kind.FLUID, body=-1, mass=None, work=None):
+    def __init__(self, x, h, v=None, p=None, kind=Kind.FLUID, body=-1, mass=None, work=None,
+                 normal=None, slip=False):
         x = np.array(x, dtype=np.float64, ndmin=2)
         if x.ndim != 2 or x.shape[1] not in (2, 3):
             raise ValueError(f"x must have shape (n, 2) or (n, 3), got {x.shape}")
@@ -69,6 +81,8 @@ class ParticleCloud:
         self.work = self._scalar("work", work, n, 0.0, np.float64)
         self.kind = self._scalar("kind", kind, n, None, np.int8)
         self.body = self._scalar("body", body, n, None, np.int32)
+        self.normal = self._vector("normal", normal, n, gdim)
+        self.slip = self._scalar("slip", slip, n, None, np.bool_)
         self._check()
 
     @staticmethod
@@ -102,6 +116,26 @@ class ParticleCloud:
             raise ValueError(f"unknown particle kind {self.kind[~known][0]}; use pfem_dolfinx.Kind")
         if (self.mass < 0).any():
             raise ValueError("mass must be non-negative")
+        self._check_normals()
+
+    def _check_normals(self) -> None:
+        _finite("normal", self.normal)
+        length = np.linalg.norm(self.normal, axis=1)
+        unknown = ~self.normal.any(axis=1)
+        bad = ~unknown & (np.abs(length - 1.0) > _UNIT_TOLERANCE)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"normal of particle {i} has length {length[i]:.9g}; a normal must be zero "
+                f"(unknown) or of unit length (within {_UNIT_TOLERANCE:g})"
+            )
+        orphan = self.slip & unknown
+        if orphan.any():
+            i = int(np.flatnonzero(orphan)[0])
+            raise ValueError(
+                f"slip is set on particle {i}, which has no normal: a slip wall "
+                f"prescribes the normal velocity, so it needs the normal"
+            )
 
     # -- sizes -------------------------------------------------------------------------
     @property
@@ -157,9 +191,16 @@ class ParticleCloud:
         return old_to_new
 
     def relabel(self, indices, kind: Kind, body: int | None = None) -> None:
-        """Change the kind (and body id) of particles, e.g. a bed node that erodes into fluid."""
+        """Change the kind (and body id) of particles, e.g. a bed node that erodes into fluid.
+
+        A particle that becomes fluid loses its wall normal and slip flag: it is no
+        longer on a wall surface.
+        """
         kind = Kind(kind)
         self.kind[np.asarray(indices)] = kind.value
+        if kind == Kind.FLUID:
+            self.normal[np.asarray(indices)] = 0.0
+            self.slip[np.asarray(indices)] = False
         if body is not None:
             self.body[np.asarray(indices)] = body
 
@@ -180,8 +221,9 @@ class ParticleCloud:
 
     @classmethod
     def from_dict(cls, data) -> "ParticleCloud":
-        """Inverse of :meth:`as_dict`."""
+        """Inverse of :meth:`as_dict`; fields missing from older checkpoints get their defaults."""
+        optional = {name: data[name] for name in ("normal", "slip") if name in data}
         return cls(
             data["x"], data["h"], v=data["v"], p=data["p"], kind=data["kind"],
-            body=data["body"], mass=data["mass"], work=data["work"],
+            body=data["body"], mass=data["mass"], work=data["work"], **optional,
         )

@@ -204,11 +204,14 @@ class Simulation:
         fixed = self.cloud.kind != Kind.FLUID
         surface = np.zeros(self.cloud.n, dtype=bool)
         surface[atmospheric] = True
+        # Slip walls: only their normal velocity is prescribed (Kind.WALL with slip set).
+        slip_normals = (np.where(self.cloud.slip[:, None], self.cloud.normal, 0.0)
+                        if self.cloud.slip.any() else None)
         retries, projection = 0, None
         solver_time = {"assembly": 0.0, "solve": 0.0, "total": 0.0}
         while True:
             x, v, p, result = self.solver.solve(fem, self.cloud.x, self.cloud.v, self.cloud.p,
-                                                fixed, surface, dt, projection)
+                                                fixed, surface, dt, projection, slip_normals)
             for key in solver_time:
                 solver_time[key] += result.timings[key]
             if result.converged:
@@ -395,15 +398,10 @@ def _nearest_distance(cloud: ParticleCloud, shape) -> np.ndarray:
 
 
 def _escaped(cloud: ParticleCloud) -> np.ndarray:
-    """Fluid particles outside the box the wall particles span (through or behind a wall)."""
-    walls = cloud.kind == Kind.WALL
-    if not walls.any():
-        return np.zeros(cloud.n, dtype=bool)
-    lower = cloud.x[walls].min(axis=0)
-    upper = cloud.x[walls].max(axis=0)
-    outside = ((cloud.x < lower) | (cloud.x > upper))
-    outside[:, -1] = cloud.x[:, -1] < lower[-1]   # open at the top
-    return (cloud.kind == Kind.FLUID) & outside.any(axis=1)
+    """Fluid particles inside or behind a wall, or below every wall (:func:`walls.behind_wall`)."""
+    from .walls import behind_wall
+
+    return behind_wall(cloud)
 
 
 def _health_decision(cloud: ParticleCloud, settings: RemeshSettings, shape):

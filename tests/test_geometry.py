@@ -46,6 +46,75 @@ def test_tank_3d_is_open_at_the_top():
     assert not inside.any()
 
 
+def _unit(v):
+    v = np.asarray(v, dtype=float)
+    return v / np.linalg.norm(v)
+
+
+def _normal_at(cloud, point):
+    index = np.flatnonzero(np.isclose(cloud.x, point).all(axis=1))
+    assert index.size == 1, point
+    return cloud.normal[index[0]], bool(cloud.slip[index[0]])
+
+
+@pytest.mark.parametrize("slip", [False, True])
+def test_tank_normals_point_inward_and_corners_are_averaged(slip):
+    h = 0.1
+    tank = geometry.tank([1.0, 0.6], h, layers=2, slip=slip)
+    assert np.allclose(np.linalg.norm(tank.normal, axis=1), 1.0)
+    centre = np.array([0.5, 0.3])
+    assert (((centre - tank.x) * tank.normal).sum(axis=1) > 0).all()      # inward
+    for point, normal, flat in [([0, 0.3], [1, 0], True), ([-h, 0.3], [1, 0], True),
+                                ([0.5, 0], [0, 1], True), ([0.5, -h], [0, 1], True),
+                                ([1.0, 0.6], [-1, 0], True), ([0, 0], [1, 1], False),
+                                ([1, 0], [-1, 1], False)]:
+        n, s = _normal_at(tank, point)
+        assert np.allclose(n, _unit(normal)), point
+        assert s == (slip and flat), point
+    assert tank.slip.sum() == (tank.n - 4 if slip else 0)    # 2 corners x 2 layers
+
+
+def test_wall_normals_lie_on_the_left_of_travel_in_every_layer():
+    h = 0.1
+    walls = geometry.wall([[0, 0], [1, 0], [1, 0.5]], h, layers=2, slip=True)
+    n, s = _normal_at(walls, [0.5, 0])
+    assert np.allclose(n, [0, 1]) and s
+    n, s = _normal_at(walls, [0.5, -h])
+    assert np.allclose(n, [0, 1]) and s
+    n, s = _normal_at(walls, [1, 0.3])
+    assert np.allclose(n, [-1, 0]) and s
+    n, s = _normal_at(walls, [1, 0])
+    assert np.allclose(n, _unit([-1, 1])) and not s
+    straight = geometry.wall([[0, 0], [0.5, 0], [1, 0]], h, slip=True)   # no corner
+    assert np.allclose(straight.normal, [0, 1]) and straight.slip.all()
+
+
+@pytest.mark.parametrize("points, message", [
+    ([[0, 0], [0, 0], [1, 0]], "segment 0 has zero length"),
+    ([[0, 0], [1, 0], [0.5, 0]], "turns back on itself at point 1"),
+])
+def test_bad_wall_names_the_problem(points, message):
+    with pytest.raises(ValueError, match=message):
+        geometry.wall(points, 0.1)
+
+
+def test_tank_3d_normals_faces_edges_and_corners():
+    h = 0.1
+    tank = geometry.tank([0.5, 0.4, 0.3], h, layers=2, slip=True)
+    assert np.allclose(np.linalg.norm(tank.normal, axis=1), 1.0)
+    for point, normal, flat in [([0, 0.2, 0.1], [1, 0, 0], True), ([0.5, 0.2, 0.3], [-1, 0, 0], True),
+                                ([0.2, 0.4, 0.1], [0, -1, 0], True), ([0.2, 0.2, 0], [0, 0, 1], True),
+                                ([0.2, 0.2, -h], [0, 0, 1], True), ([0, 0, 0.1], [1, 1, 0], False),
+                                ([0.2, 0, 0], [0, 1, 1], False), ([0.5, 0.4, 0], [-1, -1, 1], False),
+                                ([-h, -h, -h], [1, 1, 1], False), ([0, 0, 0.3], [1, 1, 0], False)]:
+        n, s = _normal_at(tank, point)
+        assert np.allclose(n, _unit(normal)), point
+        assert s == flat, point
+    plain = geometry.tank([0.5, 0.4, 0.3], h, layers=2)
+    assert np.array_equal(plain.x, tank.x) and np.array_equal(plain.normal, tank.normal)
+    assert not plain.slip.any()
+
+
 def test_gmsh_nodes_become_particles():
     def disc(model):
         model.occ.addDisk(0, 0, 0, 1, 1)

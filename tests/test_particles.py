@@ -45,7 +45,52 @@ def test_round_trip_through_dict():
     (dict(x=[[0, 0], [1, 1]], h=0.1, p=np.zeros(5)), "p has shape"),
     (dict(x=[[0], [1]], h=0.1), "shape \\(n, 2\\) or \\(n, 3\\)"),
     (dict(x=[[0, 0], [1, 1]], h=0.1, kind=9), "unknown particle kind"),
+    (dict(x=[[0, 0], [1, 1]], h=0.1, normal=[[0, 0], [0.5, 0]]),
+     "normal of particle 1 has length 0.5.*zero \\(unknown\\) or of unit length"),
+    (dict(x=[[0, 0], [1, 1]], h=0.1, normal=[[1, 1e-2], [0, 0]]), "normal of particle 0"),
+    (dict(x=[[0, 0], [1, 1]], h=0.1, normal=[[np.nan, 0], [0, 1]]), "normal has 1 non-finite"),
+    (dict(x=[[0, 0], [1, 1]], h=0.1, normal=np.zeros((2, 3))), "normal has shape"),
+    (dict(x=[[0, 0], [1, 1]], h=0.1, normal=[[0, 1], [0, 0]], slip=[True, True]),
+     "slip is set on particle 1, which has no normal"),
+    (dict(x=[[0, 0], [1, 1]], h=0.1, slip=[True, False, False]), "slip has shape"),
 ])
 def test_bad_input_names_the_problem(kwargs, message):
     with pytest.raises(ValueError, match=message):
         ParticleCloud(**kwargs)
+
+
+def test_normal_and_slip_default_to_unknown_and_no_slip():
+    cloud = ParticleCloud(np.zeros((3, 3)) + np.arange(3)[:, None], 0.1)
+    assert cloud.normal.shape == (3, 3) and not cloud.normal.any()
+    assert cloud.slip.dtype == bool and not cloud.slip.any()
+
+
+def test_normal_and_slip_follow_the_particles():
+    normal = [[0, 1], [1, 0], [0, 0]]
+    a = ParticleCloud([[0, 0], [1, 0], [2, 0]], 0.1, kind=Kind.WALL, normal=normal,
+                      slip=[True, False, False])
+    b = ParticleCloud.concatenate([ParticleCloud([[5, 5]], 0.1), a])
+    assert b.normal.tolist() == [[0, 0]] + normal and b.slip.tolist() == [False, True, False, False]
+    c = b.copy()
+    c.normal[1] = [1, 0]
+    assert b.normal[1].tolist() == [0, 1]                    # copies, not views
+    b.remove([0, 2])
+    assert b.normal.tolist() == [[0, 1], [0, 0]] and b.slip.tolist() == [True, False]
+    b.relabel([0], Kind.FLUID)                               # fluid is on no wall
+    assert not b.normal[0].any() and not b.slip[0]
+
+
+def test_round_trip_with_normals_and_old_checkpoints_without_them(tmp_path):
+    a = ParticleCloud([[0, 0], [1, 0]], 0.1, kind=Kind.WALL, normal=[[0, 1], [0.6, 0.8]],
+                      slip=[False, True])
+    path = tmp_path / "cloud.npz"
+    np.savez(path, **a.as_dict())
+    with np.load(path) as data:
+        b = ParticleCloud.from_dict(data)
+    assert np.array_equal(b.normal, a.normal) and b.slip.tolist() == [False, True]
+    old = {name: array for name, array in a.as_dict().items() if name not in ("normal", "slip")}
+    np.savez(path, **old)
+    with np.load(path) as data:
+        c = ParticleCloud.from_dict(data)
+    assert c.normal.shape == (2, 2) and not c.normal.any() and not c.slip.any()
+    assert np.array_equal(c.x, a.x)

@@ -1,0 +1,173 @@
+"""What the wall normals are for: slip walls, and fluid that got inside or behind a wall.
+
+Walls are layers of fixed particles (:attr:`Kind.WALL`) that carry the unit normal of the
+wall surface, pointing into the fluid side (set by :func:`pfem_dolfinx.geometry.wall`
+and :func:`~pfem_dolfinx.geometry.tank`; zero where unknown). Every layer carries the
+normal of the surface, so a fluid particle is in front of a wall exactly when it is in
+front of each wall particle it lies over, whichever layer that particle is in:
+
+* in front of the wall, ``(x - x_w) . n_w > 0`` for the particles of every layer;
+* between the layers, it is behind the first layer's particles;
+* beyond the last layer, it is behind all of them.
+
+So :func:`behind_wall` reports a fluid particle that is more than ``tolerance * h``
+behind any wall particle it lies over: whose offset from the wall particle, measured
+along the wall, is below ``0.75 h``. Without that restriction a fluid particle that
+passes a convex corner (an obstacle's) would be judged by the plane of the face around
+the corner, which it is behind.
+
+Corners (and 3-D edges) carry the average of their faces' normals, whose plane cuts the
+corner like a chamfer: next to a convex corner, a fluid particle in front of both faces
+can be behind it. So a corner decides only where no face particle of the first layer
+lies under the fluid particle, in the wedge beyond the corner. Only the first layer
+takes the decision away: between the layers at a 3-D edge, the second layer's face
+particles are in front of the fluid particle and would clear it.
+
+Beyond ``reach * h`` of every wall, being behind a wall is not decidable from the
+particles nearby; what is decidable is that a fluid particle below the lowest wall
+particle has left the container (it flew over the top and fell outside). A cloud whose
+walls carry no normals at all gets the old test instead: outside the box the wall
+particles span, open at the top.
+
+Limits: a wall has one fluid side (a thin baffle with fluid on both sides is made as a
+closed obstacle, walked with the fluid on the left); a fluid particle just over the
+open end of a wall (a tank's rim), on its dry side, counts as behind it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.spatial
+
+from .particles import Kind, ParticleCloud
+
+__all__ = ["behind_wall", "slip_normals", "surface_particles"]
+
+# A fluid particle "lies over" a wall particle when its offset along the wall is below
+# this fraction of h: half the spacing covers the gap between two wall particles,
+# three quarters also the diagonal gap of a 3-D face lattice (0.71 h).
+_FOOTPRINT = 0.75
+
+# Wall particles at most this many h apart are neighbours on one face (segments are cut
+# into pieces of between 2/3 h and 1.5 h).
+_NEIGHBOUR = 1.6
+
+
+def slip_normals(cloud: ParticleCloud) -> tuple[np.ndarray, np.ndarray]:
+    """The slip particles and their normals, for the fluid solver's slip condition.
+
+    Returns:
+        ``(indices, normals)``: the indices of the particles whose ``slip`` flag is set
+        (every one has a unit normal, checked by the cloud) and a ``(k, gdim)`` copy of
+        their normals, pointing into the fluid.
+    """
+    indices = np.flatnonzero(cloud.slip)
+    return indices, cloud.normal[indices].copy()
+
+
+def surface_particles(cloud: ParticleCloud) -> np.ndarray:
+    """Indices of the wall particles that carry a normal (the others cannot be tested)."""
+    return np.flatnonzero((cloud.kind == Kind.WALL) & cloud.normal.any(axis=1))
+
+
+def behind_wall(cloud: ParticleCloud, tolerance: float = 0.25, reach: float = 2.0) -> np.ndarray:
+    """Fluid particles inside or behind a wall, or below every wall (see the module).
+
+    Args:
+        cloud: the particles; walls are :attr:`Kind.WALL` particles with normals.
+        tolerance: how far behind a wall particle, in units of its h, a fluid particle
+            must be to count (a particle on the wall surface, between two wall
+            particles, is not behind it).
+        reach: fluid particles farther than ``reach * h`` from every wall particle are
+            only tested against the lowest wall particle.
+
+    Returns:
+        ``(n,)`` bool mask, True for the fluid particles that escaped.
+    """
+    if not (np.isfinite(tolerance) and tolerance >= 0):
+        raise ValueError(f"tolerance must be non-negative, got {tolerance!r}")
+    if not (np.isfinite(reach) and reach > 0):
+        raise ValueError(f"reach must be positive, got {reach!r}")
+    walls = cloud.kind == Kind.WALL
+    escaped = np.zeros(cloud.n, dtype=bool)
+    fluid = np.flatnonzero(cloud.kind == Kind.FLUID)
+    if not walls.any() or fluid.size == 0:
+        return escaped
+    surface = surface_particles(cloud)
+    if surface.size == 0:
+        escaped[fluid] = _outside_box(cloud.x[fluid], cloud.x[walls])
+        return escaped
+    lowest = cloud.x[walls, -1].min()
+    below = cloud.x[fluid, -1] < lowest - tolerance * cloud.h[walls].max()
+    escaped[fluid] = below | _behind(cloud, fluid, surface, tolerance, reach)
+    return escaped
+
+
+def _outside_box(x: np.ndarray, wall_x: np.ndarray) -> np.ndarray:
+    """Outside the box the wall particles span, open at the top (walls without normals)."""
+    lower, upper = wall_x.min(axis=0), wall_x.max(axis=0)
+    outside = (x < lower) | (x > upper)
+    outside[:, -1] = x[:, -1] < lower[-1]
+    return outside.any(axis=1)
+
+
+def _behind(cloud, fluid, surface, tolerance, reach) -> np.ndarray:
+    """Per fluid particle: behind a wall particle it lies over (first-layer faces veto corners)."""
+    xf = cloud.x[fluid]
+    xw, nw, hw = cloud.x[surface], cloud.normal[surface], cloud.h[surface]
+    tree = scipy.spatial.cKDTree(xw)
+    pairs = scipy.spatial.cKDTree(xf).sparse_distance_matrix(
+        tree, reach * hw.max(), output_type="ndarray")
+    i, j = pairs["i"], pairs["j"]
+    offset = xf[i] - xw[j]
+    depth = np.einsum("ij,ij->i", offset, nw[j])            # > 0 on the fluid side
+    along = np.linalg.norm(offset - depth[:, None] * nw[j], axis=1)
+    over = along <= _FOOTPRINT * hw[j]
+    suspect = np.zeros(fluid.size, dtype=bool)
+    suspect[i[over & (depth < -tolerance * hw[j])]] = True
+    # Usually nobody is behind anything; the wall particles are classified only for
+    # the suspects (in 3-D that is most of the cost).
+    keep = over & suspect[i]
+    i, j, depth = i[keep], j[keep], depth[keep]
+    subjects, local = np.unique(j, return_inverse=True)
+    flat, front = _classify(xw, nw, hw, subjects, tree)
+    # A corner's averaged normal cuts the corner: it decides only where no face
+    # particle of the first layer lies under the fluid particle.
+    has_face = np.bincount(i[(flat & front)[local]], minlength=fluid.size) > 0
+    judged = flat[local] | ~has_face[i]
+    behind = judged & (depth < -tolerance * hw[j])
+    return np.bincount(i[behind], minlength=fluid.size) > 0
+
+
+def _classify(x, normal, h, subjects, tree) -> tuple[np.ndarray, np.ndarray]:
+    """Whether each subject wall particle lies on a flat face, and in the first layer.
+
+    A face particle has neighbours with the same normal beside it (not behind it, in
+    another layer) in gdim - 1 independent directions; a corner has none, a 3-D edge
+    only one (the directions are summed as outer products, their rank read from the
+    eigenvalues). A particle of a deeper layer has a wall particle about h ahead along
+    its normal; one of the first layer, even at a corner, only has neighbours beside it.
+
+    Returns:
+        ``(flat, front)``, bool arrays over ``subjects``.
+    """
+    gdim = x.shape[1]
+    near = tree.query_ball_point(x[subjects], _NEIGHBOUR * h.max(), return_sorted=False)
+    a = np.repeat(np.arange(subjects.size), [len(row) for row in near])
+    b = np.concatenate([np.asarray(row, dtype=np.int64) for row in near] + [np.zeros(0, np.int64)])
+    ka = subjects[a]
+    offset = x[b] - x[ka]
+    ahead = np.einsum("ij,ij->i", offset, normal[ka])
+    side = offset - ahead[:, None] * normal[ka]
+    beside = np.linalg.norm(side, axis=1)
+    covered = (ahead > 0.5 * h[ka]) & (beside < 0.5 * h[ka])
+    front = np.bincount(a[covered], minlength=subjects.size) == 0
+    same = np.einsum("ij,ij->i", normal[ka], normal[b]) > 1.0 - 1e-6
+    lateral = same & (beside > 0.5 * np.minimum(h[ka], h[b]))
+    u = side[lateral] / beside[lateral, None]
+    spread = np.zeros((subjects.size, gdim, gdim))
+    np.add.at(spread, a[lateral], u[:, :, None] * u[:, None, :])
+    # Eigenvalues ascending: the first is ~0 (the directions lie in the face), the
+    # second is the weakest of the gdim - 1 in-face directions.
+    flat = np.linalg.eigvalsh(spread)[:, 1] > 0.25
+    return flat, front

@@ -1,0 +1,102 @@
+"""Wall normals, slip particles and the behind-wall check (pfem_dolfinx.walls)."""
+
+import numpy as np
+import pytest
+
+from pfem_dolfinx import Kind, ParticleCloud, geometry
+from pfem_dolfinx.simulation import _escaped
+from pfem_dolfinx.walls import behind_wall, slip_normals
+
+H = 0.1
+
+
+def _escaped_points(walls, points, **kwargs):
+    """behind_wall for fluid particles at ``points`` in front of the wall particles."""
+    fluid = ParticleCloud(np.asarray(points, dtype=float), H)
+    cloud = ParticleCloud.concatenate([fluid, walls])
+    mask = behind_wall(cloud, **kwargs)
+    assert not mask[fluid.n:].any(), "only fluid particles can escape"
+    return mask[:fluid.n].tolist()
+
+
+@pytest.mark.parametrize("layers", [1, 2])
+def test_tank_reports_fluid_between_beyond_and_below_its_walls(layers):
+    tank = geometry.tank([1.0, 0.8], H, layers=layers)
+    inside = [[0.5, 0.4], [0.5, 0.03], [0.03, 0.4], [0.03, 0.03], [0.97, 0.6], [0.02, 0.0]]
+    assert _escaped_points(tank, inside) == [False] * len(inside)
+    outside = [[-0.05, 0.4], [1.05, 0.3], [0.5, -0.05], [-0.15, 0.4], [-0.05, -0.05],
+               [0.03, -0.04], [0.5, -1.0], [3.0, -0.5]]
+    assert _escaped_points(tank, outside) == [True] * len(outside)
+
+
+def test_far_from_every_wall_and_above_the_floor_is_not_decidable():
+    tank = geometry.tank([1.0, 0.8], H, layers=2)
+    assert _escaped_points(tank, [[-1.0, 0.5], [0.5, 3.0]]) == [False, False]
+
+
+def test_inclined_wall_front_and_back():
+    # Walked left to right down a slope: the fluid (on the left) is above it.
+    slope = geometry.wall([[0.0, 0.5], [1.0, 0.0]], H, layers=2)
+    normal = np.array([0.5, 1.0]) / np.hypot(0.5, 1.0)
+    assert np.allclose(slope.normal[0], normal)
+    on_slope = np.array([0.5, 0.25])
+    points = [on_slope + 0.1 * H * normal, on_slope + 0.5 * H * normal,
+              on_slope - 0.4 * H * normal, on_slope - 1.5 * H * normal]
+    assert _escaped_points(slope, points) == [False, False, True, True]
+
+
+def test_convex_corners_of_an_obstacle_do_not_swallow_the_fluid_around_them():
+    # A floor with a block on it: the block's top corners are convex seen from the fluid.
+    floor = geometry.wall([[0, 0.6], [0, 0], [0.3, 0], [0.3, 0.3], [0.7, 0.3], [0.7, 0],
+                           [1, 0], [1, 0.6]], H, layers=2)
+    around = [[0.25, 0.33], [0.27, 0.3], [0.3, 0.34], [0.73, 0.32], [0.35, 0.35],
+              [0.33, 0.32], [0.5, 0.32], [0.26, 0.15]]
+    assert _escaped_points(floor, around) == [False] * len(around)
+    inside = [[0.35, 0.25], [0.5, 0.27], [0.67, 0.1], [0.32, 0.28], [0.5, 0.15]]
+    assert _escaped_points(floor, inside) == [True] * len(inside)
+
+
+def test_3d_tank_reports_fluid_through_faces_edges_and_floor():
+    tank = geometry.tank([0.5, 0.4, 0.3], H, layers=2)
+    inside = [[0.25, 0.2, 0.15], [0.03, 0.03, 0.03], [0.25, 0.2, 0.02], [0.47, 0.2, 0.2]]
+    assert _escaped_points(tank, inside) == [False] * len(inside)
+    outside = [[-0.05, 0.2, 0.15], [0.25, 0.45, 0.1], [0.25, 0.2, -0.05],
+               [-0.05, -0.05, 0.1], [0.2, 0.2, -2.0]]
+    assert _escaped_points(tank, outside) == [True] * len(outside)
+
+
+def test_walls_without_normals_keep_the_bounding_box_test():
+    tank = geometry.tank([1.0, 0.8], H, layers=2)
+    bare = ParticleCloud(tank.x, H, kind=Kind.WALL, body=0)
+    # Between the layers is inside the box: undecidable without normals.
+    assert _escaped_points(bare, [[0.5, 0.4], [-0.05, 0.4], [-0.15, 0.4], [0.5, 2.0],
+                                  [0.5, -0.2]]) == [False, False, True, False, True]
+
+
+def test_no_walls_no_escape_and_simulation_uses_the_check():
+    drops = ParticleCloud([[0.0, 0.0], [1.0, -5.0]], H)
+    assert not behind_wall(drops).any()
+    cloud = ParticleCloud.concatenate([ParticleCloud([[-0.05, 0.4]], H),
+                                       geometry.tank([1.0, 0.8], H, layers=2)])
+    assert _escaped(cloud).tolist() == behind_wall(cloud).tolist()
+    assert _escaped(cloud)[0]
+
+
+@pytest.mark.parametrize("kwargs", [dict(tolerance=-1.0), dict(reach=0.0)])
+def test_bad_parameters_name_the_problem(kwargs):
+    with pytest.raises(ValueError, match=next(iter(kwargs))):
+        behind_wall(geometry.tank([1.0, 0.8], H), **kwargs)
+
+
+def test_slip_normals_are_the_flagged_face_particles():
+    tank = geometry.tank([1.0, 0.8], H, layers=2, slip=True)
+    fluid = geometry.box([0.2, 0.2], [0.4, 0.4], H)
+    cloud = ParticleCloud.concatenate([fluid, tank])
+    indices, normals = slip_normals(cloud)
+    assert (indices >= fluid.n).all() and indices.size == tank.n - 4   # 2 corners x 2 layers
+    assert np.allclose(np.linalg.norm(normals, axis=1), 1.0)
+    assert np.array_equal(normals, cloud.normal[indices])
+    normals[:] = 0.0                                                    # a copy
+    assert cloud.normal[indices].any()
+    empty, none = slip_normals(geometry.tank([1.0, 0.8], H))
+    assert empty.size == 0 and none.shape == (0, 2)
