@@ -204,14 +204,11 @@ class Simulation:
         fixed = self.cloud.kind != Kind.FLUID
         surface = np.zeros(self.cloud.n, dtype=bool)
         surface[atmospheric] = True
-        # Slip walls: only their normal velocity is prescribed (Kind.WALL with slip set).
-        slip_normals = (np.where(self.cloud.slip[:, None], self.cloud.normal, 0.0)
-                        if self.cloud.slip.any() else None)
         retries, projection = 0, None
         solver_time = {"assembly": 0.0, "solve": 0.0, "total": 0.0}
         while True:
             x, v, p, result = self.solver.solve(fem, self.cloud.x, self.cloud.v, self.cloud.p,
-                                                fixed, surface, dt, projection, slip_normals)
+                                                fixed, surface, dt, projection)
             for key in solver_time:
                 solver_time[key] += result.timings[key]
             if result.converged:
