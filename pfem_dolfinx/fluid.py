@@ -242,7 +242,8 @@ class FractionalStep:
 
     # -----------------------------------------------------------------------------------
     def solve(self, fem: FemMesh, x_n: np.ndarray, v_n: np.ndarray, p_n: np.ndarray,
-              fixed: np.ndarray, free_surface: np.ndarray, dt: float, projection=None):
+              fixed: np.ndarray, free_surface: np.ndarray, dt: float, projection=None,
+              slip_normals: np.ndarray | None = None):
         """One time step of Steps 1-6 on the mesh ``fem``.
 
         Args:
@@ -256,6 +257,10 @@ class FractionalStep:
             projection: overrides ``settings.projection`` for this step (the simulation
                 falls back to ``"lagged"`` when the implicit operator fails: it loses
                 definiteness on a patch of wall nodes held by one free-surface node).
+            slip_normals: ``(n, d)`` unit wall normals of the particles where only the
+                normal velocity is prescribed (slip walls), zero rows elsewhere. Such
+                particles do not move; their normal velocity is that of ``v_n`` and
+                their tangential velocity is solved for like a fluid node's.
 
         Returns:
             ``(x, v, p, result)``: per-particle arrays at t_n + dt for the mesh particles
@@ -263,9 +268,13 @@ class FractionalStep:
         """
         s = self.settings
         start = time.perf_counter()
-        step = _Step(self, fem, v_n, p_n, fixed, free_surface, dt, projection or s.projection)
+        slipping = (np.zeros(len(fixed), bool) if slip_normals is None
+                    else np.asarray(slip_normals).any(axis=1))
+        step = _Step(self, fem, v_n, p_n, fixed & ~slipping, free_surface, dt,
+                     projection or s.projection, slip_normals if slipping.any() else None)
+        static = fixed | slipping
         x_start = x_n[fem.node_particle].copy()
-        node_fixed = fixed[fem.node_particle][:, None]
+        node_fixed = static[fem.node_particle][:, None]
         # Step 5 before the first iteration, with v^n: the first matrices are then
         # assembled about where the nodes end up, not at x^n, which saves one or two
         # iterations a step (dam break: 3.1 instead of 4.5).
@@ -308,7 +317,7 @@ class FractionalStep:
             v[ids] = vals
             ids, vals = fem.gather(step.p_j)
             p[ids] = vals
-            moving = ids[~fixed[ids]]
+            moving = ids[~static[ids]]
             x[moving] = x_n[moving] + dt * v[moving]
         step.destroy()
         timings = dict(step.timings, total=time.perf_counter() - start)
@@ -324,7 +333,7 @@ class _Step:
     """
 
     def __init__(self, solver: FractionalStep, fem: FemMesh, v_n, p_n, fixed, free_surface,
-                 dt: float, projection: str):
+                 dt: float, projection: str, slip_normals=None):
         s, F = solver.settings, solver.forms
         self.settings, self.dt, self.comm = s, dt, solver.comm
         self.timings = {"assembly": 0.0, "solve": 0.0}
@@ -357,7 +366,8 @@ class _Step:
         self.L = create("stabilised_laplacian")
         self.lap = create("plain_laplacian") if s.pressure_operator == "laplacian" else None
         self.implicit = projection == "implicit"
-        self.B_scaled = self.A = None
+        self.B_scaled = self.A = self.PB = None
+        self.slip = _SlipWalls(fem, P, slip_normals) if slip_normals is not None else None
         self.timings["assembly"] += time.perf_counter() - tic
 
         self.fixed_rows = np.repeat(fixed[fem.dof_particle], bs)
@@ -423,6 +433,8 @@ class _Step:
         # their rows from M_d^-1 in S assumes. Left free, G^T v* and dt S p^j disagree
         # at the walls and the iterations blow up.
         self.v_star.x.array[self.fixed_rows] = self.v_fixed[self.fixed_rows]
+        if self.slip is not None:
+            self.slip.prescribe_normal(self.v_star.x.array, self.v_fixed)
 
     def pressure_increment(self, minv: np.ndarray, reuse: bool) -> np.ndarray:
         """Step 2: (L + dt S) dp = -(G^T v* + Q pi^j + L p^j), dp = 0 where p = 0."""
@@ -473,7 +485,12 @@ class _Step:
             halves = self._halves(self.weights)
             halves[:, 0] = dt * minv_free.reshape(-1, self.bs)
             halves[:, 1] = (-1.0 / self.mhat if self.implicit else 0.0 * self.mhat).reshape(-1, self.bs)
-            self.B_scaled, self.A = _weighted_gram(self.B, self.weights, self.B_scaled, self.A)
+            if self.slip is None:
+                self.B_scaled, self.A = _weighted_gram(self.B, self.weights, self.B_scaled, self.A)
+            else:
+                # At a slip node M_d^-1 is (I - n n^T) / m: project its velocity rows.
+                self.B_scaled, self.PB, self.A = self.slip.weighted_gram(
+                    self.B, self.weights, self.B_scaled, self.PB, self.A)
             self.A.axpy(1.0, self.L, structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
             return self.A
         same = PETSc.Mat.Structure.SAME_NONZERO_PATTERN
@@ -487,6 +504,8 @@ class _Step:
     def correct_velocity(self, minv: np.ndarray) -> np.ndarray:
         """Step 3: v^{j+1} = v* + dt M_d^-1 G dp, prescribed velocities on fixed dofs."""
         grad_dp = self._gradients(self.dp)[0]
+        if self.slip is not None:
+            self.slip.tangential(grad_dp)
         v_new = self.v_star.x.array + self.dt * minv * grad_dp
         v_new[self.fixed_rows] = self.v_fixed[self.fixed_rows]
         return v_new
@@ -497,7 +516,8 @@ class _Step:
 
     def destroy(self) -> None:
         """Free every PETSc object: with a new mesh each step, leaks add up."""
-        for obj in (self.B, self.L, self.lap, self.B_scaled, self.A, self.ksp):
+        for obj in (self.B, self.L, self.lap, self.B_scaled, self.PB, self.A, self.ksp,
+                    None if self.slip is None else self.slip.projector):
             if obj is not None:
                 obj.destroy()
         # On 0.5 the PETSc vector of a Function outlives it unless destroyed: about
@@ -505,6 +525,78 @@ class _Step:
         for f in (self.v_j, self.v_star, self.v_old, self.res, self.p_j, self.dp, self.rhs,
                   self.pair, self.pair_mass, self.weights):
             compat.petsc_vec(f).destroy()
+
+
+class _SlipWalls:
+    """Slip nodes: only the normal velocity is prescribed, the tangential one is free.
+
+    Removing the normal row from M_d^-1 (the slip analogue of removing a fixed node's
+    rows) makes that node's block ``(I - n n^T) / m``. Since the projector is symmetric
+    and idempotent, ``G^T (I - n n^T) M^-1 G = G^T P W B`` with P applied to the
+    velocity rows of the scaled [G; Q^T] only, so S stays one product.
+    """
+
+    __slots__ = ("nodes", "normals", "projector")
+
+    def __init__(self, fem: FemMesh, P, slip_normals: np.ndarray):
+        bs = fem.mesh.geometry.dim
+        normals = np.asarray(slip_normals, dtype=float)[fem.dof_particle]
+        self.nodes = np.flatnonzero(normals.any(axis=1))      # local dofs, ghosts too
+        self.normals = normals[self.nodes]
+        self.projector = self._projector(fem, P, bs)
+
+    def _projector(self, fem: FemMesh, P, bs: int):
+        """I on the pair space, with I - n n^T on the velocity rows of owned slip nodes."""
+        index_map = P.dofmap.index_map
+        width = 2 * bs
+        owned = fem.num_owned
+        start = index_map.local_range[0] * width
+        rows = owned * width
+        per_row = np.ones(rows, dtype=np.int64)
+        mine = self.nodes < owned
+        nodes, normals = self.nodes[mine], self.normals[mine]
+        slip_rows = (nodes[:, None] * width + np.arange(bs)).ravel()
+        per_row[slip_rows] = bs
+        indptr = np.concatenate([[0], np.cumsum(per_row)])
+        indices = np.empty(indptr[-1], dtype=np.int64)
+        values = np.ones(indptr[-1])
+        plain = np.flatnonzero(per_row == 1)
+        indices[indptr[plain]] = start + plain
+        first = indptr[slip_rows]
+        node_of_row = np.repeat(nodes, bs)
+        block = np.eye(bs)[None] - normals[:, :, None] * normals[:, None, :]   # (k, bs, bs)
+        for c in range(bs):
+            indices[first + c] = start + node_of_row * width + c
+            values[first + c] = block[:, :, c].ravel()
+        size = index_map.size_global * width
+        return PETSc.Mat().createAIJ(((rows, size), (rows, size)),
+                                     csr=(indptr.astype(PETSc.IntType), indices.astype(PETSc.IntType),
+                                          values), comm=fem.mesh.comm)
+
+    def weighted_gram(self, B, weights, scaled=None, projected=None, result=None):
+        """``B^T P diag(weights) B``, reusing the matrices given."""
+        vec = compat.petsc_vec(weights)
+        if scaled is None:
+            scaled = B.duplicate(copy=True)
+        else:
+            B.copy(scaled, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+        scaled.diagonalScale(L=vec)
+        projected = self.projector.matMult(scaled, result=projected)
+        return scaled, projected, B.transposeMatMult(projected, result=result)
+
+    def tangential(self, values: np.ndarray) -> None:
+        """Remove the normal component at the slip nodes of a velocity-like array."""
+        bs = self.normals.shape[1]
+        v = values.reshape(-1, bs)
+        v[self.nodes] -= self.normals * np.einsum("ij,ij->i", v[self.nodes], self.normals)[:, None]
+
+    def prescribe_normal(self, values: np.ndarray, prescribed: np.ndarray) -> None:
+        """Normal component from ``prescribed``, tangential kept, at the slip nodes."""
+        bs = self.normals.shape[1]
+        self.tangential(values)
+        target = prescribed.reshape(-1, bs)[self.nodes]
+        values.reshape(-1, bs)[self.nodes] += (
+            self.normals * np.einsum("ij,ij->i", target, self.normals)[:, None])
 
 
 class _Diverged(RuntimeError):

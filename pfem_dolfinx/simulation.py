@@ -204,11 +204,14 @@ class Simulation:
         fixed = self.cloud.kind != Kind.FLUID
         surface = np.zeros(self.cloud.n, dtype=bool)
         surface[atmospheric] = True
+        # Slip walls: only their normal velocity is prescribed.
+        slip_normals = (self.comm.bcast(None if shape is None else _slip_normals(self.cloud, shape),
+                                        root=0) if self.cloud.slip.any() else None)
         retries, projection = 0, None
         solver_time = {"assembly": 0.0, "solve": 0.0, "total": 0.0}
         while True:
             x, v, p, result = self.solver.solve(fem, self.cloud.x, self.cloud.v, self.cloud.p,
-                                                fixed, surface, dt, projection)
+                                                fixed, surface, dt, projection, slip_normals)
             for key in solver_time:
                 solver_time[key] += result.timings[key]
             if result.converged:
@@ -392,6 +395,36 @@ def _nearest_distance(cloud: ParticleCloud, shape) -> np.ndarray:
         distance, _ = scipy.spatial.cKDTree(cloud.x[nodes]).query(cloud.x[nodes], k=2)
         h_min[nodes] = distance[:, 1]
     return h_min
+
+
+def _slip_normals(cloud: ParticleCloud, shape):
+    """Normals of the slip particles free to slip this step, zero rows elsewhere.
+
+    A wall node slips along its wall. Where the alpha shape cuts across the wall
+    instead (a boundary facet of wall nodes that does not lie on the wall, as at a
+    corner, whose all-wall cell is dropped), the pressure on that cut would push the
+    node along the wall: such nodes are held (no slip) for the step.
+    """
+    normals = np.where(cloud.slip[:, None], cloud.normal, 0.0)
+    facets = shape.boundary_facets
+    facets = facets[(cloud.kind[facets] != Kind.FLUID).all(axis=1)]
+    if facets.size:
+        unit = _facet_normals(cloud.x, facets)
+        for k in range(facets.shape[1]):
+            nodes = facets[:, k]
+            across = np.abs(np.einsum("ij,ij->i", unit, normals[nodes])) < 0.99
+            normals[nodes[across & cloud.slip[nodes]]] = 0.0
+    return normals if normals.any() else None
+
+
+def _facet_normals(x: np.ndarray, facets: np.ndarray) -> np.ndarray:
+    """Unit normals (either sign) of 2-D edges or 3-D triangles."""
+    if facets.shape[1] == 2:
+        t = x[facets[:, 1]] - x[facets[:, 0]]
+        n = np.column_stack([-t[:, 1], t[:, 0]])
+    else:
+        n = np.cross(x[facets[:, 1]] - x[facets[:, 0]], x[facets[:, 2]] - x[facets[:, 0]])
+    return n / np.linalg.norm(n, axis=1)[:, None]
 
 
 def _escaped(cloud: ParticleCloud) -> np.ndarray:

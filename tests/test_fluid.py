@@ -185,3 +185,56 @@ def test_no_fluid_is_a_clear_error(comm):
 def test_gravity_of_the_wrong_dimension_is_a_clear_error(comm):
     with pytest.raises(ValueError, match="2-D but gravity has 3"):
         Simulation(comm, _tank(), FluidSettings(gravity=(0.0, 0.0, -G)))
+
+
+def test_slip_tank_is_hydrostatic(comm):
+    h, depth = 0.04, 0.32
+    fluid = geometry.box([h, h], [0.4, depth], h)
+    walls = geometry.tank([0.4 + h, depth + 4 * h], h, layers=2, slip=True)
+    sim = _run(comm, ParticleCloud.concatenate([fluid, walls]), 20)
+    c = sim.cloud
+    floor = (c.kind == Kind.WALL) & np.isclose(c.x[:, 1], 0.0) & (c.x[:, 0] > 0.1) & (c.x[:, 0] < 0.3)
+    assert c.p[floor].mean() == pytest.approx(1000 * G * depth, rel=0.02)
+    assert np.linalg.norm(c.v, axis=1).max() < 1e-3 * np.sqrt(G * depth)
+
+
+def _block_on_incline(h, angle, slip):
+    """A block of water resting on a straight wall inclined at ``angle``."""
+    rotation = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    block = geometry.box([0.1, h], [0.3, 0.1], h)
+    block.x = block.x @ rotation.T
+    line = np.array([[0.0, 0.0], [0.8, 0.0]]) @ rotation.T
+    return ParticleCloud.concatenate([block, geometry.wall(line, h, layers=2, slip=slip)])
+
+
+def _slide(comm, angle, slip, gravity):
+    """Mean along-slope velocity of the water, of its bottom row, and g along the slope."""
+    h, steps, dt = 0.02, 20, 2e-3
+    slope = np.array([np.cos(angle), np.sin(angle)])
+    # Viscous enough that a no-slip wall holds the bottom row back within the run.
+    fluid = FluidSettings(mu=10.0, gravity=gravity)
+    sim = _run(comm, _block_on_incline(h, angle, slip=slip), steps, fluid, dt=dt)
+    c = sim.cloud
+    water = c.kind == Kind.FLUID
+    along = c.v[water] @ slope
+    height = c.x[water] @ np.array([-slope[1], slope[0]])
+    bottom = height < 1.5 * h
+    mean = float(np.sum(c.mass[water] * along) / np.sum(c.mass[water]))
+    return mean, float(along[bottom].mean()), float(np.dot(gravity, slope)) * sim.t
+
+
+@pytest.mark.parametrize("angle", [0.0, np.pi / 6])
+def test_block_slides_down_a_slip_incline_without_friction(comm, angle):
+    # A slip wall pushes only along its normal: the water's momentum along the wall
+    # grows with g sin(angle) exactly, and the row at the wall keeps up with the rest.
+    gravity = (G * np.sin(np.pi / 12), -G) if angle == 0.0 else (0.0, -G)
+    mean, bottom, expected = _slide(comm, angle, True, gravity)
+    assert abs(expected) > 0.05
+    assert mean == pytest.approx(expected, rel=0.02)
+    assert bottom == pytest.approx(expected, rel=0.1)
+
+
+def test_no_slip_incline_holds_the_water_back(comm):
+    mean, bottom, expected = _slide(comm, np.pi / 6, False, (0.0, -G))
+    assert abs(bottom) < 0.75 * abs(expected)   # measured 0.61
+    assert abs(mean) < 0.95 * abs(expected)     # measured 0.90
