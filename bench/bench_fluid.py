@@ -49,8 +49,13 @@ A = 0.146                     # column width of the dam break [m]
 DT = 5e-4
 # name: (dimension, h = A / resolution r): about 1k, 5k and 20k fluid particles in 2-D
 # (2 r^2 of them) and 5k in 3-D (2 r^3).
-CASES = {"2d-1k": (2, 22), "2d-5k": (2, 50), "2d-20k": (2, 100), "3d-5k": (3, 14)}
-FULL = ["2d-1k", "2d-5k", "2d-20k", "3d-5k"]
+# "2d-3k" is the issue's benchmark case, h = a/38 (2,888 fluid particles).
+CASES = {"2d-1k": (2, 22), "2d-3k": (2, 38), "2d-5k": (2, 50), "2d-20k": (2, 100),
+         "3d-5k": (3, 14)}
+FULL = ["2d-1k", "2d-3k", "2d-5k", "2d-20k", "3d-5k"]
+# Measured steps by default: 100 (t up to 0.05 s, the column well into its collapse),
+# but 20 in 3-D, where a step takes seconds.
+DEFAULT_STEPS = {"3d-5k": 20}
 QUICK = ["2d-1k"]
 PHASES = ["remesh", "assembly", "solve", "rest"]
 PAPER = {"remesh": 30, "assembly": 20, "solve": 40}   # Oñate et al. (2008), Section 4
@@ -155,12 +160,13 @@ def _write(out: Path, info: dict, row: dict, rank: int) -> None:
 
 def table(rows: list[dict]) -> str:
     """The rows as a fixed-width text table; a failed case gets its error instead."""
-    head = (f"{'dim':>3} {'fluid':>6} {'ranks':>5} {'ms/step':>8} {'its/step':>8} "
+    head = (f"{'dim':>3} {'fluid':>6} {'ranks':>5} {'steps':>5} {'ms/step':>8} {'its/step':>8} "
             + " ".join(f"{p + ' %':>10}" for p in PHASES)
             + f" {'ms/1k':>6} {'peak MB':>8} {'growth MB':>9}")
     lines = [head, "-" * len(head)]
     for r in rows:
-        start = f"{r['gdim']:>3} {r.get('fluid_particles', '?'):>6} {r['ranks']:>5} "
+        start = (f"{r['gdim']:>3} {r.get('fluid_particles', '?'):>6} {r['ranks']:>5} "
+                 f"{r.get('steps', '?'):>5} ")
         if "error" in r:
             lines.append(start + f"failed: {r['error'].splitlines()[0][:80]}")
             continue
@@ -208,21 +214,22 @@ def main() -> None:
     parser.add_argument("--cases", nargs="+", choices=list(CASES), help="cases to run (default: all)")
     parser.add_argument("--quick", action="store_true", help="the smallest case, a few steps")
     parser.add_argument("--warmup", type=int, default=None, help="steps left out (default 5, quick 2)")
-    parser.add_argument("--steps", type=int, default=None, help="measured steps (default 20, quick 3)")
+    parser.add_argument("--steps", type=int, default=None,
+                        help="measured steps (default 100, 20 in 3-D; quick 3)")
     parser.add_argument("--ranks", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--timeout", type=float, default=1800, help="seconds per case and rank count")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "fluid.json")
     args = parser.parse_args()
     warmup = args.warmup if args.warmup is not None else (2 if args.quick else 5)
-    steps = args.steps or (3 if args.quick else 20)
     if args.worker:
-        worker(args.worker, args.case, warmup, steps)
+        worker(args.worker, args.case, warmup, args.steps or DEFAULT_STEPS.get(args.case, 100))
         return
 
     start = time.perf_counter()
     rows, info = [], {}
     for case in args.cases or (QUICK if args.quick else FULL):
         for ranks in args.ranks:
+            steps = args.steps or (3 if args.quick else DEFAULT_STEPS.get(case, 100))
             row, case_info = _run_case(case, ranks, warmup, steps, args.timeout)
             rows.append(row)
             info = case_info or info
