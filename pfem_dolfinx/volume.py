@@ -163,7 +163,8 @@ def recover_volume(cloud: ParticleCloud, shape, target: float, max_offset: float
     The cells of ``shape`` stay as they are; the fluid particles on the free surface
     move by ``s * h_i`` along their outward normal, s the same for all, so that the
     measure of the cells becomes ``target``. Walls, bodies and particles in no cell never
-    move. The offset is limited to ``max_offset * h`` per call: a large event (the alpha
+    move, nor do fluid particles of a cell with a wall or body node (the contact). The
+    offset is limited to ``max_offset * h`` per call: a large event (the alpha
     shape bridging a gap) is given back over several steps instead of inverting cells.
     A particle whose move would invert or squeeze one of its cells stays in place.
 
@@ -202,6 +203,12 @@ def recover_volume(cloud: ParticleCloud, shape, target: float, max_offset: float
     movable = np.zeros(cloud.n, dtype=bool)
     movable[shape.free_surface] = True
     movable &= (cloud.kind == Kind.FLUID) & shape.in_mesh
+    # Particles in a cell with a wall node stay: their normal can point into the wall,
+    # and the thin tongue of a surge (all of it next to the floor) was pressed into the
+    # floor and the far wall (dam break a/38: 13 retried steps and a nodal pressure of
+    # 198 rho g 2a at the impact, against none and 34 without the recovery).
+    solid_cell = (cloud.kind[cells] != Kind.FLUID).any(axis=1)
+    movable[cells[solid_cell].ravel()] = False
     frozen = np.zeros(cloud.n, dtype=bool)
     used, moves = 0.0, 0
     for _ in range(iterations):
