@@ -35,6 +35,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
 import scipy.spatial
 from mpi4py import MPI
 
@@ -197,7 +199,8 @@ class Simulation:
         volume_start = self.comm.bcast(None if shape is None else _volumes(self.cloud, shape)[0],
                                        root=0)
         flags = self.comm.bcast(None if shape is None else (
-            shape.atmospheric, shape.isolated, _nearest_distance(self.cloud, shape)), root=0)
+            _pressure_references(self.cloud, shape, self._up()), shape.isolated,
+            _nearest_distance(self.cloud, shape)), root=0)
         atmospheric, isolated, h_min = flags
         dt = min(self._time_step(h_min), t_end - self.t)
 
@@ -434,10 +437,44 @@ def _escaped(cloud: ParticleCloud) -> np.ndarray:
     return behind_wall(cloud)
 
 
+def _pressure_references(cloud: ParticleCloud, shape, up) -> np.ndarray:
+    """The nodes where p = 0: the atmospheric ones, and one in each piece without any.
+
+    A piece of the mesh with no free surface (water shut in by walls, or a particle
+    that got between the two layers of a wall) has its pressure fixed only up to a
+    constant, and the pressure matrix is singular there: CG and GMRES break down. Its
+    highest node is taken as the reference.
+    """
+    nodes = np.unique(shape.cells)
+    if nodes.size == 0:
+        return shape.atmospheric
+    local = np.searchsorted(nodes, shape.cells)
+    k = shape.cells.shape[1]
+    graph = scipy.sparse.coo_matrix(
+        (np.ones(local.size - len(local)), (np.repeat(local[:, 0], k - 1), local[:, 1:].ravel())),
+        shape=(nodes.size, nodes.size))
+    count, piece = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    referenced = np.zeros(count, dtype=bool)
+    atmospheric = shape.atmospheric[np.isin(shape.atmospheric, nodes)]
+    referenced[piece[np.searchsorted(nodes, atmospheric)]] = True
+    if referenced.all():
+        return shape.atmospheric
+    height = cloud.x[nodes] @ (np.zeros(cloud.gdim) if up is None else up)
+    order = np.lexsort((-height, piece))            # by piece, highest first
+    first = order[np.r_[True, piece[order][1:] != piece[order][:-1]]]
+    extra = nodes[first[~referenced[piece[first]]]]
+    return np.union1d(shape.atmospheric, extra)
+
+
 def _health_decision(cloud: ParticleCloud, settings: RemeshSettings, shape):
-    """Particles to remove and to insert (rank 0 decides, every rank applies)."""
+    """Particles to remove and to insert (rank 0 decides, every rank applies).
+
+    Fluid particles inside or behind a wall go (the diagnostics counted them as
+    escaped first): they cannot come back through the wall, and shut in between its
+    layers they make a piece of mesh the pressure has no hold on.
+    """
     fluid = np.flatnonzero(cloud.kind == Kind.FLUID)
-    remove = set()
+    remove = set(np.flatnonzero(_escaped(cloud)).tolist())
     tree = scipy.spatial.cKDTree(cloud.x)
     factor = max(settings.remove_distance, settings.wall_distance)
     for i, j in tree.query_pairs(factor * cloud.h.max(), output_type="ndarray"):

@@ -238,3 +238,22 @@ def test_no_slip_incline_holds_the_water_back(comm):
     mean, bottom, expected = _slide(comm, np.pi / 6, False, (0.0, -G))
     assert abs(bottom) < 0.75 * abs(expected)   # measured 0.61
     assert abs(mean) < 0.95 * abs(expected)     # measured 0.90
+
+
+def test_water_shut_in_a_closed_box_gets_a_pressure_reference(comm):
+    # No free surface: the pressure is fixed only up to a constant, and without a
+    # reference node the pressure matrix is singular (the KSP breaks down).
+    h, size = 0.04, 0.32
+    fluid = geometry.box([h, h], [size - h, size - h], h)
+    box = geometry.tank([size, size], h, layers=2)
+    lid = geometry.wall([[size - h, size], [h, size]], h, layers=2, body=1)
+    sim = _run(comm, ParticleCloud.concatenate([fluid, box, lid]), 5)
+    c = sim.cloud
+    assert all(r["retries"] == 0 for r in sim.history)
+    water = c.kind == Kind.FLUID
+    assert np.linalg.norm(c.v[water], axis=1).max() < 1e-3 * np.sqrt(G * size)
+    column = water & np.isclose(c.x[:, 0], 4 * h)
+    bottom, top = (c.x[column, 1] == c.x[column, 1].min()), (c.x[column, 1] == c.x[column, 1].max())
+    rise = c.p[column][bottom][0] - c.p[column][top][0]
+    span = c.x[column, 1].max() - c.x[column, 1].min()
+    assert rise == pytest.approx(1000 * G * span, rel=0.05)
