@@ -73,9 +73,11 @@ def _cloud(gdim: int, resolution: float):
         demo = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(demo)
         return demo.make_cloud(A, h)
-    # As make_cloud: the column starts h from the walls it stands against. Jittered: on
-    # an exact cubic lattice Qhull adds flat tetrahedra, the alpha shape drops them and
-    # nearly every fluid particle ends up on a "free surface" (p = 0).
+    # As make_cloud: the column starts h from the walls it stands against. Jittered: the
+    # mesher copes with the flat tetrahedra of an exact lattice, but after one step the
+    # lattice is moved a little and they are slivers above this bench's min_measure
+    # (1e-6, the default): the pressure solve of step 2 fails. The 3-D demo drops them
+    # with min_measure = 1e-3.
     column = geometry.box([h, h, h], [A, A, 2 * A], h, jitter=0.1, seed=0)
     walls = geometry.tank([3 * A + h, A + h, 2.5 * A], h, layers=2)
     return ParticleCloud.concatenate([column, walls])

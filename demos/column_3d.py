@@ -49,12 +49,12 @@ G = 9.81
 # 2-D dam break), so its width across the tank is $w - 2h$ in particles; the tank is
 # open at the top. Two things differ from 2-D, both about degenerate tetrahedra:
 #
-# * the column's particles are jittered by $0.1 h$. Eight corners of a lattice cube
-#   lie on one sphere and Qhull splits such a cube with flat tetrahedra, which the
-#   alpha shape drops; the faces on both sides of a dropped one are then open, and a
-#   regular $5 \times 4 \times 10$ column comes out with 195 of its 200 particles on
-#   the "free surface" and a cracked mesh. A jittered cloud has no cospherical points,
-#   as the cloud of any later step;
+# * eight corners of a lattice cube lie on one sphere and Qhull splits such a cube
+#   with flat tetrahedra, which the alpha shape drops (no volume to integrate on). One
+#   enclosed by kept tetrahedra is a crack inside the water, not a boundary: the
+#   mesher does not take the faces around it as free surface, so the exact
+#   $5 \times 4 \times 10$ lattice has its free surface on the top and the open side
+#   only, as a jittered one (and it warns that the cloud is degenerate);
 # * tetrahedra smaller than $10^{-3} h^3$ are dropped as flat (`min_measure`; the
 #   default $10^{-6}$ suits triangles). Slivers, tetrahedra with four nearly coplanar
 #   nodes, are the rule in 3-D Delaunay meshes; they carry no volume, and the smallest
@@ -64,7 +64,7 @@ G = 9.81
 # +
 def make_cloud(h: float, a: float = 0.1, width: float = 0.1, length: float = 4.0,
                height: float = 3.0) -> ParticleCloud:
-    column = geometry.box([h, h, h], [a, width - h, 2 * a], h, jitter=0.1, seed=0)
+    column = geometry.box([h, h, h], [a, width - h, 2 * a], h)
     walls = geometry.tank([length * a, width, height * a], h, layers=2, body=0)
     return ParticleCloud.concatenate([column, walls])
 

@@ -5,20 +5,36 @@ Sections 2.1, 4 and 5 of Oñate et al. (2008). Every step the whole cloud is tri
 by the particles (Section 5). Simplices that are flat, or whose nodes all belong to one
 wall or one body, are dropped. What is left with a fluid node is the fluid mesh; its
 boundary facets, free surface (boundary not on a wall or body) and the particles left in
-no simplex (isolated, "flying" particles) follow from it.
+no simplex (isolated, "flying" particles) follow from it. A flat simplex enclosed by
+fluid cells (as Qhull makes inside an exact cubic lattice) is a crack of no volume, not
+a boundary: the facets around it are not boundary facets.
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
 import scipy.spatial
 
 from .particles import Kind, ParticleCloud
 
-__all__ = ["RemeshSettings", "AlphaShape", "delaunay", "alpha_shape", "circumradius_and_measure"]
+__all__ = ["RemeshSettings", "AlphaShape", "delaunay", "alpha_shape", "circumradius_and_measure",
+           "FlatSimplexWarning"]
+
+
+class FlatSimplexWarning(UserWarning):
+    """Many Delaunay simplices with a fluid node are flat: the cloud is degenerate."""
+
+
+# Fraction of the Delaunay simplices with a fluid node that may be flat before the
+# mesher warns (an exact cubic lattice column gives 14-17 %, a jittered one none).
+FLAT_WARNING_FRACTION = 0.05
+_flat_warning_given = False
 
 try:
     from scipy.spatial import QhullError
@@ -133,6 +149,10 @@ class AlphaShape:
     Attributes:
         cells: ``(nc, gdim+1)`` fluid simplices (at least one fluid node).
         boundary_facets: ``(nf, gdim)`` facets of the fluid mesh that belong to one cell.
+            Facets between a cell and a flat simplex enclosed by fluid cells (or by
+            cells and the inside of a wall) are not boundary facets; where such a flat
+            simplex lies against a wall, its own facet there (wall nodes only, in no
+            cell) is.
         free_surface_facets: the boundary facets not made only of wall or body nodes.
         free_surface: fluid particles on the boundary (pressure is atmospheric there).
         isolated: fluid particles in no fluid simplex ("flying" particles).
@@ -273,11 +293,58 @@ def _mask(n: int, indices: np.ndarray) -> np.ndarray:
     return mask
 
 
-def _open_facets(neighbors: np.ndarray, fluid_cell: np.ndarray) -> np.ndarray:
-    """Facets of fluid cells whose neighbour across is not a fluid cell (or is none)."""
+def _enclosed_flat(neighbors: np.ndarray, fluid_cell: np.ndarray, flat: np.ndarray,
+                   solid: np.ndarray) -> np.ndarray:
+    """The flat simplices that lie inside the fluid (or against a wall), not on a free surface.
+
+    A flat simplex (a candidate: a fluid node, dropped for its measure only) is enclosed
+    when each of its neighbours is a fluid cell, a solid simplex (no fluid node, small
+    enough to be kept: the inside of a wall or body) or an enclosed flat simplex: a
+    cluster of flat simplices whose neighbours outside the cluster are all fluid cells or
+    solid. One neighbour that is none (the hull) or some other dropped simplex (too big,
+    dry) opens the whole cluster.
+    """
+    if not flat.any():
+        return flat
     across = np.where(neighbors >= 0, neighbors, 0)
-    open_facet = (neighbors < 0) | ~fluid_cell[across]
-    return open_facet & fluid_cell[:, None]
+    good = (neighbors >= 0) & (fluid_cell | flat | solid)[across]
+    leaky = flat & ~good.all(axis=1)
+    if not leaky.any():
+        return flat
+    # Clusters of flat simplices (connected through shared facets) open together.
+    rows = np.flatnonzero(flat)
+    number = np.full(flat.size, -1, dtype=np.int64)
+    number[rows] = np.arange(rows.size)
+    pair = flat[across[rows]] & (neighbors[rows] >= 0)
+    i = np.broadcast_to(number[rows][:, None], pair.shape)[pair]
+    j = number[across[rows][pair]]
+    graph = scipy.sparse.coo_matrix((np.ones(i.size, dtype=np.int8), (i, j)),
+                                    shape=(rows.size, rows.size))
+    _, label = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    open_cluster = np.zeros(label.max() + 1, dtype=bool)
+    open_cluster[label[leaky[rows]]] = True
+    enclosed = np.zeros_like(flat)
+    enclosed[rows[~open_cluster[label]]] = True
+    return enclosed
+
+
+def _open_facets(neighbors: np.ndarray, fluid_cell: np.ndarray,
+                 flat: np.ndarray | None = None, solid: np.ndarray | None = None) -> np.ndarray:
+    """Boundary facets: facets of fluid cells whose neighbour across is not a fluid cell.
+
+    A neighbour that is an enclosed flat simplex (see :func:`_enclosed_flat`) closes the
+    facet: a crack of no volume inside the fluid, not a boundary. Where such a simplex
+    lies against a solid one instead, its own facet there (solid nodes only) is the wall
+    boundary, and is marked too.
+    """
+    across = np.where(neighbors >= 0, neighbors, 0)
+    if flat is None:
+        return ((neighbors < 0) | ~fluid_cell[across]) & fluid_cell[:, None]
+    enclosed = _enclosed_flat(neighbors, fluid_cell, flat, solid)
+    open_facet = ((neighbors < 0) | ~(fluid_cell | enclosed)[across]) & fluid_cell[:, None]
+    if enclosed.any():
+        open_facet |= enclosed[:, None] & (neighbors >= 0) & solid[across]
+    return open_facet
 
 
 def _facets_where(cells: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -306,6 +373,25 @@ def alpha_shape(cloud: ParticleCloud, settings: RemeshSettings | None = None,
     return filter_simplices(cloud, simplices, neighbors, settings, up)
 
 
+def _warn_if_degenerate(n_flat: int, n_fluid: int) -> None:
+    """Warn once per process when many simplices with a fluid node are flat.
+
+    Only simplices with a fluid node count: the walls are exact lattices in every run and
+    their flat simplices are dropped as all-wall anyway.
+    """
+    global _flat_warning_given
+    if _flat_warning_given or n_flat <= FLAT_WARNING_FRACTION * n_fluid:
+        return
+    _flat_warning_given = True
+    warnings.warn(
+        f"{n_flat} of the {n_fluid} Delaunay simplices with a fluid node "
+        f"({100 * n_flat / n_fluid:.0f} %) are flat: the particle cloud is degenerate "
+        "(collinear, coplanar or cospherical points, e.g. an exact cubic lattice). Flat "
+        "simplices are dropped; those enclosed by fluid cells leave cracks in the mesh "
+        "but no free surface (this warning is given once)",
+        FlatSimplexWarning, stacklevel=4)
+
+
 def filter_simplices(cloud: ParticleCloud, simplices: np.ndarray, neighbors: np.ndarray,
                      settings: RemeshSettings, up=None) -> AlphaShape:
     """Apply the alpha criterion and find boundaries; see :func:`alpha_shape`."""
@@ -319,16 +405,28 @@ def filter_simplices(cloud: ParticleCloud, simplices: np.ndarray, neighbors: np.
     # 6.1); with alpha = 1.4 it forms while the particle is still 2.7 h from the wall,
     # which is why its alpha is a setting of its own.
     alpha = np.where(solid_nodes >= gdim, settings.contact_alpha, settings.alpha)
-    keep = (radius < alpha * h_mean) & (measure > settings.min_measure * h_mean**gdim)
+    thick = measure > settings.min_measure * h_mean**gdim
+    keep = (radius < alpha * h_mean) & thick
 
     has_fluid = fluid_node.any(axis=1)
+    # Flat simplices with a fluid node: dropped (no volume to integrate on), but one
+    # enclosed by fluid cells is a crack inside the water, not a free surface. Qhull
+    # makes many of them in an exact cubic lattice (eight cospherical corners).
+    flat = ~thick & has_fluid
+    n_flat = int(np.count_nonzero(flat))
+    solid = None
+    if n_flat:
+        _warn_if_degenerate(n_flat, int(np.count_nonzero(has_fluid)))
+        solid = ~has_fluid & (radius < alpha * h_mean)   # inside a wall or body, or kept
+    else:
+        flat = None
     # A simplex of nodes of one wall or one body is inside that solid, never fluid.
     owner = cloud.body[simplices].astype(np.int64) * 8 + kind
     one_solid = (owner == owner[:, :1]).all(axis=1) & ~has_fluid
     fluid_cell = keep & has_fluid
     solid_cells = simplices[keep & ~has_fluid & ~one_solid]
 
-    open_facet = _open_facets(neighbors, fluid_cell)
+    open_facet = _open_facets(neighbors, fluid_cell, flat, solid)
     if up is not None and not settings.keep_dry_wall_cells:
         # A wall facet higher than the one free-surface fluid node of its cell bounds a
         # wedge of air, not water: its weight has no pressure to carry it and the water
@@ -346,7 +444,7 @@ def filter_simplices(cloud: ParticleCloud, simplices: np.ndarray, neighbors: np.
             dry = rows[wall_height > fluid_height]
             if dry.size:
                 fluid_cell[dry] = False
-                open_facet = _open_facets(neighbors, fluid_cell)
+                open_facet = _open_facets(neighbors, fluid_cell, flat, solid)
     boundary_facets = _facets_where(simplices, open_facet)
     cells = simplices[fluid_cell]
 

@@ -1,10 +1,17 @@
 """Alpha shape, boundaries and bad input (Sections 2.1 and 5 of the paper)."""
 
+import warnings
+
+import dolfinx
 import numpy as np
 import pytest
+import ufl
+from mpi4py import MPI
 
-from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, alpha_shape, delaunay, geometry
-from pfem_dolfinx.mesher import circumradius_and_measure
+from pfem_dolfinx import (Kind, ParticleCloud, RemeshSettings, alpha_shape, compat,
+                          create_fem_mesh, delaunay, geometry, mesher)
+from pfem_dolfinx.mesher import FlatSimplexWarning, circumradius_and_measure, filter_simplices
+from pfem_dolfinx.volume import free_surface_normals
 
 
 def _measure(cloud, shape):
@@ -158,3 +165,126 @@ def test_walls_wetted_only_by_the_free_surface_are_atmospheric():
     floor_nodes = np.flatnonzero((pool.kind == Kind.WALL) & np.isclose(pool.x[:, 1], 0)
                                  & (pool.x[:, 0] > 0.15) & (pool.x[:, 0] < 0.85))
     assert not set(floor_nodes.tolist()) & set(shape.atmospheric.tolist())
+
+
+# -- flat simplices: cracks inside the fluid, boundary on its edge -------------------------
+def _column_3d(jitter):
+    """The 3-D demo's column (5 x 4 x 10 particles, h from the walls it stands against)
+    in its tank, open at x = a and at the top."""
+    h, a = 0.02, 0.1
+    column = geometry.box([h, h, h], [a, a - h, 2 * a], h, jitter=jitter, seed=0)
+    walls = geometry.tank([4 * a, a, 3 * a], h, layers=2, body=0)
+    return ParticleCloud.concatenate([column, walls]), h, a
+
+
+def _depth(cloud, nodes, h, a):
+    """How far (in h) inside the column a particle is from its top and its open side."""
+    x = cloud.x[nodes]
+    return np.minimum(a - x[:, 0], 2 * a - x[:, 2]) / h
+
+
+@pytest.mark.filterwarnings("ignore::pfem_dolfinx.mesher.FlatSimplexWarning")
+def test_exact_3d_lattice_has_free_surface_only_on_the_real_surface():
+    # Qhull splits every cube of an exact lattice with flat tetrahedra (eight
+    # cospherical corners); those dropped inside the water must not open it.
+    exact, h, a = _column_3d(0.0)
+    jittered, _, _ = _column_3d(0.1)
+    settings = RemeshSettings(alpha=1.4, min_measure=1e-3)
+    shape = alpha_shape(exact, settings)
+    reference = alpha_shape(jittered, settings)
+    fluid = np.flatnonzero(exact.kind == Kind.FLUID)
+    depth = _depth(exact, fluid, h, a)
+    surface = set(fluid[depth < 0.01].tolist())          # the top and the open side
+    assert set(shape.free_surface.tolist()) == surface
+    assert abs(len(shape.free_surface) - len(reference.free_surface)) <= 0.1 * len(surface)
+    assert len(shape.isolated) == 0
+    volume = circumradius_and_measure(exact.x, shape.cells)[1].sum()
+    assert volume == pytest.approx(circumradius_and_measure(jittered.x, reference.cells)[1].sum(),
+                                   rel=0.05)
+    # The free-surface facets are facets of cells (volume recovery needs their owners).
+    nodes, _, weights = free_surface_normals(exact.x, shape.free_surface_facets, shape.cells)
+    assert set(nodes.tolist()) >= surface and (weights > 0).any()
+    # With the up direction (as the solver calls it) the dry wedges at the wall are
+    # dropped too; a flat tetrahedron next to one opens, so a few wall particles one
+    # spacing inside become free surface, never deeper ones.
+    shape = alpha_shape(exact, settings, up=(0, 0, 1))
+    assert set(shape.free_surface.tolist()) >= surface
+    assert (_depth(exact, shape.free_surface, h, a) < 1.01).all()
+    assert len(shape.free_surface) <= len(surface) + 0.1 * len(surface)
+
+
+def test_exact_3d_lattice_makes_a_working_fem_mesh(comm):
+    exact, _, _ = _column_3d(0.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FlatSimplexWarning)
+        shape = alpha_shape(exact, RemeshSettings(min_measure=1e-3)) if comm.rank == 0 else None
+    fm = create_fem_mesh(comm, exact, shape)
+    one = compat.form(dolfinx.fem.Constant(fm.mesh, 1.0) * ufl.dx(domain=fm.mesh))
+    volume = comm.allreduce(dolfinx.fem.assemble_scalar(one), op=MPI.SUM)
+    expected = comm.bcast(None if shape is None else
+                          circumradius_and_measure(exact.x, shape.cells)[1].sum(), root=0)
+    assert volume == pytest.approx(expected, rel=1e-12)
+    u = dolfinx.fem.Function(fm.V)
+    u.interpolate(lambda x: x[2])
+    values = np.zeros(exact.n)
+    fm.from_function(u, values)
+    assert np.abs(values[fm.particles] - exact.x[fm.particles, 2]).max() < 1e-12
+
+
+def test_many_flat_simplices_warn_once(monkeypatch):
+    monkeypatch.setattr(mesher, "_flat_warning_given", False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", FlatSimplexWarning)
+        alpha_shape(_column_3d(0.1)[0])                     # jittered: no warning
+    exact = _column_3d(0.0)[0]
+    with pytest.warns(FlatSimplexWarning, match=r"\d+ of the \d+ Delaunay simplices with a fluid node"):
+        alpha_shape(exact)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", FlatSimplexWarning)
+        alpha_shape(exact)                                  # once
+
+
+def _neighbors(simplices):
+    """Delaunay-style neighbours (opposite vertex k, -1 on the outside) by facet matching."""
+    nb = np.full(simplices.shape, -1, dtype=np.int64)
+    owner = {}
+    for i, cell in enumerate(simplices):
+        for k in range(cell.size):
+            key = tuple(sorted(np.delete(cell, k)))
+            if key in owner:
+                j, m = owner.pop(key)
+                nb[i, k], nb[j, m] = j, i
+            else:
+                owner[key] = (i, k)
+    return nb
+
+
+def _flat_triangle(below):
+    """A flat triangle A B C (B the midpoint of AC) under two triangles A B D, B C D, and
+    a triangle A C E below it (``below`` its apex, None for no triangle: the hull)."""
+    x = [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [1.0, 1.0]] + ([below] if below else [])
+    simplices = [[0, 1, 2], [0, 1, 3], [1, 2, 3]] + ([[0, 2, 4]] if below else [])
+    cloud = ParticleCloud(np.array(x), 1.0)
+    simplices = np.array(simplices, dtype=np.int64)
+    return cloud, simplices, _neighbors(simplices)
+
+
+@pytest.mark.filterwarnings("ignore::pfem_dolfinx.mesher.FlatSimplexWarning")
+def test_enclosed_flat_triangle_is_no_boundary():
+    cloud, simplices, neighbors = _flat_triangle([1.0, -1.0])
+    shape = filter_simplices(cloud, simplices, neighbors, RemeshSettings())
+    assert len(shape.cells) == 3                            # the flat one is not a cell
+    assert shape.free_surface.tolist() == [0, 2, 3, 4]      # B, inside, is not
+    assert len(shape.boundary_facets) == 4 and len(shape.isolated) == 0
+
+
+@pytest.mark.filterwarnings("ignore::pfem_dolfinx.mesher.FlatSimplexWarning")
+@pytest.mark.parametrize("below", [[1.0, -3.0], None], ids=["big-neighbour", "hull"])
+def test_flat_triangle_touching_the_outside_opens_the_boundary(below):
+    # Below the flat triangle: a triangle too big for the alpha shape, or nothing.
+    cloud, simplices, neighbors = _flat_triangle(below)
+    shape = filter_simplices(cloud, simplices, neighbors, RemeshSettings())
+    assert len(shape.cells) == 2
+    assert shape.free_surface.tolist() == [0, 1, 2, 3]
+    edges = set(map(tuple, np.sort(shape.boundary_facets, axis=1).tolist()))
+    assert edges == {(0, 1), (1, 2), (0, 3), (2, 3)}
