@@ -143,8 +143,36 @@ def create_mesh(comm, cells: np.ndarray, x: np.ndarray, domain: ufl.Mesh, destin
     return dolfinx.mesh.create_mesh(comm, cells, domain, x, partitioner=partitioner)
 
 
+# Compiled elements of dolfinx < 0.6, by UFL element: there, every FunctionSpace runs
+# the form compiler's cache lookup (about 0.7 ms), and a PFEM run makes three spaces a
+# step. A cache of compiled code, like ffcx's own on disk, not state of a simulation.
+_COMPILED_ELEMENTS: dict = {}
+
+
+def _functionspace_05(mesh, element):
+    compiled = _COMPILED_ELEMENTS.get(element)
+    if compiled is None:
+        (ufcx_element, ufcx_dofmap), module, _ = dolfinx.jit.ffcx_jit(mesh.comm, element)
+        compiled = _COMPILED_ELEMENTS[element] = (ufcx_element, ufcx_dofmap, module)
+    ufcx_element, ufcx_dofmap, module = compiled
+    ffi, cpp = module.ffi, dolfinx.cpp.fem
+    cpp_element = cpp.FiniteElement(ffi.cast("uintptr_t", ffi.addressof(ufcx_element)))
+    dofmap = cpp.create_dofmap(mesh.comm, ffi.cast("uintptr_t", ffi.addressof(ufcx_dofmap)),
+                               mesh.topology, cpp_element)
+    try:
+        cpp_space = cpp.FunctionSpace(mesh, cpp_element, dofmap)
+    except TypeError:
+        cpp_space = cpp.FunctionSpace(mesh._mesh, cpp_element, dofmap)
+    return dolfinx.fem.FunctionSpace(mesh, element, cpp_space)
+
+
 def functionspace(mesh, degree: int = 1, shape: tuple[int, ...] | None = None):
     """A Lagrange space of ``degree``, scalar or with value ``shape``."""
+    if DOLFINX_VERSION < (0, 6, 0):
+        cell = mesh.ufl_cell()
+        element = (ufl.FiniteElement("Lagrange", cell, degree) if shape is None else
+                   ufl.VectorElement("Lagrange", cell, degree, dim=shape[0]))
+        return _functionspace_05(mesh, element)
     if DOLFINX_VERSION < (0, 7, 0):
         if shape is None:
             return dolfinx.fem.FunctionSpace(mesh, ("Lagrange", degree))
