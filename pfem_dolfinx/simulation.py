@@ -240,7 +240,8 @@ class Simulation:
         self.t += dt
         self.step_count += 1
 
-        info = self._diagnostics(shape, isolated, dt, result, retries)
+        escaped = _escaped(self.cloud)
+        info = self._diagnostics(shape, isolated, dt, result, retries, escaped)
         info.volume_recovered = recovered
         # Where the volume went: the solve (same cells, moved nodes) or the remesh
         # (new cells, and particles merged or inserted) since the last step ended.
@@ -249,7 +250,7 @@ class Simulation:
         self._previous_volume = info.volume
         self._write_fields(info, shape)
         # Health last, from this step's mesh: the cloud alone is then the state to restart.
-        info.removed, info.inserted = self._keep_cloud_healthy(shape)
+        info.removed, info.inserted = self._keep_cloud_healthy(shape, escaped)
         elapsed = time.perf_counter() - start
         phases = np.array([elapsed, remesh_time, solver_time["assembly"], solver_time["solve"]])
         self.comm.Allreduce(MPI.IN_PLACE, phases, op=MPI.MAX)
@@ -295,10 +296,10 @@ class Simulation:
         return float(volume)
 
     # -- cloud health ---------------------------------------------------------------------
-    def _keep_cloud_healthy(self, shape) -> tuple[int, int]:
+    def _keep_cloud_healthy(self, shape, escaped) -> tuple[int, int]:
         decision = None
         if self.comm.rank == 0:
-            decision = _health_decision(self.cloud, self.remesh, shape)
+            decision = _health_decision(self.cloud, self.remesh, shape, escaped)
         remove, new = self.comm.bcast(decision, root=0)
         if new is not None and new.n:
             self.cloud.add(new)
@@ -307,7 +308,7 @@ class Simulation:
         return int(remove.size), int(0 if new is None else new.n)
 
     # -- diagnostics and output -----------------------------------------------------------
-    def _diagnostics(self, shape, isolated, dt, result, retries) -> StepInfo:
+    def _diagnostics(self, shape, isolated, dt, result, retries, escaped) -> StepInfo:
         cloud, rho = self.cloud, self.fluid.rho
         volume = None
         if shape is not None:
@@ -318,7 +319,6 @@ class Simulation:
         mass = self.comm.bcast(cloud.mass, root=0)
         cloud.mass[:] = mass
         fluid = cloud.kind == Kind.FLUID
-        escaped = _escaped(cloud)
         g = np.asarray(self.fluid.gravity, dtype=float)
         info = StepInfo()
         info.step, info.t, info.dt = self.step_count, self.t, dt
@@ -445,28 +445,27 @@ def _pressure_references(cloud: ParticleCloud, shape, up) -> np.ndarray:
     constant, and the pressure matrix is singular there: CG and GMRES break down. Its
     highest node is taken as the reference.
     """
-    nodes = np.unique(shape.cells)
-    if nodes.size == 0:
+    cells = shape.cells
+    if cells.size == 0:
         return shape.atmospheric
-    local = np.searchsorted(nodes, shape.cells)
-    k = shape.cells.shape[1]
-    graph = scipy.sparse.coo_matrix(
-        (np.ones(local.size - len(local)), (np.repeat(local[:, 0], k - 1), local[:, 1:].ravel())),
-        shape=(nodes.size, nodes.size))
-    count, piece = scipy.sparse.csgraph.connected_components(graph, directed=False)
-    referenced = np.zeros(count, dtype=bool)
-    atmospheric = shape.atmospheric[np.isin(shape.atmospheric, nodes)]
-    referenced[piece[np.searchsorted(nodes, atmospheric)]] = True
-    if referenced.all():
+    k = cells.shape[1]
+    graph = scipy.sparse.csr_matrix(
+        (np.ones(cells.size - len(cells)), (np.repeat(cells[:, 0], k - 1), cells[:, 1:].ravel())),
+        shape=(cloud.n, cloud.n))
+    piece = scipy.sparse.csgraph.connected_components(graph, directed=False)[1]
+    bare = np.setdiff1d(piece[cells[:, 0]], piece[shape.atmospheric])
+    if bare.size == 0:
         return shape.atmospheric
+    nodes = np.unique(cells)
+    nodes = nodes[np.isin(piece[nodes], bare)]
     height = cloud.x[nodes] @ (np.zeros(cloud.gdim) if up is None else up)
-    order = np.lexsort((-height, piece))            # by piece, highest first
-    first = order[np.r_[True, piece[order][1:] != piece[order][:-1]]]
-    extra = nodes[first[~referenced[piece[first]]]]
-    return np.union1d(shape.atmospheric, extra)
+    order = np.lexsort((-height, piece[nodes]))          # by piece, highest first
+    sorted_piece = piece[nodes][order]
+    highest = nodes[order[np.r_[True, sorted_piece[1:] != sorted_piece[:-1]]]]
+    return np.union1d(shape.atmospheric, highest)
 
 
-def _health_decision(cloud: ParticleCloud, settings: RemeshSettings, shape):
+def _health_decision(cloud: ParticleCloud, settings: RemeshSettings, shape, escaped):
     """Particles to remove and to insert (rank 0 decides, every rank applies).
 
     Fluid particles inside or behind a wall go (the diagnostics counted them as
@@ -474,7 +473,7 @@ def _health_decision(cloud: ParticleCloud, settings: RemeshSettings, shape):
     layers they make a piece of mesh the pressure has no hold on.
     """
     fluid = np.flatnonzero(cloud.kind == Kind.FLUID)
-    remove = set(np.flatnonzero(_escaped(cloud)).tolist())
+    remove = set(np.flatnonzero(escaped).tolist())
     tree = scipy.spatial.cKDTree(cloud.x)
     factor = max(settings.remove_distance, settings.wall_distance)
     for i, j in tree.query_pairs(factor * cloud.h.max(), output_type="ndarray"):
