@@ -46,7 +46,9 @@ from petsc4py import PETSc
 from . import compat
 from .fem_mesh import FemMesh
 
-__all__ = ["FluidSettings", "FractionalStep", "StepResult"]
+__all__ = ["FluidSettings", "FractionalStep", "StepResult", "INVERTED"]
+
+INVERTED = "a cell turned inside out"   # StepResult.failure when the nodes moved too far
 
 _TAU = ("bounded", "paper")
 _OPERATORS = ("schur", "laplacian")
@@ -306,7 +308,7 @@ class FractionalStep:
                     converged = True
                     break
             if _has_inverted_cells(fem.mesh, step.orientation):
-                converged, failure = False, "a cell turned inside out"
+                converged, failure = False, INVERTED
             elif not converged:
                 failure = f"not converged in {it} iterations"
         except _Diverged as err:

@@ -11,7 +11,9 @@ One step of :class:`Simulation`:
 2. time step from Eq. (33), ``dt = courant * min_i h_i^min / |v_i|``, capped by
    ``dt_max``;
 3. the fractional step of Section 3.4; a step that does not converge is retried, first
-   with the paper's lagged projection, then with half the time step, and logged;
+   with the paper's lagged projection, then with half the time step, and logged (one
+   whose cells turned inside out goes straight to half the time step); after a cut
+   the time step grows back by ``TimeSettings.growth`` a step;
 4. isolated ("flying") particles move ballistically under gravity; they rejoin the
    fluid when the alpha shape takes them back. Their mass is counted while they fly,
    so the total fluid volume (mesh plus flying particles) is what is conserved;
@@ -42,7 +44,7 @@ from mpi4py import MPI
 
 from . import io
 from .fem_mesh import create_fem_mesh
-from .fluid import FluidSettings, FractionalStep
+from .fluid import INVERTED, FluidSettings, FractionalStep
 from .mesher import RemeshSettings, alpha_shape, circumradius_and_measure
 from .particles import Kind, ParticleCloud
 from .volume import recover_volume
@@ -58,14 +60,20 @@ class TimeSettings:
         dt_max: largest time step [s].
         courant: factor on the time step of Eq. (33), in (0, 1].
         dt_min: a step that needs a smaller dt than this fails the run.
-        retries: how many times a non-converged step is retried (first with the lagged
-            projection, then with half the dt each time).
+        retries: how many times a failed step is retried: a step whose cells turned
+            inside out with half the dt; one that did not converge first with the
+            lagged projection, then with half the dt.
+        growth: after a step that needed a smaller dt, the next step takes at most that
+            dt, and the bound grows by ``growth`` a step back to ``dt_max`` (Eq. 33
+            still applies): a flow that needed half the dt once mostly needs it again,
+            and every failed attempt costs a whole solve.
     """
 
     dt_max: float = 5e-3
     courant: float = 0.5
     dt_min: float = 1e-7
     retries: int = 6
+    growth: float = 1.25
 
     def __post_init__(self):
         if not (math.isfinite(self.dt_max) and self.dt_max > 0):
@@ -76,6 +84,8 @@ class TimeSettings:
             raise ValueError(f"TimeSettings.dt_min must be in (0, dt_max), got {self.dt_min!r}")
         if not (isinstance(self.retries, int) and self.retries >= 0):
             raise ValueError(f"TimeSettings.retries must be a non-negative integer, got {self.retries!r}")
+        if not (math.isfinite(self.growth) and self.growth > 1):
+            raise ValueError(f"TimeSettings.growth must be a number above 1, got {self.growth!r}")
 
 
 class StepInfo:
@@ -114,7 +124,7 @@ class Simulation:
 
     __slots__ = ("comm", "cloud", "fluid", "remesh", "time_settings", "solver", "t",
                  "step_count", "volume0", "extractors", "history", "_series", "_csv",
-                 "_out", "_png_every", "_vtk_every", "_previous_volume")
+                 "_out", "_png_every", "_vtk_every", "_previous_volume", "dt_limit")
 
     def __init__(self, comm, cloud: ParticleCloud, fluid: FluidSettings | None = None,
                  remesh: RemeshSettings | None = None, time_settings: TimeSettings | None = None,
@@ -131,6 +141,7 @@ class Simulation:
         self.solver = FractionalStep(comm, self.fluid)
         self.t = 0.0
         self.step_count = 0
+        self.dt_limit = self.time_settings.dt_max   # lowered after a step needed a smaller dt
         self.extractors = list(extractors)
         self.history: list[dict] = []
         self._series = self._csv = self._out = None
@@ -202,7 +213,7 @@ class Simulation:
             _pressure_references(self.cloud, shape, self._up()), shape.isolated,
             _nearest_distance(self.cloud, shape)), root=0)
         atmospheric, isolated, h_min = flags
-        dt = min(self._time_step(h_min), t_end - self.t)
+        dt = min(self._time_step(h_min), self.dt_limit, t_end - self.t)
 
         fixed = self.cloud.kind != Kind.FLUID
         surface = np.zeros(self.cloud.n, dtype=bool)
@@ -210,7 +221,7 @@ class Simulation:
         # Slip walls: only their normal velocity is prescribed.
         slip_normals = (self.comm.bcast(None if shape is None else _slip_normals(self.cloud, shape),
                                         root=0) if self.cloud.slip.any() else None)
-        retries, projection = 0, None
+        retries, projection, cut = 0, None, False
         solver_time = {"assembly": 0.0, "solve": 0.0, "total": 0.0}
         while True:
             x, v, p, result = self.solver.solve(fem, self.cloud.x, self.cloud.v, self.cloud.p,
@@ -225,16 +236,21 @@ class Simulation:
                     f"({result.failure}) even with dt={dt:.3g}")
             fem.move_geometry(self.cloud.x)
             retries += 1
-            if projection is None and self.fluid.projection == "implicit":
+            if (projection is None and self.fluid.projection == "implicit"
+                    and result.failure != INVERTED):
                 projection = "lagged"   # first the paper's own Step 2, same dt
                 change = "with the lagged projection"
             else:
                 dt /= 2
+                cut = True
                 change = f"with dt={dt:.3g}"
             if self.comm.rank == 0:
                 print(f"step {self.step_count + 1}: {result.failure}; retrying {change}",
                       flush=True)
         del fem
+        # The dt that worked bounds the next step's; the bound then grows back.
+        self.dt_limit = dt if cut else min(self.time_settings.dt_max,
+                                           self.dt_limit * self.time_settings.growth)
         self.cloud.x, self.cloud.v, self.cloud.p = x, v, p
         self._fly(isolated, dt)
         self.t += dt
@@ -365,7 +381,7 @@ class Simulation:
             self.comm.barrier()
             return
         buffer = _io.BytesIO()
-        np.savez(buffer, t=self.t, step=self.step_count, volume0=self.volume0,
+        np.savez(buffer, t=self.t, step=self.step_count, volume0=self.volume0, dt_limit=self.dt_limit,
                  **self.cloud.as_dict())
         io.atomic_write(path, buffer.getvalue())
         self.comm.barrier()
@@ -377,6 +393,7 @@ class Simulation:
             self.t = float(data["t"])
             self.step_count = int(data["step"])
             self.volume0 = float(data["volume0"])
+            self.dt_limit = float(data["dt_limit"]) if "dt_limit" in data else self.time_settings.dt_max
         self._previous_volume = math.nan   # a diagnostic only: unknown after a restart
 
 

@@ -160,6 +160,7 @@ def test_bad_fluid_settings_name_the_problem(kwargs, message):
     (dict(courant=1.5), "courant must be in"),
     (dict(dt_min=1.0), "dt_min must be in"),
     (dict(retries=-1), "retries must be"),
+    (dict(growth=1.0), "growth must be"),
 ])
 def test_bad_time_settings_name_the_problem(kwargs, message):
     with pytest.raises(ValueError, match=message):
@@ -257,3 +258,27 @@ def test_water_shut_in_a_closed_box_gets_a_pressure_reference(comm):
     rise = c.p[column][bottom][0] - c.p[column][top][0]
     span = c.x[column, 1].max() - c.x[column, 1].min()
     assert rise == pytest.approx(1000 * G * span, rel=0.05)
+
+
+def test_time_step_after_a_cut_grows_back_and_survives_a_restart(comm, shared_tmp):
+    # A dt_max far too large for the first steps of a 3-D collapse: cells turn inside
+    # out, the step is redone with half the dt, and the following steps start from
+    # the dt that worked instead of failing at dt_max again.
+    h = 0.02
+    column = geometry.box([h, h, h], [0.1, 0.06, 0.2], h, jitter=0.1, seed=0)
+    walls = geometry.tank([0.3, 0.06 + h, 0.25], h, layers=2)
+    cloud = ParticleCloud.concatenate([column, walls])
+    make = lambda: Simulation(comm, cloud, FluidSettings(gravity=(0.0, 0.0, -G)),
+                              RemeshSettings(min_measure=1e-3),
+                              TimeSettings(dt_max=2e-2, courant=1.0, growth=1.5))
+    sim = make()
+    sim.run(np.inf, max_steps=6, progress_every=0)
+    cut = [k for k, r in enumerate(sim.history) if r["retries"] > 0 and r["dt"] < 2e-2]
+    assert cut, "the test needs a step that had to cut dt"
+    k = cut[0]
+    assert sim.history[k + 1]["dt"] <= sim.history[k]["dt"] * (1 + 1e-12)
+    path = shared_tmp / "dt_limit.npz"
+    sim.checkpoint(path)
+    again = make()
+    again.restore(path)
+    assert again.dt_limit == sim.dt_limit
