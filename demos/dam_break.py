@@ -120,6 +120,8 @@ def plot_front(path, history, a: float) -> float:
     ax.grid(alpha=0.3)
     ax2.plot(T, np.array([r["column_height"] for r in history]) / a, label="residual column")
     ax2.plot(T, np.array([r["p_max_over_rho_g_2a"] for r in history]), label=r"$p_{max} / \rho g 2a$")
+    ax2.plot(T, np.array([r["p_max_over_neighbours"] for r in history]), lw=0.8,
+             label=r"$p_{max}$ / its largest neighbour")
     ax2.set_xlabel(r"$T = t\sqrt{2g/a}$")
     ax2.set_ylabel(r"column height / a;  $p_{max} / \rho g 2a$")
     ax2.legend()

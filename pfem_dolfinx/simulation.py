@@ -100,7 +100,8 @@ class StepInfo:
 
     __slots__ = ("step", "t", "dt", "iterations", "retries", "particles", "fluid_particles",
                  "isolated", "removed", "inserted", "escaped", "volume", "total_volume",
-                 "volume_solve", "volume_remesh", "volume_recovered", "kinetic", "potential", "p_max", "ms",
+                 "volume_solve", "volume_remesh", "volume_recovered", "kinetic", "potential", "p_max",
+                 "p_max_over_neighbours", "ms",
                  "ms_remesh", "ms_assembly", "ms_solve", "extra")
 
     def row(self) -> dict:
@@ -326,12 +327,13 @@ class Simulation:
     # -- diagnostics and output -----------------------------------------------------------
     def _diagnostics(self, shape, isolated, dt, result, retries, escaped) -> StepInfo:
         cloud, rho = self.cloud, self.fluid.rho
-        volume = None
+        volume = peak = None
         if shape is not None:
             volume, nodal = _volumes(cloud, shape)
             in_mesh = (nodal > 0) & (cloud.kind == Kind.FLUID)
             cloud.mass[in_mesh] = rho * nodal[in_mesh]
-        volume = self.comm.bcast(volume, root=0)
+            peak = _peak_over_neighbours(cloud, shape)
+        volume, peak = self.comm.bcast((volume, peak), root=0)
         mass = self.comm.bcast(cloud.mass, root=0)
         cloud.mass[:] = mass
         fluid = cloud.kind == Kind.FLUID
@@ -347,6 +349,7 @@ class Simulation:
         info.kinetic = float(0.5 * (cloud.mass[fluid] * (cloud.v[fluid] ** 2).sum(axis=1)).sum())
         info.potential = float(-(cloud.mass[fluid] * (cloud.x[fluid] @ g)).sum())
         info.p_max = float(cloud.p[fluid].max(initial=0.0))
+        info.p_max_over_neighbours = peak
         info.extra = {}
         for extractor in self.extractors:
             info.extra.update(extractor(self))
@@ -405,6 +408,21 @@ def _volumes(cloud: ParticleCloud, shape) -> tuple[float, np.ndarray]:
                                                         shape.cells.shape[1]),
                         minlength=cloud.n)
     return float(measure.sum()), nodal
+
+
+def _peak_over_neighbours(cloud: ParticleCloud, shape) -> float:
+    """The largest fluid pressure over the largest pressure of that node's mesh
+    neighbours (walls included): above 1 the peak stands alone, far above 1 it is a
+    single-node spike; 0 when the fluid carries no positive pressure."""
+    fluid = np.flatnonzero(cloud.kind == Kind.FLUID)
+    if fluid.size == 0 or cloud.p[fluid].max() <= 0 or shape.cells.size == 0:
+        return 0.0
+    top = fluid[np.argmax(cloud.p[fluid])]
+    around = np.setdiff1d(shape.cells[(shape.cells == top).any(axis=1)], [top])
+    if around.size == 0:
+        return 0.0
+    highest = cloud.p[around].max()
+    return float(cloud.p[top] / highest) if highest > 0 else math.inf
 
 
 def _nearest_distance(cloud: ParticleCloud, shape) -> np.ndarray:

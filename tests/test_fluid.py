@@ -37,6 +37,7 @@ def test_hydrostatic_tank(comm, fluid):
     assert c.p[floor].mean() == pytest.approx(1000 * G * depth, rel=0.02)
     fluid_v = np.linalg.norm(c.v[c.kind == Kind.FLUID], axis=1)
     assert fluid_v.max() < 1e-3 * np.sqrt(G * depth)
+    assert sim.history[-1]["p_max_over_neighbours"] < 1.1   # no peak stands alone
 
 
 def test_resting_column_keeps_its_volume_over_50_steps(comm):
