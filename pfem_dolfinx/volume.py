@@ -146,14 +146,20 @@ class Recovery:
     frozen: int = 0
 
 
-def _squeezed(x_new: np.ndarray, cells: np.ndarray, reference: np.ndarray) -> np.ndarray:
-    """Cells that the move inverted or squeezed below half their measure.
+def _squeezed(x_new: np.ndarray, cells: np.ndarray, reference: np.ndarray,
+              h: np.ndarray) -> np.ndarray:
+    """Cells that the move inverted, or squeezed below half their measure.
 
     Half, not zero: a cell flattened in one move would ruin the conditioning of the
-    solve that follows (the alpha shape drops flat cells for the same reason), and a
-    cell that loses half its measure to a 0.1 h move was a sliver already.
+    solve that follows (the alpha shape drops flat cells for the same reason). A cell
+    that is a sliver already (under 5 % of a cube of its h, as a 3-D lattice makes by
+    the hundred at its free surface) only must not invert: with the halving rule every
+    move in 3-D froze on one of them and the recovery stopped (a column at -2 %).
     """
-    return signed_measure(x_new, cells) * np.sign(reference) < 0.5 * np.abs(reference)
+    new = signed_measure(x_new, cells) * np.sign(reference)
+    size = h[cells].mean(axis=1) ** (cells.shape[1] - 1)     # h^d
+    sliver = np.abs(reference) < 0.05 * size
+    return (new <= 0) | (~sliver & (new < 0.5 * np.abs(reference)))
 
 
 def recover_volume(cloud: ParticleCloud, shape, target: float, max_offset: float = 0.1,
@@ -259,7 +265,7 @@ def _move_without_squeezing(x, cloud, cells, reference, s, keep, n_keep, rounds=
     for _ in range(rounds):
         trial = x.copy()
         trial[keep[active]] += s * cloud.h[keep[active], None] * n_keep[active]
-        bad = _squeezed(trial, cells, reference)
+        bad = _squeezed(trial, cells, reference, cloud.h)
         if not bad.any():
             return trial, s, frozen
         culprits = np.intersect1d(cells[bad].ravel(), keep[active])

@@ -157,3 +157,21 @@ def test_dam_break_keeps_its_volume_with_recovery_and_not_without(comm):
     walls = start.kind == Kind.WALL
     assert np.array_equal(sim.cloud.x[sim.cloud.kind == Kind.WALL], start.x[walls])
     assert all(r["retries"] == 0 for r in sim.history)
+
+
+def test_3d_column_keeps_its_volume_with_recovery_and_not_without(comm):
+    # An exact lattice column in 3-D: its free surface is full of slivers, which must
+    # not stop the recovery (they did: the column drifted to -2 % with it on).
+    h = 0.02
+    column = geometry.box([h, h, h], [0.1, 0.08, 0.2], h)
+    walls = geometry.tank([0.3, 0.08 + h, 0.25], h, layers=2)
+    cloud = ParticleCloud.concatenate([column, walls])
+    drift = {}
+    for recovery in (True, False):
+        sim = Simulation(comm, cloud, FluidSettings(gravity=(0.0, 0.0, -9.81)),
+                         RemeshSettings(min_measure=1e-3, volume_recovery=recovery),
+                         TimeSettings(dt_max=2.5e-3, courant=1.0))
+        sim.run(np.inf, max_steps=30, progress_every=0)
+        drift[recovery] = max(abs(r["total_volume"] / sim.volume0 - 1) for r in sim.history)
+    assert drift[True] < 1e-2      # measured 0.53 %, the dead band is 0.75 % here
+    assert drift[False] > 1.5e-2   # measured 2.8 %
