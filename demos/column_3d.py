@@ -55,10 +55,10 @@ G = 9.81
 #   mesher does not take the faces around it as free surface, so the exact
 #   $5 \times 4 \times 10$ lattice has its free surface on the top and the open side
 #   only, as a jittered one (and it warns that the cloud is degenerate);
-# * tetrahedra smaller than $10^{-3} h^3$ are dropped as flat (`min_measure`; the
-#   default $10^{-6}$ suits triangles). Slivers, tetrahedra with four nearly coplanar
-#   nodes, are the rule in 3-D Delaunay meshes; they carry no volume, and the smallest
-#   motion turns them inside out, which fails the step.
+# * tetrahedra smaller than $10^{-3} h^3$ are dropped as flat (`min_measure`, whose
+#   default is $10^{-3}$ in 3-D and $10^{-6}$ for triangles). Slivers, tetrahedra with
+#   four nearly coplanar nodes, are the rule in 3-D Delaunay meshes; they carry no
+#   volume, and the smallest motion turns them inside out, which fails the step.
 
 
 # +
@@ -140,7 +140,7 @@ def main(argv=None):
     a = 0.1
     sim = Simulation(comm, make_cloud(args.h, a),
                      FluidSettings(rho=1000.0, mu=1e-3, gravity=(0.0, 0.0, -G)),
-                     RemeshSettings(alpha=1.4, min_measure=1e-3),
+                     RemeshSettings(alpha=1.4),
                      TimeSettings(dt_max=5e-3, courant=1.0),
                      extractors=[front(a)])
     sim.output(args.out, every=2 if args.ci else 10, name="column_3d")

@@ -65,7 +65,11 @@ class RemeshSettings:
             the walls soon enough and the solve loses the volume the remesh no longer
             gains (falling square: -16 to -28 % from the solve), so it stays at 1.4.
         min_measure: simplices with area (volume) below ``min_measure * h**gdim`` are
-            dropped as flat; they carry no volume and ruin the conditioning.
+            dropped as flat; they carry no volume and ruin the conditioning. ``None``
+            (the default) is 1e-6 in 2-D and 1e-3 in 3-D: slivers (four nearly
+            coplanar nodes) are the rule in 3-D Delaunay meshes, and kept ones turn
+            inside out at the smallest motion (a 3-D lattice column with 1e-6 failed
+            its second step, with 1e-3 it ran without a retry).
         backend: Delaunay backend in 2-D: ``"qhull"`` (scipy), ``"triangle"``
             (Shewchuk's Triangle, optional, non-commercial licence) or ``"auto"``
             (Triangle when installed). 3-D always uses Qhull.
@@ -95,7 +99,7 @@ class RemeshSettings:
 
     alpha: float = 1.4
     contact_alpha: float = 1.4
-    min_measure: float = 1e-6
+    min_measure: float | None = None
     backend: str = "qhull"
     keep_dry_wall_cells: bool = False
     remove_distance: float = 0.2
@@ -103,6 +107,12 @@ class RemeshSettings:
     insert_factor: float = 3.0
     volume_recovery: bool = True
     volume_recovery_offset: float = 0.1
+
+    def flat_measure(self, gdim: int) -> float:
+        """``min_measure`` for cells of dimension ``gdim`` (its default if None)."""
+        if self.min_measure is not None:
+            return float(self.min_measure)
+        return 1e-6 if gdim == 2 else 1e-3
 
     def __post_init__(self):
         if not (isinstance(self.alpha, (int, float)) and math.isfinite(self.alpha) and self.alpha > 0):
@@ -114,7 +124,9 @@ class RemeshSettings:
                 f"RemeshSettings.alpha={self.alpha} is outside [0.5, 10]: below 0.5 even a "
                 "regular lattice falls apart, above 10 the fluid fills its convex hull"
             )
-        if not (math.isfinite(self.min_measure) and 0 <= self.min_measure < 0.1):
+        if self.min_measure is not None and not (
+                isinstance(self.min_measure, (int, float)) and math.isfinite(self.min_measure)
+                and 0 <= self.min_measure < 0.1):
             raise ValueError(
                 f"RemeshSettings.min_measure must be in [0, 0.1), got {self.min_measure!r}"
             )
@@ -405,7 +417,7 @@ def filter_simplices(cloud: ParticleCloud, simplices: np.ndarray, neighbors: np.
     # 6.1); with alpha = 1.4 it forms while the particle is still 2.7 h from the wall,
     # which is why its alpha is a setting of its own.
     alpha = np.where(solid_nodes >= gdim, settings.contact_alpha, settings.alpha)
-    thick = measure > settings.min_measure * h_mean**gdim
+    thick = measure > settings.flat_measure(gdim) * h_mean**gdim
     keep = (radius < alpha * h_mean) & thick
 
     has_fluid = fluid_node.any(axis=1)
