@@ -75,7 +75,8 @@ def front_and_column(a: float, h: float):
     def extract(sim):
         c = sim.cloud
         fluid = c.kind == Kind.FLUID
-        low = fluid & (c.x[:, 1] < 0.5 * a)
+        # Spray flying ahead is not the surge: only particles of the mesh count.
+        low = fluid & ~sim.flying & (c.x[:, 1] < 0.5 * a)
         left = fluid & (c.x[:, 0] < 2 * h)
         # The largest nodal pressure against the hydrostatic pressure of the column:
         # a single node far above it is a defect to find, not a value to filter.

@@ -120,12 +120,14 @@ class Simulation:
         remesh: remeshing parameters (alpha shape, particle removal and insertion).
         time_settings: time stepping.
         extractors: callables ``f(sim) -> dict`` of extra diagnostics columns (a front
-            position, a probe), evaluated after every step.
+            position, a probe), evaluated after every step. ``sim.flying`` is then the
+            mask of the particles that flew (were in no cell) in that step.
     """
 
     __slots__ = ("comm", "cloud", "fluid", "remesh", "time_settings", "solver", "t",
                  "step_count", "volume0", "extractors", "history", "_series", "_csv",
-                 "_out", "_png_every", "_vtk_every", "_previous_volume", "dt_limit")
+                 "_out", "_png_every", "_vtk_every", "_previous_volume", "dt_limit",
+                 "flying")
 
     def __init__(self, comm, cloud: ParticleCloud, fluid: FluidSettings | None = None,
                  remesh: RemeshSettings | None = None, time_settings: TimeSettings | None = None,
@@ -143,6 +145,7 @@ class Simulation:
         self.t = 0.0
         self.step_count = 0
         self.dt_limit = self.time_settings.dt_max   # lowered after a step needed a smaller dt
+        self.flying = np.zeros(self.cloud.n, dtype=bool)   # in no cell in the last step
         self.extractors = list(extractors)
         self.history: list[dict] = []
         self._series = self._csv = self._out = None
@@ -320,8 +323,10 @@ class Simulation:
         remove, new = self.comm.bcast(decision, root=0)
         if new is not None and new.n:
             self.cloud.add(new)
+            self.flying = np.concatenate([self.flying, np.zeros(new.n, dtype=bool)])
         if remove.size:
             self.cloud.remove(remove)
+            self.flying = np.delete(self.flying, remove)
         return int(remove.size), int(0 if new is None else new.n)
 
     # -- diagnostics and output -----------------------------------------------------------
@@ -351,6 +356,8 @@ class Simulation:
         info.p_max = float(cloud.p[fluid].max(initial=0.0))
         info.p_max_over_neighbours = peak
         info.extra = {}
+        self.flying = np.zeros(cloud.n, dtype=bool)
+        self.flying[isolated] = True
         for extractor in self.extractors:
             info.extra.update(extractor(self))
         return info
@@ -398,6 +405,7 @@ class Simulation:
             self.volume0 = float(data["volume0"])
             self.dt_limit = float(data["dt_limit"]) if "dt_limit" in data else self.time_settings.dt_max
         self._previous_volume = math.nan   # a diagnostic only: unknown after a restart
+        self.flying = np.zeros(self.cloud.n, dtype=bool)
 
 
 # -- helpers -------------------------------------------------------------------------------

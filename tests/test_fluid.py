@@ -91,6 +91,7 @@ def test_flying_droplet_follows_a_parabola_and_rejoins(comm):
             x_exact = start[0] + velocity[0] * t
             y_exact = start[1] - G * dt**2 * n * (n + 1) / 2
             assert sim.cloud.x[index] == pytest.approx([x_exact, y_exact], abs=1e-9)
+            assert sim.flying[index] and sim.flying.size == sim.cloud.n
         elif flying_steps:
             break
     assert flying_steps > 10, "the droplet should fly for a while"
