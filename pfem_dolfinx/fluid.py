@@ -577,12 +577,7 @@ class _SlipWalls:
 
     def weighted_gram(self, B, weights, scaled=None, projected=None, result=None):
         """``B^T P diag(weights) B``, reusing the matrices given."""
-        vec = compat.petsc_vec(weights)
-        if scaled is None:
-            scaled = B.duplicate(copy=True)
-        else:
-            B.copy(scaled, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
-        scaled.diagonalScale(L=vec)
+        scaled = _row_scaled(B, weights, scaled)
         projected = self.projector.matMult(scaled, result=projected)
         return scaled, projected, B.transposeMatMult(projected, result=result)
 
@@ -610,13 +605,18 @@ def _weighted_gram(B, weights, scaled=None, result=None):
 
     Returns ``(scaled, result)``; ``weights`` is a Function of B's row space.
     """
-    vec = compat.petsc_vec(weights)
+    scaled = _row_scaled(B, weights, scaled)
+    return scaled, B.transposeMatMult(scaled, result=result)
+
+
+def _row_scaled(B, weights, scaled=None):
+    """``diag(weights) B``, into ``scaled`` (same pattern as B) when given."""
     if scaled is None:
         scaled = B.duplicate(copy=True)
     else:
         B.copy(scaled, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
-    scaled.diagonalScale(L=vec)
-    return scaled, B.transposeMatMult(scaled, result=result)
+    scaled.diagonalScale(L=compat.petsc_vec(weights))
+    return scaled
 
 
 def _node_of_dof(fem: FemMesh) -> np.ndarray:
