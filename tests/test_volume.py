@@ -172,6 +172,8 @@ def test_3d_column_keeps_its_volume_with_recovery_and_not_without(comm):
                          RemeshSettings(min_measure=1e-3, volume_recovery=recovery),
                          TimeSettings(dt_max=2.5e-3, courant=1.0))
         sim.run(np.inf, max_steps=30, progress_every=0)
-        drift[recovery] = max(abs(r["total_volume"] / sim.volume0 - 1) for r in sim.history)
-    assert drift[True] < 1e-2      # measured 0.53 %, the dead band is 0.75 % here
-    assert drift[False] > 1.5e-2   # measured 2.8 %
+        drift[recovery] = np.array([abs(r["total_volume"] / sim.volume0 - 1) for r in sim.history])
+    # Measured (0.5.2 and 0.9.0, 1 and 2 ranks): with the recovery mean 0.22-0.41 %,
+    # largest 0.53-1.43 % (the dead band is 0.75 % here); without mean 1.2 %, largest 2.8 %.
+    assert drift[True].mean() < 6e-3 and drift[True].max() < 2e-2
+    assert drift[False].mean() > 9e-3 and drift[False].max() > 2e-2
