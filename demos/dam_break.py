@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry
+from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry, io
 from pfem_dolfinx.fluid import FluidSettings
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
@@ -115,21 +115,13 @@ def plot_front(path, history, a: float) -> float:
         T = np.array([r["t"] for r in history]) * np.sqrt(2 * G / a)
         Z = np.array([r["front"] for r in history]) / a
     ax.plot(T, Z, "-", label=f"pfem-dolfinx (RMS error {100 * error:.1f} %)")
-    ax.set_xlabel(r"$T = t\sqrt{2g/a}$")
-    ax.set_ylabel(r"$Z = x/a$")
-    ax.legend()
-    ax.grid(alpha=0.3)
+    io.finish_axes(ax, r"$T = t\sqrt{2g/a}$", r"$Z = x/a$")
     ax2.plot(T, np.array([r["column_height"] for r in history]) / a, label="residual column")
     ax2.plot(T, np.array([r["p_max_over_rho_g_2a"] for r in history]), label=r"$p_{max} / \rho g 2a$")
     ax2.plot(T, np.array([r["p_max_over_neighbours"] for r in history]), lw=0.8,
              label=r"$p_{max}$ / its largest neighbour")
-    ax2.set_xlabel(r"$T = t\sqrt{2g/a}$")
-    ax2.set_ylabel(r"column height / a;  $p_{max} / \rho g 2a$")
-    ax2.legend()
-    ax2.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    io.finish_axes(ax2, r"$T = t\sqrt{2g/a}$", r"column height / a;  $p_{max} / \rho g 2a$")
+    io.save_figure(fig, path)
     return error
 
 

@@ -58,7 +58,7 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry
+from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry, io
 from pfem_dolfinx.fluid import FluidSettings
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
@@ -188,14 +188,9 @@ def plot_volume(path, runs: dict) -> None:
                 label=f"h = {h} m ({fluid_particles(sim)} fluid particles): "
                       f"largest drift {100 * largest_drift(sim):.1f} %{stopped}")
         ax.plot(t, 100 * mesh, "--", lw=0.7, color=colour)
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel(r"total fluid volume $V/V_0$ [%]")
-    ax.set_title(r"falling water square, $\alpha = 1.4$ (dashed: mesh only)")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    io.finish_axes(ax, "t [s]", r"total fluid volume $V/V_0$ [%]",
+                   r"falling water square, $\alpha = 1.4$ (dashed: mesh only)")
+    io.save_figure(fig, path)
 
 
 # -

@@ -203,6 +203,22 @@ def plot_flow(path, cloud: ParticleCloud, cells, title: str = "") -> None:
     _save(fig, path)
 
 
+def finish_axes(ax, xlabel: str, ylabel: str, title: str = "") -> None:
+    """The labels, a small legend and a light grid every validation plot has."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+
+
+def save_figure(fig, path) -> None:
+    """Lay out, write atomically (a half-written PNG is never left) and close ``fig``."""
+    fig.tight_layout()
+    _save(fig, path)
+
+
 def _save(fig, path) -> None:
     import matplotlib.pyplot as plt
 

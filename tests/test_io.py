@@ -42,3 +42,19 @@ def test_alpha_shape_png(shared_tmp, comm, column_in_tank):
         path = shared_tmp / "shape.png"
         plot_alpha_shape(path, column_in_tank, alpha_shape(column_in_tank))
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_save_figure_writes_the_png_and_no_temporary(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pfem_dolfinx import io
+
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], [0, 1], label="line")
+    io.finish_axes(ax, "x", "y", "title")
+    io.save_figure(fig, tmp_path / "plots" / "f.png")
+    assert (tmp_path / "plots" / "f.png").stat().st_size > 0
+    assert [p.name for p in (tmp_path / "plots").iterdir()] == ["f.png"]

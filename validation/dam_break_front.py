@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
+from pfem_dolfinx import io
+
 DEMO = Path(__file__).resolve().parents[1] / "demos" / "dam_break.py"
 A = 0.146   # the demo's column width [m]
 
@@ -70,14 +72,8 @@ def plot(path, demo, results: dict) -> None:
         ax.plot(T, Z, "-", label=f"h = a/{resolution:g}: RMS error {100 * error:.1f} %")
     if data is not None:
         ax.plot(data[:, 0], data[:, 1], "ko", ms=4, label="Martin & Moyce (1952), $n^2 = 2$")
-    ax.set_xlabel(r"$T = t\sqrt{2g/a}$")
-    ax.set_ylabel(r"$Z = x/a$")
-    ax.set_title(f"dam break, a = {A} m")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    io.finish_axes(ax, r"$T = t\sqrt{2g/a}$", r"$Z = x/a$", f"dam break, a = {A} m")
+    io.save_figure(fig, path)
 
 
 def main(argv=None):
