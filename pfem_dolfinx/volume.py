@@ -146,20 +146,22 @@ class Recovery:
     frozen: int = 0
 
 
+# How small a cell the recovery may squeeze (below half its measure), in h^d: in 2-D
+# a 0.02 h^2 triangle at the falling square's free surface squeezed to 1e-4 h^2 made a
+# step that no dt could converge; in 3-D slivers are the rule at the free surface, and
+# with 1e-2 h^3 every move froze on one (an exact-lattice column drifted to -2.7 %
+# with the recovery on, 0.5 % with 1e-4).
+_SQUEEZE_FLOOR = {2: 1e-2, 3: 1e-4}
+
+
 def _squeezed(x_new: np.ndarray, cells: np.ndarray, reference: np.ndarray,
               h: np.ndarray) -> np.ndarray:
-    """Cells that the move inverted, or squeezed below half their measure.
-
-    Half, not zero: a cell flattened in one move would ruin the conditioning of the
-    solve that follows (the alpha shape drops flat cells for the same reason). A cell
-    that is a sliver already (under 5 % of a cube of its h, as a 3-D lattice makes by
-    the hundred at its free surface) only must not invert: with the halving rule every
-    move in 3-D froze on one of them and the recovery stopped (a column at -2 %).
-    """
+    """Cells that the move inverted, or squeezed below half their measure and below
+    ``_SQUEEZE_FLOOR`` h^d (a cell made nearly flat in one move ruins the solve)."""
+    gdim = cells.shape[1] - 1
     new = signed_measure(x_new, cells) * np.sign(reference)
-    size = h[cells].mean(axis=1) ** (cells.shape[1] - 1)     # h^d
-    sliver = np.abs(reference) < 0.05 * size
-    return (new <= 0) | (~sliver & (new < 0.5 * np.abs(reference)))
+    floor = _SQUEEZE_FLOOR[gdim] * h[cells].mean(axis=1) ** gdim
+    return (new <= 0) | ((new < 0.5 * np.abs(reference)) & (new < floor))
 
 
 def recover_volume(cloud: ParticleCloud, shape, target: float, max_offset: float = 0.1,
@@ -252,7 +254,7 @@ def _limited_step(cloud, nodes, normals, weight, allowed, error, budget):
     return s, keep, n_keep
 
 
-def _move_without_squeezing(x, cloud, cells, reference, s, keep, n_keep, rounds=4):
+def _move_without_squeezing(x, cloud, cells, reference, s, keep, n_keep, rounds=32):
     """Move ``keep`` by ``s h`` along ``n_keep``, leaving out the particles of cells the
     move would squeeze; returns the positions, the move made and the frozen particles.
 
