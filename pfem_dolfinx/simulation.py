@@ -48,6 +48,7 @@ from .fluid import INVERTED, FluidSettings, FractionalStep
 from .mesher import RemeshSettings, alpha_shape, circumradius_and_measure
 from .particles import Kind, ParticleCloud
 from .volume import recover_volume
+from .walls import behind_wall
 
 __all__ = ["TimeSettings", "Simulation", "StepInfo"]
 
@@ -475,8 +476,6 @@ def _facet_normals(x: np.ndarray, facets: np.ndarray) -> np.ndarray:
 
 def _escaped(cloud: ParticleCloud) -> np.ndarray:
     """Fluid particles inside or behind a wall, or below every wall (:func:`walls.behind_wall`)."""
-    from .walls import behind_wall
-
     return behind_wall(cloud)
 
 
