@@ -45,6 +45,7 @@ from petsc4py import PETSc
 
 from . import compat
 from .fem_mesh import FemMesh
+from .volume import signed_measure
 
 __all__ = ["FluidSettings", "FractionalStep", "StepResult", "INVERTED"]
 
@@ -639,20 +640,14 @@ def _relative_change(comm, change: np.ndarray, value: np.ndarray, owned: int,
 
 
 def _mean_cell_size(comm, orientation: np.ndarray, gdim: int) -> float:
-    sums = comm.allreduce(np.array([np.abs(orientation).sum() / math.factorial(gdim),
+    sums = comm.allreduce(np.array([np.abs(orientation).sum(),
                                     float(orientation.size)]), op=MPI.SUM)
     return float((sums[0] / max(sums[1], 1.0)) ** (1.0 / gdim))
 
 
 def _orientation(mesh) -> np.ndarray:
-    """Signed measure (times d!) of every local cell."""
-    x = mesh.geometry.x
-    cells = compat.geometry_dofmap(mesh)
-    gdim = mesh.geometry.dim
-    e = [x[cells[:, k], :gdim] - x[cells[:, 0], :gdim] for k in range(1, gdim + 1)]
-    if gdim == 2:
-        return e[0][:, 0] * e[1][:, 1] - e[0][:, 1] * e[1][:, 0]
-    return np.einsum("ij,ij->i", e[0], np.cross(e[1], e[2]))
+    """Signed measure of every local cell (its sign is its orientation)."""
+    return signed_measure(mesh.geometry.x[:, :mesh.geometry.dim], compat.geometry_dofmap(mesh))
 
 
 def _has_inverted_cells(mesh, before: np.ndarray) -> bool:

@@ -47,8 +47,8 @@ from .fem_mesh import create_fem_mesh
 from .fluid import INVERTED, FluidSettings, FractionalStep
 from .mesher import RemeshSettings, alpha_shape, circumradius_and_measure
 from .particles import Kind, ParticleCloud
-from .volume import recover_volume
-from .walls import behind_wall
+from .volume import facet_normals, recover_volume
+from .walls import behind_wall, slip_normals
 
 __all__ = ["TimeSettings", "Simulation", "StepInfo"]
 
@@ -212,20 +212,18 @@ class Simulation:
         recovered = self._recover_volume(shape)
         fem = create_fem_mesh(self.comm, self.cloud, shape)
         remesh_time = time.perf_counter() - start
-        volume_start = self.comm.bcast(None if shape is None else _volumes(self.cloud, shape)[0],
-                                       root=0)
-        flags = self.comm.bcast(None if shape is None else (
-            _pressure_references(self.cloud, shape, self._up()), shape.isolated,
-            _nearest_distance(self.cloud, shape)), root=0)
-        atmospheric, isolated, h_min = flags
+        # What rank 0 derives from its alpha shape, in one broadcast. Slip walls: only
+        # their normal velocity is prescribed.
+        prepared = self.comm.bcast(None if shape is None else (
+            _volumes(self.cloud, shape)[0], _pressure_references(self.cloud, shape, self._up()),
+            shape.isolated, _nearest_distance(self.cloud, shape),
+            _slip_normals(self.cloud, shape) if self.cloud.slip.any() else None), root=0)
+        volume_start, atmospheric, isolated, h_min, slip_normals = prepared
         dt = min(self._time_step(h_min), self.dt_limit, t_end - self.t)
 
         fixed = self.cloud.kind != Kind.FLUID
         surface = np.zeros(self.cloud.n, dtype=bool)
         surface[atmospheric] = True
-        # Slip walls: only their normal velocity is prescribed.
-        slip_normals = (self.comm.bcast(None if shape is None else _slip_normals(self.cloud, shape),
-                                        root=0) if self.cloud.slip.any() else None)
         retries, projection, cut = 0, None, False
         solver_time = {"assembly": 0.0, "solve": 0.0, "total": 0.0}
         while True:
@@ -452,26 +450,19 @@ def _slip_normals(cloud: ParticleCloud, shape):
     corner, whose all-wall cell is dropped), the pressure on that cut would push the
     node along the wall: such nodes are held (no slip) for the step.
     """
-    normals = np.where(cloud.slip[:, None], cloud.normal, 0.0)
+    normals = np.zeros_like(cloud.normal)
+    slipping, slip_normal = slip_normals(cloud)
+    normals[slipping] = slip_normal
     facets = shape.boundary_facets
     facets = facets[(cloud.kind[facets] != Kind.FLUID).all(axis=1)]
     if facets.size:
-        unit = _facet_normals(cloud.x, facets)
+        unit = facet_normals(cloud.x, facets)
+        unit /= np.linalg.norm(unit, axis=1)[:, None]
         for k in range(facets.shape[1]):
             nodes = facets[:, k]
             across = np.abs(np.einsum("ij,ij->i", unit, normals[nodes])) < 0.99
             normals[nodes[across & cloud.slip[nodes]]] = 0.0
     return normals if normals.any() else None
-
-
-def _facet_normals(x: np.ndarray, facets: np.ndarray) -> np.ndarray:
-    """Unit normals (either sign) of 2-D edges or 3-D triangles."""
-    if facets.shape[1] == 2:
-        t = x[facets[:, 1]] - x[facets[:, 0]]
-        n = np.column_stack([-t[:, 1], t[:, 0]])
-    else:
-        n = np.cross(x[facets[:, 1]] - x[facets[:, 0]], x[facets[:, 2]] - x[facets[:, 0]])
-    return n / np.linalg.norm(n, axis=1)[:, None]
 
 
 def _escaped(cloud: ParticleCloud) -> np.ndarray:

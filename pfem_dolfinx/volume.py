@@ -29,7 +29,7 @@ import numpy as np
 from .mesher import circumradius_and_measure
 from .particles import Kind, ParticleCloud
 
-__all__ = ["free_surface_normals", "signed_measure", "recover_volume", "Recovery"]
+__all__ = ["free_surface_normals", "facet_normals", "signed_measure", "recover_volume", "Recovery"]
 
 
 # -- geometry --------------------------------------------------------------------------------
@@ -44,7 +44,7 @@ def signed_measure(x: np.ndarray, cells: np.ndarray) -> np.ndarray:
     return (a * np.cross(b, c)).sum(axis=1) / 6.0
 
 
-def _facet_normals(x: np.ndarray, facets: np.ndarray) -> np.ndarray:
+def facet_normals(x: np.ndarray, facets: np.ndarray) -> np.ndarray:
     """Normal of every facet with length equal to the facet's measure (unoriented)."""
     if x.shape[1] == 2:
         t = x[facets[:, 1]] - x[facets[:, 0]]
@@ -109,7 +109,7 @@ def _node_normals(x, facets, opposite):
     """:func:`free_surface_normals` with the owners' opposite vertices already found
     (they do not change while the nodes move, the cells staying the same)."""
     gdim = x.shape[1]
-    normal = _facet_normals(x, facets)
+    normal = facet_normals(x, facets)
     # Outward: away from the vertex of the owning cell that is not on the facet.
     inward = x[opposite] - x[facets[:, 0]]
     normal *= np.where((normal * inward).sum(axis=1) > 0, -1.0, 1.0)[:, None]
