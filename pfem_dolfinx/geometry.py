@@ -43,7 +43,8 @@ def _jittered(x, h, jitter, seed):
     return x
 
 
-def box(lower, upper, h, kind=Kind.FLUID, body=-1, jitter=0.0, seed=0) -> ParticleCloud:
+def box(lower, upper, h, kind=Kind.FLUID, body=-1, jitter=0.0, seed=0,
+        material=0) -> ParticleCloud:
     """Particles on a regular lattice filling the box ``[lower, upper]`` (2-D or 3-D).
 
     Args:
@@ -53,6 +54,7 @@ def box(lower, upper, h, kind=Kind.FLUID, body=-1, jitter=0.0, seed=0) -> Partic
         jitter: random displacement as a fraction of h (0 for a clean lattice); a
             jittered cloud has no cospherical points, as in a real flow.
         seed: random seed of the jitter.
+        material: the fluid the particles are (an index into ``FluidSettings.fluids``).
     """
     h = _spacing_check(h)
     lower = np.asarray(lower, dtype=float)
@@ -60,7 +62,7 @@ def box(lower, upper, h, kind=Kind.FLUID, body=-1, jitter=0.0, seed=0) -> Partic
     if lower.shape != upper.shape or lower.size not in (2, 3) or not (upper > lower).all():
         raise ValueError(f"box needs lower < upper in 2-D or 3-D, got {lower} and {upper}")
     x = _jittered(_lattice(lower, upper, h), h, jitter, seed)
-    return ParticleCloud(x, h, kind=kind, body=body)
+    return ParticleCloud(x, h, kind=kind, body=body, material=material)
 
 
 def _polyline_points(vertices: np.ndarray, h: float, closed: bool) -> np.ndarray:
@@ -74,11 +76,11 @@ def _polyline_points(vertices: np.ndarray, h: float, closed: bool) -> np.ndarray
     return np.vstack(pieces)
 
 
-def polygon(vertices, h, kind=Kind.FLUID, body=-1) -> ParticleCloud:
+def polygon(vertices, h, kind=Kind.FLUID, body=-1, material=0) -> ParticleCloud:
     """Particles filling a simple 2-D polygon: its edges at spacing h, a lattice inside.
 
     Lattice points closer than h/2 to an edge are left out so that no two particles
-    nearly coincide.
+    nearly coincide. ``material`` is the fluid they are, as in :func:`box`.
     """
     from matplotlib.path import Path
 
@@ -94,7 +96,7 @@ def polygon(vertices, h, kind=Kind.FLUID, body=-1) -> ParticleCloud:
 
         distance, _ = scipy.spatial.cKDTree(edge).query(inner)
         inner = inner[distance > 0.5 * h]
-    return ParticleCloud(np.vstack([edge, inner]), h, kind=kind, body=body)
+    return ParticleCloud(np.vstack([edge, inner]), h, kind=kind, body=body, material=material)
 
 
 def _polyline_normals(vertices: np.ndarray, h: float):
@@ -257,6 +259,7 @@ def gmsh_nodes(build, h, dim, comm=None) -> np.ndarray:
     return np.asarray(coords, dtype=float).reshape(-1, 3)[:, :dim].copy()
 
 
-def from_gmsh(build, h, dim, kind=Kind.FLUID, body=-1, comm=None) -> ParticleCloud:
-    """A cloud of the nodes of a gmsh mesh, see :func:`gmsh_nodes`."""
-    return ParticleCloud(gmsh_nodes(build, h, dim, comm), h, kind=kind, body=body)
+def from_gmsh(build, h, dim, kind=Kind.FLUID, body=-1, comm=None, material=0) -> ParticleCloud:
+    """A cloud of the nodes of a gmsh mesh, see :func:`gmsh_nodes`; ``material`` as in :func:`box`."""
+    return ParticleCloud(gmsh_nodes(build, h, dim, comm), h, kind=kind, body=body,
+                         material=material)

@@ -24,12 +24,23 @@ class Kind(IntEnum):
     BED = 3
 
 
-_FIELDS = ("x", "v", "p", "kind", "body", "h", "mass", "work", "normal", "slip")
+_FIELDS = ("x", "v", "p", "kind", "body", "h", "mass", "work", "normal", "slip", "material")
 
 # How far from 1 the length of a wall normal may be: normals are made by the geometry
 # functions or the user, and a silently rescaled wrong normal would prescribe a wrong
 # slip direction, so a bad one is an error rather than normalised here.
 _UNIT_TOLERANCE = 1e-6
+
+
+def _integers(name: str, value) -> np.ndarray:
+    """``value`` as integers; a float that is not a whole number is refused, not rounded."""
+    value = np.asarray(value)
+    if value.dtype.kind in "iu":
+        return value
+    if value.dtype.kind == "f" and np.isfinite(value).all() and (value == np.round(value)).all():
+        return value.astype(np.int64)
+    raise ValueError(f"{name} must be integers, got {value.dtype} values "
+                     f"{np.ravel(value)[:5].tolist()}")
 
 
 def _finite(name: str, array: np.ndarray) -> None:
@@ -62,12 +73,15 @@ class ParticleCloud:
         slip: ``(n,)`` bool, True where the wall is a slip wall (only the normal velocity
             is prescribed), False for no-slip (the default); only particles with a
             nonzero normal may slip.
+        material: which fluid a fluid particle is, an integer >= 0 per particle or one
+            for all (0 by default): ``FluidSettings.fluids[material]`` gives its density
+            and viscosity. Walls and bodies carry the field but the solver ignores it.
     """
 
     __slots__ = _FIELDS
 
     def __init__(self, x, h, v=None, p=None, kind=Kind.FLUID, body=-1, mass=None, work=None,
-                 normal=None, slip=False):
+                 normal=None, slip=False, material=0):
         x = np.array(x, dtype=np.float64, ndmin=2)
         if x.ndim != 2 or x.shape[1] not in (2, 3):
             raise ValueError(f"x must have shape (n, 2) or (n, 3), got {x.shape}")
@@ -83,6 +97,7 @@ class ParticleCloud:
         self.body = self._scalar("body", body, n, None, np.int32)
         self.normal = self._vector("normal", normal, n, gdim)
         self.slip = self._scalar("slip", slip, n, None, np.bool_)
+        self.material = self._scalar("material", _integers("material", material), n, None, np.int32)
         self._check()
 
     @staticmethod
@@ -116,6 +131,9 @@ class ParticleCloud:
             raise ValueError(f"unknown particle kind {self.kind[~known][0]}; use pfem_dolfinx.Kind")
         if (self.mass < 0).any():
             raise ValueError("mass must be non-negative")
+        if (self.material < 0).any():
+            i = int(np.flatnonzero(self.material < 0)[0])
+            raise ValueError(f"material must be >= 0, got {self.material[i]} at particle {i}")
         self._check_normals()
 
     def _check_normals(self) -> None:
@@ -190,13 +208,20 @@ class ParticleCloud:
         old_to_new[keep] = np.arange(int(keep.sum()))
         return old_to_new
 
-    def relabel(self, indices, kind: Kind, body: int | None = None) -> None:
-        """Change the kind (and body id) of particles, e.g. a bed node that erodes into fluid.
+    def relabel(self, indices, kind: Kind, body: int | None = None,
+                material: int | None = None) -> None:
+        """Change the kind (and body id, material) of particles, e.g. a bed node that
+        erodes into fluid.
 
         A particle that becomes fluid loses its wall normal and slip flag: it is no
         longer on a wall surface.
         """
         kind = Kind(kind)
+        if material is not None:
+            material = int(_integers("material", material))
+            if material < 0:
+                raise ValueError(f"material must be >= 0, got {material}")
+            self.material[np.asarray(indices)] = material
         self.kind[np.asarray(indices)] = kind.value
         if kind == Kind.FLUID:
             self.normal[np.asarray(indices)] = 0.0
@@ -222,7 +247,7 @@ class ParticleCloud:
     @classmethod
     def from_dict(cls, data) -> "ParticleCloud":
         """Inverse of :meth:`as_dict`; fields missing from older checkpoints get their defaults."""
-        optional = {name: data[name] for name in ("normal", "slip") if name in data}
+        optional = {name: data[name] for name in ("normal", "slip", "material") if name in data}
         return cls(
             data["x"], data["h"], v=data["v"], p=data["p"], kind=data["kind"],
             body=data["body"], mass=data["mass"], work=data["work"], **optional,
