@@ -19,11 +19,17 @@ __all__ = [
     "coordinate_domain",
     "create_mesh",
     "functionspace",
+    "cellwise_functionspace",
+    "cellwise_dofs",
     "geometry_dofmap",
     "dofmap_list",
     "petsc_vec",
     "form",
     "apply_lifting",
+    "abstract_spaces",
+    "abstract_cellwise_space",
+    "coefficient",
+    "CompiledForm",
 ]
 
 
@@ -182,6 +188,34 @@ def functionspace(mesh, degree: int = 1, shape: tuple[int, ...] | None = None):
     return dolfinx.fem.functionspace(mesh, ("Lagrange", degree, shape))
 
 
+def _cellwise_element(cell: str):
+    """The element of one value per cell (DG0), the same object for forms and meshes."""
+    if DOLFINX_VERSION < (0, 6, 0):
+        return ufl.FiniteElement("DG", cell, 0)
+    import basix.ufl
+
+    return basix.ufl.element("DG", cell, 0)
+
+
+def cellwise_functionspace(mesh):
+    """The space of one value per cell (DG0) on ``mesh``, for cell-wise coefficients.
+
+    Built from the element :func:`abstract_cellwise_space` uses, so a coefficient of a
+    compiled form and the Function bound to it agree on 0.5 as on 0.9.
+    """
+    element = _cellwise_element(_SIMPLEX_NAME[mesh.topology.dim])
+    if DOLFINX_VERSION < (0, 6, 0):
+        return _functionspace_05(mesh, element)
+    if DOLFINX_VERSION < (0, 7, 0):
+        return dolfinx.fem.FunctionSpace(mesh, element)
+    return dolfinx.fem.functionspace(mesh, element)
+
+
+def cellwise_dofs(Q) -> np.ndarray:
+    """The dof of every local cell (owned, then ghosts) of a DG0 space, as a 1-D array."""
+    return _as_2d(Q.dofmap.list, 1).ravel()
+
+
 def _as_2d(adjacency, width: int) -> np.ndarray:
     if isinstance(adjacency, np.ndarray):
         return adjacency.reshape(-1, width)
@@ -255,6 +289,32 @@ def abstract_spaces(gdim: int, *vector_sizes: int):
         vectors = [basix.ufl.element("Lagrange", cell, 1, shape=(n,)) for n in (gdim, *vector_sizes)]
     return (domain, ufl.FunctionSpace(domain, scalar),
             *(ufl.FunctionSpace(domain, v) for v in vectors))
+
+
+def coefficient(space, number: int):
+    """A coefficient of a form on :func:`abstract_spaces`, ``number`` 0-9 unique in it.
+
+    ffcx 0.5 names a C struct of the form after ``str(coefficient)``, which UFL writes
+    ``w_{12}`` from a coefficient count of 10 on: not a C identifier, and the form
+    fails to compile. Counts grow with every Function a process makes, so it hit only
+    forms first compiled late in a process (a fresh cache, the test suite's 3-D case).
+    An explicit single-digit count keeps the name ``w_1``; newer UFL writes ``w_12``.
+    """
+    if DOLFINX_VERSION < (0, 6, 0):
+        if not 0 <= number <= 9:
+            raise ValueError(f"coefficient number must be 0-9 on dolfinx 0.5, got {number}")
+        return ufl.Coefficient(space, count=number)
+    return ufl.Coefficient(space)
+
+
+def abstract_cellwise_space(domain: ufl.Mesh):
+    """The DG0 space (one value per cell) on ``domain``, from :func:`abstract_spaces`.
+
+    Coefficients on it are cell-wise material properties; on each mesh they are bound
+    to Functions of :func:`cellwise_functionspace`. It takes the domain rather than
+    making one: a form may only live on one UFL domain object.
+    """
+    return ufl.FunctionSpace(domain, _cellwise_element(domain.ufl_cell().cellname()))
 
 
 class CompiledForm:
