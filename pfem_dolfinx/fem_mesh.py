@@ -73,6 +73,11 @@ class FemMesh:
         """Particles whose dof this rank owns."""
         return self.dof_particle[: self.num_owned]
 
+    def cell_particles(self) -> np.ndarray:
+        """The particles at the vertices of every local cell (owned, then ghosts), one
+        row per cell in the mesh's own cell order (that of its dofmaps)."""
+        return self.node_particle[compat.geometry_dofmap(self.mesh)]
+
     # -- particles -> mesh ---------------------------------------------------------------
     def to_function(self, values: np.ndarray, function) -> None:
         """Set a P1 Function (scalar or vector) from per-particle values, ghosts included."""

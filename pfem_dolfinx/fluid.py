@@ -23,6 +23,12 @@ prediction that saves one or two iterations). The pressure increment solves
 rows of velocity dofs fixed by walls are removed from ``M_d^-1``) or, as the paper's
 alternative, ``S`` a Laplacian, with ``p = 0`` on the free surface.
 
+Several fluids may share one cloud (oil over water, a viscous blob beside water): a
+particle's ``material`` picks its :class:`Fluid` from ``FluidSettings.fluids``, and rho
+and mu are cell-wise (DG0) coefficients of the forms, each cell the mean over its fluid
+nodes of their fluids' values (wall nodes carry no material). One fluid gives constant
+cell values, the forms of a single Newtonian fluid.
+
 The stabilisation parameter of Eq. (15), ``tau = 3 h^2 / (8 mu)``, is about 10^4 times
 ``dt / rho`` for water at h = 1 cm: L then swamps dt S and the pressure collapses. The
 default bounds it with an inertial term, ``1/tau = 8 mu / (3 h^2) + 2 rho / dt`` (in
@@ -45,9 +51,10 @@ from petsc4py import PETSc
 
 from . import compat
 from .fem_mesh import FemMesh
+from .particles import Kind
 from .volume import signed_measure
 
-__all__ = ["FluidSettings", "FractionalStep", "StepResult", "INVERTED"]
+__all__ = ["Fluid", "FluidSettings", "FractionalStep", "StepResult", "INVERTED"]
 
 INVERTED = "a cell turned inside out"   # StepResult.failure when the nodes moved too far
 
@@ -55,13 +62,43 @@ _TAU = ("bounded", "paper")
 _OPERATORS = ("schur", "laplacian")
 
 
+def _check_positive(owner: str, name: str, value) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        raise ValueError(f"{owner}.{name} must be a positive number, got {value!r}")
+
+
+@dataclass(frozen=True)
+class Fluid:
+    """One Newtonian fluid: the material of the particles whose ``material`` names it.
+
+    Attributes:
+        rho: density [kg/m^3].
+        mu: dynamic viscosity [Pa s].
+    """
+
+    __slots__ = ("rho", "mu")
+    rho: float
+    mu: float
+
+    def __post_init__(self):
+        for name in ("rho", "mu"):
+            _check_positive("Fluid", name, getattr(self, name))
+
+    def __reduce__(self):
+        # Frozen and slotted: pickle's default would set the slots after creation.
+        return (Fluid, (self.rho, self.mu))
+
+
 @dataclass(frozen=True)
 class FluidSettings:
     """Material and solver parameters of the fluid (checked when made).
 
     Attributes:
-        rho: density [kg/m^3].
-        mu: dynamic viscosity [Pa s].
+        rho: density [kg/m^3] of material 0 when ``fluids`` is empty.
+        mu: dynamic viscosity [Pa s] of material 0 when ``fluids`` is empty.
+        fluids: one :class:`Fluid` per material, ``fluids[k]`` for the particles of
+            ``material == k``; empty (the default) for the single fluid ``Fluid(rho,
+            mu)``. When given, ``rho`` and ``mu`` are not used.
         gravity: body acceleration [m/s^2], one entry per dimension.
         tau: ``"bounded"`` (default) or ``"paper"`` (Eq. 15), see the module doc.
         pressure_operator: ``"schur"`` for ``S = G^T M_d^-1 G`` (Eq. 29b) or
@@ -82,6 +119,7 @@ class FluidSettings:
 
     rho: float = 1000.0
     mu: float = 1e-3
+    fluids: tuple = ()
     gravity: tuple = (0.0, -9.81)
     tau: str = "bounded"
     pressure_operator: str = "schur"
@@ -97,9 +135,11 @@ class FluidSettings:
 
     def __post_init__(self):
         for name in ("rho", "mu"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"FluidSettings.{name} must be a positive number, got {value!r}")
+            _check_positive("FluidSettings", name, getattr(self, name))
+        object.__setattr__(self, "fluids", tuple(self.fluids))   # a list would be mutable
+        for k, fluid in enumerate(self.fluids):
+            if not isinstance(fluid, Fluid):
+                raise ValueError(f"FluidSettings.fluids[{k}] must be a Fluid(rho, mu), got {fluid!r}")
         if len(self.gravity) not in (2, 3) or not all(math.isfinite(g) for g in self.gravity):
             raise ValueError(f"FluidSettings.gravity must have 2 or 3 finite entries, got {self.gravity!r}")
         if self.tau not in _TAU:
@@ -119,6 +159,34 @@ class FluidSettings:
     @property
     def gdim(self) -> int:
         return len(self.gravity)
+
+    @property
+    def materials(self) -> tuple:
+        """The :class:`Fluid` of every material: ``fluids``, or ``(Fluid(rho, mu),)``."""
+        return self.fluids or (Fluid(self.rho, self.mu),)
+
+    def properties(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(rho, mu)`` of every material as arrays indexed by material."""
+        table = self.materials
+        return (np.array([f.rho for f in table], dtype=float),
+                np.array([f.mu for f in table], dtype=float))
+
+    def check_materials(self, kind: np.ndarray, material: np.ndarray) -> None:
+        """Raise ValueError naming every fluid material without a :class:`Fluid`.
+
+        Args:
+            kind, material: the cloud's ``kind`` and ``material`` arrays; walls and
+                bodies carry no material and are not checked.
+        """
+        count = len(self.materials)
+        used = np.asarray(material)[np.asarray(kind) == Kind.FLUID]
+        missing, numbers = np.unique(used[used >= count], return_counts=True)
+        if missing.size:
+            listed = ", ".join(f"material {k} ({n} fluid particle{'s' if n > 1 else ''})"
+                               for k, n in zip(missing.tolist(), numbers.tolist()))
+            given = (f"FluidSettings.fluids has {count} (materials 0 to {count - 1})"
+                     if self.fluids else "FluidSettings.fluids is empty (material 0 only)")
+            raise ValueError(f"no Fluid for {listed}: {given}; give one Fluid per material")
 
 
 class StepResult:
@@ -160,10 +228,13 @@ class _Forms:
     def __init__(self, comm, settings: FluidSettings, jit_options=None):
         gdim = settings.gdim
         domain, Vs, Ws, Ps = compat.abstract_spaces(gdim, 2 * gdim)
-        self.v_j = ufl.Coefficient(Ws)
+        self.v_j = compat.coefficient(Ws, 0)
         self.dt = ufl.Constant(domain)
-        self.rho = ufl.Constant(domain)
-        self.mu = ufl.Constant(domain)
+        # Cell-wise, so that fluids of different rho and mu share one mesh; a cell's
+        # value is set from its nodes' materials on every mesh (_cell_properties).
+        cellwise = compat.abstract_cellwise_space(domain)
+        self.rho = compat.coefficient(cellwise, 1)
+        self.mu = compat.coefficient(cellwise, 2)
         self.g = ufl.Constant(domain, shape=(gdim,))
         w = ufl.TestFunction(Ws)
         q, dp = ufl.TestFunction(Vs), ufl.TrialFunction(Vs)
@@ -196,6 +267,7 @@ class _Forms:
         self.gradients = compile_((dp * ufl.div(w_v)                            # G
                                    + tau * ufl.inner(w_pi, ufl.grad(dp))) * dx_tau)  # Q^T
         self.stabilised_laplacian = compile_(tau * ufl.inner(ufl.grad(dp), ufl.grad(q)) * dx_tau)  # L
+        # 1/rho per cell: the Laplacian that approximates G^T M_d^-1 G where rho varies.
         self.plain_laplacian = compile_(ufl.inner(ufl.grad(dp), ufl.grad(q)) / self.rho * dx)
 
 
@@ -246,7 +318,7 @@ class FractionalStep:
     # -----------------------------------------------------------------------------------
     def solve(self, fem: FemMesh, x_n: np.ndarray, v_n: np.ndarray, p_n: np.ndarray,
               fixed: np.ndarray, free_surface: np.ndarray, dt: float, projection=None,
-              slip_normals: np.ndarray | None = None):
+              slip_normals: np.ndarray | None = None, material: np.ndarray | None = None):
         """One time step of Steps 1-6 on the mesh ``fem``.
 
         Args:
@@ -264,6 +336,10 @@ class FractionalStep:
                 normal velocity is prescribed (slip walls), zero rows elsewhere. Such
                 particles do not move; their normal velocity is that of ``v_n`` and
                 their tangential velocity is solved for like a fluid node's.
+            material: per-particle index into ``settings.materials`` of the fluid
+                particles, negative where a particle carries none (walls, bodies); a
+                cell's rho and mu are the mean over its nodes that carry one. None:
+                every cell is material 0.
 
         Returns:
             ``(x, v, p, result)``: per-particle arrays at t_n + dt for the mesh particles
@@ -274,7 +350,8 @@ class FractionalStep:
         slipping = (np.zeros(len(fixed), bool) if slip_normals is None
                     else np.asarray(slip_normals).any(axis=1))
         step = _Step(self, fem, v_n, p_n, fixed & ~slipping, free_surface, dt,
-                     projection or s.projection, slip_normals if slipping.any() else None)
+                     projection or s.projection, slip_normals if slipping.any() else None,
+                     material)
         static = fixed | slipping
         x_start = x_n[fem.node_particle].copy()
         node_fixed = static[fem.node_particle][:, None]
@@ -336,7 +413,7 @@ class _Step:
     """
 
     def __init__(self, solver: FractionalStep, fem: FemMesh, v_n, p_n, fixed, free_surface,
-                 dt: float, projection: str, slip_normals=None):
+                 dt: float, projection: str, slip_normals=None, material=None):
         s, F = solver.settings, solver.forms
         self.settings, self.dt, self.comm = s, dt, solver.comm
         self.timings = {"assembly": 0.0, "solve": 0.0}
@@ -347,10 +424,11 @@ class _Step:
         if not np.array_equal(compat.dofmap_list(P), compat.dofmap_list(V)):
             raise RuntimeError("the pair space numbers its nodes unlike the pressure space")
         consts = {F.dt: dolfinx.fem.Constant(mesh, float(dt)),
-                  F.rho: dolfinx.fem.Constant(mesh, float(s.rho)),
-                  F.mu: dolfinx.fem.Constant(mesh, float(s.mu)),
                   F.g: dolfinx.fem.Constant(mesh, np.asarray(s.gravity, dtype=float))}
         fn = dolfinx.fem.Function
+        Q = compat.cellwise_functionspace(mesh)
+        self.rho, self.mu = fn(Q), fn(Q)
+        self.rho_max = _cell_properties(fem, s, material, self.rho, self.mu)
         self.v_j, self.v_star, self.v_old, self.res = fn(W), fn(W), fn(W), fn(W)
         self.p_j, self.dp, self.rhs = fn(V), fn(V), fn(V)
         self.pair, self.pair_mass, self.weights = fn(P), fn(P), fn(P)
@@ -359,7 +437,7 @@ class _Step:
         fem.to_function(p_n, self.p_j)
         self.pi_j = np.zeros_like(self.v_j.x.array)
         self.mass = self.mhat = None
-        coeffs = {F.v_j: self.v_j}
+        coeffs = {F.v_j: self.v_j, F.rho: self.rho, F.mu: self.mu}
         self.forms = {name: getattr(F, name).bind(mesh, spaces, coeffs, consts)
                       for name, spaces in (
                           ("residual", [W]), ("masses", [P]), ("gradients", [P, V]),
@@ -389,7 +467,9 @@ class _Step:
         # rest), against what gravity makes in one step: |g| dt and rho |g| h.
         g_norm = float(np.linalg.norm(s.gravity)) or 1.0
         self.v_scale = g_norm * dt
-        self.p_scale = s.rho * g_norm * _mean_cell_size(self.comm, self.orientation, bs)
+        # With several fluids, the densest one in the mesh: the pressure a cell of it
+        # makes is the largest change one step of gravity brings anywhere.
+        self.p_scale = self.rho_max * g_norm * _mean_cell_size(self.comm, self.orientation, bs)
         # A KSP per step: the operator's sizes change with every mesh, and GAMG keeps
         # its coarse solvers' sizes across KSPReset.
         self.ksp = solver._pressure_ksp()
@@ -456,7 +536,9 @@ class _Step:
         A = self._operator(np.where(self.fixed_rows, 0.0, minv))
         if self.any_zero_rows:   # collective: every rank calls it
             # Dirichlet rows get a diagonal of the matrix's own size, or AMG suffers.
-            A.zeroRowsColumns(self.zero_rows, diag=dt / s.rho)
+            # Its value does not change dp (row and column are zeroed, b is 0 there):
+            # one density, the densest fluid's, sets the size well enough.
+            A.zeroRowsColumns(self.zero_rows, diag=dt / self.rho_max)
             b.array[self.owned_p] = 0.0
         self.timings["assembly"] += time.perf_counter() - tic
         tic = time.perf_counter()
@@ -526,7 +608,7 @@ class _Step:
         # On 0.5 the PETSc vector of a Function outlives it unless destroyed: about
         # 1 MB a step at 20k particles otherwise.
         for f in (self.v_j, self.v_star, self.v_old, self.res, self.p_j, self.dp, self.rhs,
-                  self.pair, self.pair_mass, self.weights):
+                  self.pair, self.pair_mass, self.weights, self.rho, self.mu):
             compat.petsc_vec(f).destroy()
 
 
@@ -618,6 +700,40 @@ def _row_scaled(B, weights, scaled=None):
         B.copy(scaled, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
     scaled.diagonalScale(L=compat.petsc_vec(weights))
     return scaled
+
+
+def _cell_properties(fem: FemMesh, settings: FluidSettings, material, rho, mu) -> float:
+    """Set the DG0 Functions ``rho`` and ``mu``: per local cell, owned and ghost, the
+    mean over its fluid nodes of their materials' values; returns the largest rho of
+    the materials in the mesh (on every rank alike: the cloud is replicated).
+
+    The mean is taken as the fractions of the nodes of each material times that
+    material's value, so a cell of one material gets that value exactly.
+    """
+    rho_k, mu_k = settings.properties()
+    cells = fem.cell_particles()
+    if material is None:
+        fractions = np.zeros((len(cells), rho_k.size))
+        fractions[:, 0] = 1.0
+        present = np.zeros(1, dtype=np.int64)
+    else:
+        material = np.asarray(material)
+        present = np.unique(material[fem.particles])
+        present = present[present >= 0]
+        if present.size and present[-1] >= rho_k.size:
+            raise ValueError(f"material {present[-1]} is in the mesh but FluidSettings has "
+                             f"{rho_k.size} material(s)")
+        counts = (material[cells][:, :, None] == np.arange(rho_k.size)).sum(axis=1)
+        total = counts.sum(axis=1, keepdims=True)
+        # The alpha shape keeps only cells with a fluid node; a cell without one
+        # (not made here) would be material 0 rather than a division by zero.
+        counts[total[:, 0] == 0, 0] = 1
+        fractions = counts / np.maximum(total, 1)
+        present = present if present.size else np.zeros(1, dtype=np.int64)
+    dofs = compat.cellwise_dofs(rho.function_space)
+    rho.x.array[dofs] = fractions @ rho_k
+    mu.x.array[dofs] = fractions @ mu_k
+    return float(rho_k[present].max())
 
 
 def _node_of_dof(fem: FemMesh) -> np.ndarray:
