@@ -141,6 +141,7 @@ class Simulation:
             raise ValueError(f"the cloud is {cloud.gdim}-D but gravity has {self.fluid.gdim} entries")
         if not (cloud.kind == Kind.FLUID).any():
             raise ValueError("the cloud has no fluid particles: nothing to simulate")
+        self.fluid.check_materials(cloud.kind, cloud.material)
         self.cloud = cloud.copy()
         self.solver = FractionalStep(comm, self.fluid)
         self.t = 0.0
@@ -168,13 +169,30 @@ class Simulation:
         volume, nodal = _volumes(self.cloud, shape) if shape is not None else (None, None)
         volume, nodal = self.comm.bcast((volume, nodal), root=0)
         fluid = self.cloud.kind == Kind.FLUID
-        self.cloud.mass[fluid] = self.fluid.rho * np.where(
+        self.cloud.mass[fluid] = self._densities()[fluid] * np.where(
             nodal[fluid] > 0, nodal[fluid], self.cloud.h[fluid] ** self.cloud.gdim)
         self._previous_volume = volume
         return volume + self._flying_volume(np.flatnonzero(fluid & (nodal == 0)))
 
+    def _densities(self) -> np.ndarray:
+        """rho of every particle's fluid (NaN for walls and bodies, which have none)."""
+        rho = self.fluid.properties()[0]
+        fluid = self.cloud.kind == Kind.FLUID
+        return np.where(fluid, rho[np.where(fluid, self.cloud.material, 0)], np.nan)
+
+    def _materials(self) -> np.ndarray:
+        """The fluid particles' materials, -1 for walls and bodies (they carry none)."""
+        return np.where(self.cloud.kind == Kind.FLUID, self.cloud.material, -1)
+
     def _flying_volume(self, isolated) -> float:
-        return float(self.cloud.mass[isolated].sum() / self.fluid.rho)
+        """Volume of the given (isolated) fluid particles: their masses over their rho."""
+        isolated = np.asarray(isolated, dtype=np.int64)
+        material = self.cloud.material[isolated]
+        # One sum per material, then one division: for one fluid this is the sum of
+        # the masses over rho, as it always was.
+        return float(sum(self.cloud.mass[isolated[material == k]].sum() / fluid.rho
+                         for k, fluid in enumerate(self.fluid.materials)
+                         if (material == k).any()))
 
     def output(self, folder, every: int = 10, png_every: int = 0, name: str = "pfem") -> None:
         """Write ParaView files every ``every`` steps (and PNGs in 2-D every
@@ -228,7 +246,8 @@ class Simulation:
         solver_time = {"assembly": 0.0, "solve": 0.0, "total": 0.0}
         while True:
             x, v, p, result = self.solver.solve(fem, self.cloud.x, self.cloud.v, self.cloud.p,
-                                                fixed, surface, dt, projection, slip_normals)
+                                                fixed, surface, dt, projection, slip_normals,
+                                                self._materials())
             for key in solver_time:
                 solver_time[key] += result.timings[key]
             if result.converged:
@@ -330,12 +349,12 @@ class Simulation:
 
     # -- diagnostics and output -----------------------------------------------------------
     def _diagnostics(self, shape, isolated, dt, result, retries, escaped) -> StepInfo:
-        cloud, rho = self.cloud, self.fluid.rho
+        cloud = self.cloud
         volume = peak = None
         if shape is not None:
             volume, nodal = _volumes(cloud, shape)
             in_mesh = (nodal > 0) & (cloud.kind == Kind.FLUID)
-            cloud.mass[in_mesh] = rho * nodal[in_mesh]
+            cloud.mass[in_mesh] = self._densities()[in_mesh] * nodal[in_mesh]
             peak = _peak_over_neighbours(cloud, shape)
         volume, peak = self.comm.bcast((volume, peak), root=0)
         mass = self.comm.bcast(cloud.mass, root=0)
@@ -398,7 +417,10 @@ class Simulation:
     def restore(self, path) -> None:
         """Continue from a checkpoint written by :meth:`checkpoint`."""
         with np.load(path) as data:
-            self.cloud = ParticleCloud.from_dict(data)
+            cloud = ParticleCloud.from_dict(data)
+            # Before any state changes: a checkpoint of other fluids leaves this one as it was.
+            self.fluid.check_materials(cloud.kind, cloud.material)
+            self.cloud = cloud
             self.t = float(data["t"])
             self.step_count = int(data["step"])
             self.volume0 = float(data["volume0"])
@@ -541,7 +563,19 @@ def _insertions(cloud: ParticleCloud, shape, settings: RemeshSettings):
     if big.size == 0:
         return None
     nodes = cells[big]
-    new = ParticleCloud(cloud.x[nodes].mean(axis=1), h[big], v=cloud.v[nodes].mean(axis=1),
-                        p=cloud.p[nodes].mean(axis=1))
+    centroid = cloud.x[nodes].mean(axis=1)
+    new = ParticleCloud(centroid, h[big], v=cloud.v[nodes].mean(axis=1),
+                        p=cloud.p[nodes].mean(axis=1),
+                        material=_majority_material(cloud, nodes, centroid))
     new.mass[:] = 0.0   # set from the mesh at the end of the step
     return new
+
+
+def _majority_material(cloud: ParticleCloud, nodes: np.ndarray, centroid: np.ndarray) -> np.ndarray:
+    """The material most of each cell's (fluid) nodes have; a tie goes to the node
+    nearest the centroid, so a new particle is of a fluid that is there."""
+    material = cloud.material[nodes]                                   # (cells, d + 1)
+    votes = (material[:, :, None] == material[:, None, :]).sum(axis=2)
+    distance = np.linalg.norm(cloud.x[nodes] - centroid[:, None, :], axis=2)
+    distance[votes < votes.max(axis=1, keepdims=True)] = np.inf
+    return material[np.arange(len(nodes)), np.argmin(distance, axis=1)]
