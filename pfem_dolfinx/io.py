@@ -131,7 +131,7 @@ class ParaViewSeries:
                               [np.empty((0, cloud.gdim + 1), np.int64)])
         step = len(self._entries) // 2
         data = {"v": cloud.v, "p": cloud.p, "kind": cloud.kind, "body": cloud.body,
-                "h": cloud.h, "mass": cloud.mass}
+                "material": cloud.material, "h": cloud.h, "mass": cloud.mass}
         data.update(fields or {})
         mesh_file = f"{self.name}_mesh_{step:06d}.vtu"
         particles_file = f"{self.name}_particles_{step:06d}.vtu"
