@@ -26,10 +26,8 @@ __all__ = [
     "petsc_vec",
     "form",
     "apply_lifting",
-    "abstract_spaces",
     "abstract_cellwise_space",
     "coefficient",
-    "CompiledForm",
 ]
 
 
