@@ -23,6 +23,12 @@ is then 1. Usage::
 
     python bench/bench_fluid.py                    # 1 and 2 ranks, table + JSON
     python bench/bench_fluid.py --quick            # one small case, a few steps
+    python bench/bench_fluid.py --cases 2d-3k --t-end 0.3   # time to solution
+
+With ``--t-end`` each case runs from t = 0 to that time with dt from Eq. (33)
+(``dt_max`` = 5e-3 s, Courant factor 1, as in the demo) instead of a fixed number of
+steps at dt = 5e-4 s, no step is left out, and the table adds the wall time of the
+loop: the number a user compares with another code.
     mpirun -n 2 python bench/bench_fluid.py --worker out.json --case 2d-5k
 
 The JSON (``bench/results/fluid.json``) holds every row of the table and, per case,
@@ -47,6 +53,7 @@ import numpy as np
 
 A = 0.146                     # column width of the dam break [m]
 DT = 5e-4
+DT_EQ33 = 5e-3                # dt_max of a --t-end run: Eq. (33) sets dt, as in the demo
 # name: (dimension, h = A / resolution r): about 1k, 5k and 20k fluid particles in 2-D
 # (2 r^2 of them) and 5k in 3-D (2 r^3).
 # "2d-3k" is the issue's benchmark case, h = a/38 (2,888 fluid particles).
@@ -106,7 +113,7 @@ def _summary(steps: list[dict]) -> dict:
             "rss_growth_mb": steps[-1]["rss_mb"] - steps[0]["rss_mb"]}
 
 
-def worker(out: Path, case: str, warmup: int, steps: int) -> None:
+def worker(out: Path, case: str, warmup: int, steps: int, t_end: float | None = None) -> None:
     """Run one case on every rank of ``MPI.COMM_WORLD``; rank 0 writes the JSON.
 
     Args:
@@ -114,6 +121,8 @@ def worker(out: Path, case: str, warmup: int, steps: int) -> None:
         case: a key of ``CASES``.
         warmup: steps run first and left out.
         steps: steps measured after them.
+        t_end: if given, run from t = 0 to ``t_end`` with dt from Eq. (33) instead, and
+            measure every step.
     """
     import dolfinx
     from mpi4py import MPI
@@ -134,8 +143,16 @@ def worker(out: Path, case: str, warmup: int, steps: int) -> None:
         gravity = (0.0, -9.81) if gdim == 2 else (0.0, 0.0, -9.81)
         sim = Simulation(comm, cloud, FluidSettings(gravity=gravity),
                          RemeshSettings(alpha=1.4, backend="auto"),
-                         TimeSettings(dt_max=DT, courant=1.0), extractors=[_memory])
-        sim.run(1.0, max_steps=warmup + steps, progress_every=0)
+                         TimeSettings(dt_max=DT if t_end is None else DT_EQ33, courant=1.0),
+                         extractors=[_memory])
+        start = time.perf_counter()
+        if t_end is None:
+            sim.run(1.0, max_steps=warmup + steps, progress_every=0)
+        else:
+            warmup = 0
+            sim.run(t_end, progress_every=0)
+            row.update(t_end=t_end, time_to_t_s=time.perf_counter() - start, warmup=0,
+                       steps=len(sim.history))
         measured = [{k: r[k] for k in HISTORY_KEYS} for r in sim.history[warmup:]]
         # Timings are already the max over ranks; memory is per rank until here.
         for key in ("rss_mb", "peak_rss_mb"):
@@ -164,7 +181,8 @@ def table(rows: list[dict]) -> str:
     """The rows as a fixed-width text table; a failed case gets its error instead."""
     head = (f"{'dim':>3} {'fluid':>6} {'ranks':>5} {'steps':>5} {'ms/step':>8} {'its/step':>8} "
             + " ".join(f"{p + ' %':>10}" for p in PHASES)
-            + f" {'ms/1k':>6} {'peak MB':>8} {'growth MB':>9}")
+            + f" {'ms/1k':>6} {'peak MB':>8} {'growth MB':>9}"
+            + (f" {'to t [s]':>9}" if any("time_to_t_s" in r for r in rows) else ""))
     lines = [head, "-" * len(head)]
     for r in rows:
         start = (f"{r['gdim']:>3} {r.get('fluid_particles', '?'):>6} {r['ranks']:>5} "
@@ -175,17 +193,21 @@ def table(rows: list[dict]) -> str:
         lines.append(start + f"{r['ms_per_step']:>8.1f} {r['iterations_per_step']:>8.2f} "
                      + " ".join(f"{r['share'][p]:>10.1f}" for p in PHASES)
                      + f" {r['ms_per_1k_particles']:>6.1f} {r['peak_rss_mb']:>8.0f}"
-                     f" {r['rss_growth_mb']:>9.1f}")
+                     f" {r['rss_growth_mb']:>9.1f}"
+                     + (f" {r['time_to_t_s']:>9.1f}" if "time_to_t_s" in r else ""))
     return "\n".join(lines)
 
 
-def _run_case(case: str, ranks: int, warmup: int, steps: int, timeout: float) -> tuple[dict, dict]:
+def _run_case(case: str, ranks: int, warmup: int, steps: int, timeout: float,
+              t_end: float | None = None) -> tuple[dict, dict]:
     """One case on ``ranks`` ranks in a fresh process; a crash becomes an error row."""
     gdim, resolution = CASES[case]
     with tempfile.TemporaryDirectory() as tmp:
         part = Path(tmp) / "part.json"
         cmd = [sys.executable, __file__, "--worker", str(part), "--case", case,
                "--warmup", str(warmup), "--steps", str(steps)]
+        if t_end is not None:
+            cmd += ["--t-end", str(t_end)]
         if ranks > 1:
             cmd = ["mpirun", "--allow-run-as-root", "--oversubscribe", "-n", str(ranks)] + cmd
         print(f"running: {' '.join(cmd)}", flush=True)
@@ -218,13 +240,20 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=None, help="steps left out (default 5, quick 2)")
     parser.add_argument("--steps", type=int, default=None,
                         help="measured steps (default 100, 20 in 3-D; quick 3)")
+    parser.add_argument("--t-end", type=float, default=None,
+                        help="run each case to this time with dt from Eq. (33) (time to solution)")
     parser.add_argument("--ranks", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--timeout", type=float, default=1800, help="seconds per case and rank count")
-    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "fluid.json")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="JSON file (default results/fluid.json, results/fluid_to_t.json with --t-end)")
     args = parser.parse_args()
     warmup = args.warmup if args.warmup is not None else (2 if args.quick else 5)
+    if args.out is None:
+        args.out = Path(__file__).parent / "results" / (
+            "fluid.json" if args.t_end is None else "fluid_to_t.json")
     if args.worker:
-        worker(args.worker, args.case, warmup, args.steps or DEFAULT_STEPS.get(args.case, 100))
+        worker(args.worker, args.case, warmup, args.steps or DEFAULT_STEPS.get(args.case, 100),
+               args.t_end)
         return
 
     start = time.perf_counter()
@@ -232,11 +261,13 @@ def main() -> None:
     for case in args.cases or (QUICK if args.quick else FULL):
         for ranks in args.ranks:
             steps = args.steps or (3 if args.quick else DEFAULT_STEPS.get(case, 100))
-            row, case_info = _run_case(case, ranks, warmup, steps, args.timeout)
+            row, case_info = _run_case(case, ranks, warmup, steps, args.timeout, args.t_end)
             rows.append(row)
             info = case_info or info
     wall = time.perf_counter() - start
-    print(f"\nPFEM dam break, {warmup} warm-up steps left out, dt_max = {DT}; phases as shares "
+    how = (f"{warmup} warm-up steps left out, dt_max = {DT}" if args.t_end is None else
+           f"from t = 0 to {args.t_end:g} s, dt from Eq. (33)")
+    print(f"\nPFEM dam break, {how}; phases as shares "
           f"of the step (each the max over ranks); growth: current RSS, last minus first "
           f"measured step; dolfinx {info.get('dolfinx', '?')}, Python {platform.python_version()}, "
           f"{os.cpu_count()} CPUs\n")
@@ -244,9 +275,11 @@ def main() -> None:
     print("\npaper (Oñate et al. 2008, Section 4): " +
           ", ".join(f"{p} {s} %" for p, s in PAPER.items()) + f", rest {100 - sum(PAPER.values())} %")
     done = [r for r in rows if "error" not in r]
-    cut = [r for r in done if r["retried_steps"] or abs(r["mean_dt"] - DT) > 1e-3 * DT]
+    fixed_dt = args.t_end is None
+    cut = [r for r in done if r["retried_steps"] or (fixed_dt and abs(r["mean_dt"] - DT) > 1e-3 * DT)]
     if done and not cut:
-        print(f"every measured step took dt = {DT:g}, none was retried")
+        print(f"every measured step took dt = {DT:g}, none was retried" if fixed_dt else
+              f"dt from Eq. (33) (dt_max {DT_EQ33:g}), no step was retried")
     for r in cut:
         print(f"{r['case']} on {r['ranks']} rank(s): {r['retried_steps']} step(s) retried, "
               f"mean dt {r['mean_dt']:.3g}")

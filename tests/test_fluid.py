@@ -104,6 +104,21 @@ def _isolated(sim):
     return set(alpha_shape(sim.cloud, sim.remesh, sim._up()).isolated.tolist())
 
 
+def test_kept_operator_converges_to_the_same_solution(comm):
+    # The operator only sets how fast the iterations go; the residual is assembled
+    # where the nodes are. With a tight tolerance both runs land on the same state.
+    h = 0.025
+    cloud = ParticleCloud.concatenate([geometry.box([h, h], [0.15, 0.3], h),
+                                       geometry.tank([0.5, 0.4], h, layers=2)])
+    runs = [_run(comm, cloud, 8, FluidSettings(reuse_operator=reuse, tolerance=1e-7), dt=4e-3)
+            for reuse in (True, False)]
+    kept, fresh = runs
+    assert np.abs(kept.cloud.x - fresh.cloud.x).max() < 1e-9
+    assert np.abs(kept.cloud.p - fresh.cloud.p).max() < 1e-5 * 1000 * G * 0.3
+    assert kept.history[-1]["total_volume"] == pytest.approx(fresh.history[-1]["total_volume"],
+                                                             rel=1e-7)
+
+
 def test_one_rank_and_all_ranks_agree(comm):
     h = 0.025
     cloud = ParticleCloud.concatenate([geometry.box([h, h], [0.15, 0.3], h),
