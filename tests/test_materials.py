@@ -76,8 +76,8 @@ def test_light_fluid_over_heavy_fluid_weighs_both_layers(comm):
     assert _floor_pressure(c, 0.1, 0.3) == pytest.approx(expected, rel=0.02)
     # Cell-wise rho in the cells across the interface (means of 2:1 and 1:2 nodes)
     # is not balanced exactly by a P1 pressure: a small spurious current runs along
-    # the interface (5e-3 sqrt(g H) after 20 steps here, growing slowly), against
-    # 1e-12 in a single fluid. It stays far below the buoyancy velocity scale
+    # the interface (5e-3 sqrt(g H) after 20 steps here, growing slowly), where a
+    # single fluid stays below 1e-10. It stays far below the buoyancy velocity scale
     # sqrt(g' H), g' = g (rho1 - rho2) / rho1, which is 0.55 sqrt(g H) here.
     assert _fluid_speed(c) < 1e-2 * np.sqrt(G * depth)
     assert sim.history[-1]["p_max_over_neighbours"] < 1.1
