@@ -33,10 +33,14 @@
 
 # +
 import argparse
+import math
 import time
 from pathlib import Path
 
 import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
+import scipy.spatial
 from mpi4py import MPI
 
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry, io
@@ -65,33 +69,50 @@ def make_cloud(a: float, h: float, length: float = 5.0) -> ParticleCloud:
 
 # ## What we measure
 #
-# Extractors run after every step and add columns to the diagnostics: the front is
-# the largest $x$ of the fluid particles that are part of the mesh near the floor,
-# the residual column the highest fluid particle at the left wall.
+# Extractors run after every step and add columns to the diagnostics. The front is
+# the leading edge of the surge: the largest $x$ near the floor ($y < a/2$) of the
+# body of water, the largest group of mesh particles joined by gaps below $\alpha h$
+# (the gaps the alpha shape can bridge). Spray is not the surge: neither a droplet in
+# flight nor one that has landed on the floor ahead of it, which the mesh joins to
+# the floor's wall particles but not to the water. `front_any` keeps the simpler
+# measure, the largest $x$ of any fluid particle of the mesh near the floor, which
+# such a droplet moves ahead by several $h$ at once. The residual column is the
+# highest fluid particle at the left wall.
 
 
 # +
-def front_and_column(a: float, h: float):
+def body_of_water(x: np.ndarray, gap: float) -> np.ndarray:
+    """Mask of the largest group of points joined by gaps below ``gap``."""
+    pairs = scipy.spatial.cKDTree(x).query_pairs(gap, output_type="ndarray")
+    graph = scipy.sparse.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])),
+                                    shape=(len(x), len(x)))
+    _, label = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    return label == np.argmax(np.bincount(label))
+
+
+def front_and_column(a: float, h: float, alpha: float = 1.4):
     def extract(sim):
         c = sim.cloud
         fluid = c.kind == Kind.FLUID
-        # Spray flying ahead is not the surge: only particles of the mesh count.
-        low = fluid & ~sim.flying & (c.x[:, 1] < 0.5 * a)
+        in_mesh = np.flatnonzero(fluid & ~sim.flying)
+        low = c.x[in_mesh, 1] < 0.5 * a
+        body = body_of_water(c.x[in_mesh], alpha * h) if in_mesh.size else low
         left = fluid & (c.x[:, 0] < 2 * h)
         # The largest nodal pressure against the hydrostatic pressure of the column:
         # a single node far above it is a defect to find, not a value to filter.
         p_ratio = float(c.p[fluid].max(initial=0.0) / (1000.0 * G * 2 * a))
-        return {"front": float(c.x[low, 0].max(initial=0.0)),
+        return {"front": float(c.x[in_mesh[low & body], 0].max(initial=0.0)),
+                "front_any": float(c.x[in_mesh[low], 0].max(initial=0.0)),
                 "column_height": float(c.x[left, 1].max(initial=0.0)),
                 "p_max_over_rho_g_2a": p_ratio}
     return extract
 
 
-def front_error(history, a: float, reference=REFERENCE):
-    """RMS relative error of Z at the data points the run reached (T <= 3.3)."""
+def front_error(history, a: float, reference=REFERENCE, key: str = "front"):
+    """RMS relative error of Z (column ``key``) at the data points the run reached (T <= 3.3)."""
     data = np.loadtxt(reference, delimiter=",", comments="#", skiprows=6)
     T = np.array([r["t"] for r in history]) * np.sqrt(2 * G / a)
-    Z = np.array([r["front"] for r in history]) / a
+    Z = np.array([r[key] for r in history]) / a
     reached = (data[:, 0] <= T.max()) & (data[:, 0] <= 3.3)
     if not reached.any():
         return float("nan"), data, T, Z
@@ -114,8 +135,10 @@ def plot_front(path, history, a: float) -> float:
         error = float("nan")
         T = np.array([r["t"] for r in history]) * np.sqrt(2 * G / a)
         Z = np.array([r["front"] for r in history]) / a
-    ax.plot(T, Z, "-", label=f"pfem-dolfinx (RMS error {100 * error:.1f} %)")
-    io.finish_axes(ax, r"$T = t\sqrt{2g/a}$", r"$Z = x/a$")
+    ax.plot(T, Z, "-", label=f"pfem-dolfinx, surge front (RMS error {100 * error:.1f} %)")
+    ax.plot(T, np.array([r["front_any"] for r in history]) / a, "-", lw=0.7,
+            label="any fluid particle of the mesh (droplets landed ahead too)")
+    io.finish_axes(ax, r"$T = t\sqrt{2g/a}$", r"$Z = x/a$", legend="upper left")
     ax2.plot(T, np.array([r["column_height"] for r in history]) / a, label="residual column")
     ax2.plot(T, np.array([r["p_max_over_rho_g_2a"] for r in history]), label=r"$p_{max} / \rho g 2a$")
     ax2.plot(T, np.array([r["p_max_over_neighbours"] for r in history]), lw=0.8,
@@ -169,10 +192,12 @@ def main(argv=None):
     wall = time.perf_counter() - start
     if comm.rank == 0:
         error = plot_front(args.out / "front.png", sim.history, a)
+        error_any = front_error(sim.history, a, key="front_any")[0] if REFERENCE.exists() else math.nan
         drift = max(abs(r["total_volume"] / sim.volume0 - 1) for r in sim.history)
         print(f"{sim.step_count} steps in {wall:.1f} s ({1e3 * wall / max(len(sim.history), 1):.1f} "
-              f"ms/step); front RMS error {100 * error:.1f} %; largest volume drift "
-              f"{100 * drift:.2f} %; wrote {args.out}", flush=True)
+              f"ms/step); front RMS error {100 * error:.1f} % (any mesh particle: "
+              f"{100 * error_any:.1f} %); largest volume drift {100 * drift:.2f} %; wrote {args.out}",
+              flush=True)
     return sim
 
 

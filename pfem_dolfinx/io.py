@@ -203,13 +203,14 @@ def plot_flow(path, cloud: ParticleCloud, cells, title: str = "") -> None:
     _save(fig, path)
 
 
-def finish_axes(ax, xlabel: str, ylabel: str, title: str = "") -> None:
-    """The labels, a small legend and a light grid every validation plot has."""
+def finish_axes(ax, xlabel: str, ylabel: str, title: str = "", legend: str = "best") -> None:
+    """The labels, a small legend (at ``legend``, a matplotlib location) and a light grid
+    every validation plot has."""
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     if title:
         ax.set_title(title)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc=legend)
     ax.grid(alpha=0.3)
 
 

@@ -36,3 +36,24 @@ def test_water_column_only_isolated_droplets_fly(shared_tmp, comm):
     assert moved.any() and set(np.flatnonzero(moved)) <= set(droplets.tolist())
     assert (cloud.x[moved, 0] < start.x[moved, 0]).all()
     assert (cloud.v[moved, 1] < start.v[moved, 1] - 9.81 * 5e-3 * 0.99).all()
+
+
+def test_dam_break_front_is_the_surge_not_a_droplet_landed_ahead():
+    from types import SimpleNamespace
+
+    from pfem_dolfinx import Kind, ParticleCloud, geometry
+
+    demo = _load(DEMOS[[p.stem for p in DEMOS].index("dam_break")])
+    a = 0.146
+    h = a / 10
+    surge = geometry.box([h, h], [2 * a, 0.3 * a], h)
+    # On the floor 3 h ahead of the surge: the mesh joins it to the floor's wall
+    # particles, but it is not the surge.
+    droplet = ParticleCloud([[2 * a + 3 * h, h]], h)
+    walls = geometry.tank([4 * a, a], h, layers=2)
+    cloud = ParticleCloud.concatenate([surge, droplet, walls])
+    sim = SimpleNamespace(cloud=cloud, flying=np.zeros(cloud.n, dtype=bool))
+    row = demo.front_and_column(a, h)(sim)
+    fluid_x = cloud.x[cloud.kind == Kind.FLUID, 0]
+    assert row["front_any"] == pytest.approx(fluid_x.max())
+    assert row["front"] == pytest.approx(surge.x[:, 0].max())

@@ -2,8 +2,10 @@
 
 Runs ``demos/dam_break.py`` at h = a/38 (and at a/77 with ``--fine``) to t = 0.4 s and
 prints, per resolution, the RMS relative error of the front Z = x/a at the measured
-points the run reached (the demo's ``front_error``), the largest volume drift and the
-cost. Writes ``front.png`` (every resolution against the experiment) to ``--out``.
+points the run reached (the demo's ``front_error``: the surge front, and in brackets
+any fluid particle of the mesh), the largest volume drift and the cost; with ``--fine``
+also the largest difference between the two resolutions at the data points. Writes
+``front.png`` (every resolution against the experiment) to ``--out``.
 
 The reference data is ``../shared/validation/martin_moyce_1952_front_n2_2.csv``
 (read through the demo, never copied here); its provenance is in its header and in
@@ -49,12 +51,23 @@ def summary(demo, resolution, sim, wall, failure) -> str:
     if sim is None:
         return f"a/{resolution:g}: FAILED after {wall:.0f} s: {failure}"
     error = demo.front_error(sim.history, A)[0]
+    error_any = demo.front_error(sim.history, A, key="front_any")[0]
     drift = max(abs(r["total_volume"] / sim.volume0 - 1) for r in sim.history)
     fluid = sim.history[0]["fluid_particles"]
     return (f"a/{resolution:g}: {fluid} fluid particles, {sim.step_count} steps to "
             f"t = {sim.t:.3f} s in {wall:.0f} s ({1e3 * wall / max(sim.step_count, 1):.0f} "
-            f"ms/step): front RMS relative error {100 * error:.1f} %, largest volume drift "
-            f"{100 * drift:.2f} %")
+            f"ms/step): front RMS relative error {100 * error:.1f} % (any mesh particle "
+            f"{100 * error_any:.1f} %), largest volume drift {100 * drift:.2f} %")
+
+
+def resolution_gap(demo, coarse, fine, key: str = "front") -> float:
+    """Largest relative difference of the two runs' Z at the data points both reached."""
+    _, data, T0, Z0 = demo.front_error(coarse.history, A, key=key)
+    _, _, T1, Z1 = demo.front_error(fine.history, A, key=key)
+    points = data[(data[:, 0] <= min(T0.max(), T1.max(), 3.3)), 0]
+    if points.size == 0:
+        return float("nan")
+    return float(np.max(np.abs(np.interp(points, T1, Z1) / np.interp(points, T0, Z0) - 1)))
 
 
 def plot(path, demo, results: dict) -> None:
@@ -94,6 +107,11 @@ def main(argv=None):
         print("\ndam break against Martin & Moyce (1952):")
         for r, result in results.items():
             print(summary(demo, r, *result))
+        sims = [sim for sim, _, _ in results.values()]
+        if len(sims) == 2 and all(sim is not None for sim in sims):
+            print("the two resolutions at the data points: largest difference "
+                  f"{100 * resolution_gap(demo, *sims):.1f} % (any mesh particle "
+                  f"{100 * resolution_gap(demo, *sims, key='front_any'):.1f} %)")
         if any(sim is not None for sim, _, _ in results.values()):
             args.out.mkdir(parents=True, exist_ok=True)
             plot(args.out / "front.png", demo, results)
