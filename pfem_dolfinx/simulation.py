@@ -47,7 +47,7 @@ from .fem_mesh import create_fem_mesh
 from .fluid import INVERTED, FluidSettings, FractionalStep
 from .mesher import RemeshSettings, alpha_shape, circumradius_and_measure
 from .particles import Kind, ParticleCloud
-from .volume import facet_normals, recover_volume
+from .volume import facet_normals, recover_volume, time_to_inversion
 from .walls import behind_wall, slip_normals
 
 __all__ = ["TimeSettings", "Simulation", "StepInfo"]
@@ -68,6 +68,10 @@ class TimeSettings:
             dt, and the bound grows by ``growth`` a step back to ``dt_max`` (Eq. 33
             still applies): a flow that needed half the dt once mostly needs it again,
             and every failed attempt costs a whole solve.
+        inversion_margin: dt is at most this fraction of the time at which the first
+            cell of the mesh would turn inside out with its fluid nodes moving at their
+            present velocities (a step whose cells turn inside out is retried: a whole
+            solve lost). Not part of Eq. (33); 0 turns it off.
     """
 
     dt_max: float = 5e-3
@@ -75,6 +79,7 @@ class TimeSettings:
     dt_min: float = 1e-7
     retries: int = 6
     growth: float = 1.25
+    inversion_margin: float = 0.8
 
     def __post_init__(self):
         if not (math.isfinite(self.dt_max) and self.dt_max > 0):
@@ -87,6 +92,8 @@ class TimeSettings:
             raise ValueError(f"TimeSettings.retries must be a non-negative integer, got {self.retries!r}")
         if not (math.isfinite(self.growth) and self.growth > 1):
             raise ValueError(f"TimeSettings.growth must be a number above 1, got {self.growth!r}")
+        if not (math.isfinite(self.inversion_margin) and 0 <= self.inversion_margin < 1):
+            raise ValueError(f"TimeSettings.inversion_margin must be in [0, 1), got {self.inversion_margin!r}")
 
 
 class StepInfo:
@@ -96,13 +103,14 @@ class StepInfo:
     flying particles): the honest measure, the drift shows there. ``volume_remesh`` is
     the change of the mesh volume from the end of the last step to the start of the
     solve (new cells, merged and inserted particles, and the volume recovery);
-    ``volume_recovered`` the part of it the volume recovery made.
+    ``volume_recovered`` the part of it the volume recovery made. ``dt_inversion`` is the
+    bound on dt from the predicted inversion of a cell (``inf`` when none was due).
     """
 
     __slots__ = ("step", "t", "dt", "iterations", "retries", "particles", "fluid_particles",
                  "isolated", "removed", "inserted", "escaped", "volume", "total_volume",
                  "volume_solve", "volume_remesh", "volume_recovered", "kinetic", "potential", "p_max",
-                 "p_max_over_neighbours", "ms",
+                 "p_max_over_neighbours", "dt_inversion", "ms",
                  "ms_remesh", "ms_assembly", "ms_solve", "extra")
 
     def row(self) -> dict:
@@ -232,12 +240,21 @@ class Simulation:
         remesh_time = time.perf_counter() - start
         # What rank 0 derives from its alpha shape, in one broadcast. Slip walls: only
         # their normal velocity is prescribed.
+        horizon = min(self.dt_limit, t_end - self.t)
         prepared = self.comm.bcast(None if shape is None else (
             _volumes(self.cloud, shape)[0], _pressure_references(self.cloud, shape, self._up()),
             shape.isolated, _nearest_distance(self.cloud, shape),
-            _slip_normals(self.cloud, shape) if self.cloud.slip.any() else None), root=0)
-        volume_start, atmospheric, isolated, h_min, slip_normals = prepared
-        dt = min(self._time_step(h_min), self.dt_limit, t_end - self.t)
+            _slip_normals(self.cloud, shape) if self.cloud.slip.any() else None,
+            self._inversion_time(shape, horizon)), root=0)
+        volume_start, atmospheric, isolated, h_min, slip_normals, inversion = prepared
+        dt = min(self._time_step(h_min), horizon)
+        # A step whose cells turn inside out is redone at half the dt: a whole solve
+        # lost. Where the nodes' present velocities already invert a cell within dt,
+        # start below that time instead (never below a sixteenth of dt: past that the
+        # prediction is too rough to trust and the retry decides).
+        dt_inversion = (self.time_settings.inversion_margin * inversion
+                        if np.isfinite(inversion) else math.inf)
+        dt = min(dt, max(dt_inversion, dt / 16))
 
         fixed = self.cloud.kind != Kind.FLUID
         surface = np.zeros(self.cloud.n, dtype=bool)
@@ -281,6 +298,7 @@ class Simulation:
         escaped = _escaped(self.cloud)
         info = self._diagnostics(shape, isolated, dt, result, retries, escaped)
         info.volume_recovered = recovered
+        info.dt_inversion = dt_inversion
         # Where the volume went: the solve (same cells, moved nodes) or the remesh
         # (new cells, and particles merged or inserted) since the last step ended.
         info.volume_solve = info.volume - volume_start
@@ -296,6 +314,15 @@ class Simulation:
         info.ms, info.ms_remesh, info.ms_assembly, info.ms_solve = (float(v) for v in phases)
         self._write_row(info)
         return info
+
+    def _inversion_time(self, shape, horizon: float) -> float:
+        """When the first cell would turn inside out with every fluid node moving at
+        its present velocity (walls and bodies held, as the solve holds them)."""
+        if not self.time_settings.inversion_margin:
+            return np.inf
+        fluid = (self.cloud.kind == Kind.FLUID)[:, None]
+        return time_to_inversion(self.cloud.x, np.where(fluid, self.cloud.v, 0.0),
+                                 shape.cells, horizon)
 
     def _time_step(self, h_min: np.ndarray) -> float:
         """Eq. (33): the smallest h_i^min / |v_i| over fluid nodes, times the Courant factor."""

@@ -29,7 +29,8 @@ import numpy as np
 from .mesher import circumradius_and_measure
 from .particles import Kind, ParticleCloud
 
-__all__ = ["free_surface_normals", "facet_normals", "signed_measure", "recover_volume", "Recovery"]
+__all__ = ["free_surface_normals", "facet_normals", "signed_measure", "time_to_inversion",
+           "recover_volume", "Recovery"]
 
 
 # -- geometry --------------------------------------------------------------------------------
@@ -42,6 +43,59 @@ def signed_measure(x: np.ndarray, cells: np.ndarray) -> np.ndarray:
         return 0.5 * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
     a, b, c = edges
     return (a * np.cross(b, c)).sum(axis=1) / 6.0
+
+
+def _measure_polynomial(x: np.ndarray, v: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """``(nc, d + 1)`` coefficients c_k of ``d! * measure(x + t v) = sum_k c_k t^k``."""
+    e = [x[cells[:, k]] - x[cells[:, 0]] for k in range(1, cells.shape[1])]
+    w = [v[cells[:, k]] - v[cells[:, 0]] for k in range(1, cells.shape[1])]
+    if x.shape[1] == 2:
+        cross = lambda a, b: a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+        return np.stack([cross(e[0], e[1]), cross(e[0], w[1]) + cross(w[0], e[1]),
+                         cross(w[0], w[1])], axis=1)
+    det = lambda a, b, c: (a * np.cross(b, c)).sum(axis=1)
+    # Multilinear in the columns: the coefficient of t^k sums the determinants with k
+    # of the three edge columns replaced by their velocity differences.
+    return np.stack([det(e[0], e[1], e[2]),
+                     det(w[0], e[1], e[2]) + det(e[0], w[1], e[2]) + det(e[0], e[1], w[2]),
+                     det(e[0], w[1], w[2]) + det(w[0], e[1], w[2]) + det(w[0], w[1], e[2]),
+                     det(w[0], w[1], w[2])], axis=1)
+
+
+def time_to_inversion(x: np.ndarray, v: np.ndarray, cells: np.ndarray, horizon: float,
+                      samples: int = 16, bisections: int = 12) -> float:
+    """First time in (0, horizon] at which a cell, its nodes moving at ``v``, turns
+    inside out (its signed measure reaches zero); ``inf`` when none does.
+
+    The measure of a simplex whose nodes move at constant velocities is a polynomial
+    of degree d in t; the earliest root over all cells is bracketed on ``samples``
+    points of the horizon and refined by bisection (good to horizon / samples / 2^bisections).
+    """
+    if cells.size == 0 or not horizon > 0:
+        return np.inf
+    c = _measure_polynomial(x, v, cells)
+    c = c[c[:, 0] != 0] * np.sign(c[c[:, 0] != 0, :1])   # orientation: positive at t = 0
+    c = c[(c[:, 1:] < 0).any(axis=1)]                      # only a shrinking cell can invert
+    if c.shape[0] == 0:
+        return np.inf
+
+    grid = np.linspace(0.0, horizon, samples + 1)[1:]
+    values = np.polynomial.polynomial.polyval(grid, c.T)    # (cells, samples)
+    hit = (values <= 0).any(axis=0)
+    if not hit.any():
+        return np.inf
+    first = int(np.argmax(hit))
+    # Refine on the cells inverted at the bracket's end: one of them inverts first.
+    c = c[values[:, first] <= 0]
+
+    def inverted(t: float) -> bool:
+        return bool((np.polynomial.polynomial.polyval(t, c.T) <= 0).any())
+
+    low, high = (grid[first - 1] if first else 0.0), grid[first]
+    for _ in range(bisections):
+        mid = 0.5 * (low + high)
+        low, high = (low, mid) if inverted(mid) else (mid, high)
+    return float(high)
 
 
 def facet_normals(x: np.ndarray, facets: np.ndarray) -> np.ndarray:

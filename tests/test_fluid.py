@@ -178,6 +178,8 @@ def test_bad_fluid_settings_name_the_problem(kwargs, message):
     (dict(dt_min=1.0), "dt_min must be in"),
     (dict(retries=-1), "retries must be"),
     (dict(growth=1.0), "growth must be"),
+    (dict(inversion_margin=1.0), "inversion_margin must be in"),
+    (dict(inversion_margin=float("nan")), "inversion_margin must be in"),
 ])
 def test_bad_time_settings_name_the_problem(kwargs, message):
     with pytest.raises(ValueError, match=message):

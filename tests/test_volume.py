@@ -10,7 +10,8 @@ from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, alpha_shape, geome
 from pfem_dolfinx.fluid import FluidSettings
 from pfem_dolfinx.mesher import circumradius_and_measure
 from pfem_dolfinx.simulation import Simulation, TimeSettings
-from pfem_dolfinx.volume import free_surface_normals, recover_volume, signed_measure
+from pfem_dolfinx.volume import (free_surface_normals, recover_volume, signed_measure,
+                                 time_to_inversion)
 
 
 def _measure(x, cells):
@@ -177,3 +178,51 @@ def test_3d_column_keeps_its_volume_with_recovery_and_not_without(comm):
     # largest 0.53-1.43 % (the dead band is 0.75 % here); without mean 1.2 %, largest 2.8 %.
     assert drift[True].mean() < 6e-3 and drift[True].max() < 2e-2
     assert drift[False].mean() > 9e-3 and drift[False].max() > 2e-2
+
+
+def test_time_to_inversion_finds_the_first_root():
+    # A triangle's apex moving down through its base at 1 m/s from height 1: t = 1.
+    x = np.array([[0.0, 0.0], [1.0, 0.0], [0.3, 1.0]])
+    v = np.array([[0.0, 0.0], [0.0, 0.0], [0.0, -1.0]])
+    assert time_to_inversion(x, v, np.array([[0, 1, 2]]), 2.0) == pytest.approx(1.0, rel=1e-3)
+    assert time_to_inversion(x, v, np.array([[2, 1, 0]]), 2.0) == pytest.approx(1.0, rel=1e-3)
+    assert time_to_inversion(x, v, np.array([[0, 1, 2]]), 0.5) == np.inf
+    assert time_to_inversion(x, -v, np.array([[0, 1, 2]]), 2.0) == np.inf   # it grows
+    # A tetrahedron's apex at height 1 moving down at 2 m/s: t = 0.5.
+    x3 = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0.2, 0.2, 1.0]])
+    v3 = np.zeros((4, 3))
+    v3[3, 2] = -2.0
+    assert time_to_inversion(x3, v3, np.array([[0, 1, 2, 3]]), 1.0) == pytest.approx(0.5, rel=1e-3)
+
+
+@pytest.mark.parametrize("gdim", [2, 3])
+def test_time_to_inversion_matches_a_brute_force_search(gdim):
+    import scipy.spatial
+
+    rng = np.random.default_rng(gdim)
+    x = rng.random((300, gdim))
+    v = rng.normal(size=(300, gdim))
+    cells = scipy.spatial.Delaunay(x).simplices
+    found = time_to_inversion(x, v, cells, 0.1)
+    orientation = np.sign(signed_measure(x, cells))
+    times = np.linspace(0.0, 0.1, 20001)[1:]
+    first = next(t for t in times if (np.sign(signed_measure(x + t * v, cells)) != orientation).any())
+    assert found == pytest.approx(first, abs=1e-5)
+
+
+def test_predicted_inversion_spares_the_3d_column_its_retries(comm):
+    # The exact lattice column of the test above: its slivers turn inside out within
+    # Eq. (33)'s dt, and each such step was solved twice.
+    h = 0.02
+    column = geometry.box([h, h, h], [0.1, 0.08, 0.2], h)
+    walls = geometry.tank([0.3, 0.08 + h, 0.25], h, layers=2)
+    cloud = ParticleCloud.concatenate([column, walls])
+    attempts = {}
+    for margin in (0.8, 0.0):
+        sim = Simulation(comm, cloud, FluidSettings(gravity=(0.0, 0.0, -9.81)),
+                         RemeshSettings(min_measure=1e-3),
+                         TimeSettings(dt_max=2.5e-3, courant=1.0, inversion_margin=margin))
+        sim.run(0.06, progress_every=0)
+        attempts[margin] = sum(r["retries"] for r in sim.history)
+    # Measured (0.5.2, 1 rank): 0 failed attempts against 5 (to t = 0.12 s: 0 against 12).
+    assert attempts[0.8] <= 1 and attempts[0.0] >= 3
