@@ -241,12 +241,19 @@ class Simulation:
         # What rank 0 derives from its alpha shape, in one broadcast. Slip walls: only
         # their normal velocity is prescribed.
         horizon = min(self.dt_limit, t_end - self.t)
+        # The nearest distances need only the cloud and which particles are in the mesh,
+        # which every rank knows from its FemMesh: the helper rank finds them while
+        # rank 0 works on its alpha shape.
+        helper = self._helper_rank()
+        h_min = (_nearest_distance(self.cloud, fem.particles)
+                 if self.comm.rank == helper else None)
         prepared = self.comm.bcast(None if shape is None else (
             _volumes(self.cloud, shape)[0], _pressure_references(self.cloud, shape, self._up()),
-            shape.isolated, _nearest_distance(self.cloud, shape),
+            shape.isolated,
             _slip_normals(self.cloud, shape) if self.cloud.slip.any() else None,
             self._inversion_time(shape, horizon)), root=0)
-        volume_start, atmospheric, isolated, h_min, slip_normals, inversion = prepared
+        volume_start, atmospheric, isolated, slip_normals, inversion = prepared
+        h_min = self.comm.bcast(h_min, root=helper)
         dt = min(self._time_step(h_min), horizon)
         # A step whose cells turn inside out is redone at half the dt: a whole solve
         # lost. Where the nodes' present velocities already invert a cell within dt,
@@ -295,8 +302,12 @@ class Simulation:
         self.t += dt
         self.step_count += 1
 
-        escaped = _escaped(self.cloud)
-        info = self._diagnostics(shape, isolated, dt, result, retries, escaped)
+        # The behind-wall check needs only the cloud: the helper rank does it while
+        # rank 0 measures the mesh for the diagnostics.
+        escaped = _escaped(self.cloud) if self.comm.rank == helper else None
+        info = self._diagnostics(shape, isolated, dt, result, retries)
+        escaped = self.comm.bcast(escaped, root=helper)
+        info.escaped = int(escaped.sum())
         info.volume_recovered = recovered
         info.dt_inversion = dt_inversion
         # Where the volume went: the solve (same cells, moved nodes) or the remesh
@@ -314,6 +325,10 @@ class Simulation:
         info.ms, info.ms_remesh, info.ms_assembly, info.ms_solve = (float(v) for v in phases)
         self._write_row(info)
         return info
+
+    def _helper_rank(self) -> int:
+        """The rank that does the cloud-only work while rank 0 does the alpha shape's."""
+        return 1 if self.comm.size > 1 else 0
 
     def _inversion_time(self, shape, horizon: float) -> float:
         """When the first cell would turn inside out with every fluid node moving at
@@ -375,7 +390,7 @@ class Simulation:
         return int(remove.size), int(0 if new is None else new.n)
 
     # -- diagnostics and output -----------------------------------------------------------
-    def _diagnostics(self, shape, isolated, dt, result, retries, escaped) -> StepInfo:
+    def _diagnostics(self, shape, isolated, dt, result, retries) -> StepInfo:
         cloud = self.cloud
         volume = peak = None
         if shape is not None:
@@ -393,7 +408,7 @@ class Simulation:
         info.iterations, info.retries = result.iterations, retries
         info.particles, info.fluid_particles = cloud.n, int(fluid.sum())
         info.isolated, info.removed, info.inserted = len(isolated), 0, 0
-        info.escaped = int(escaped.sum())
+        info.escaped = 0   # the caller counts them
         info.volume = float(volume)
         info.total_volume = float(volume + self._flying_volume(isolated))
         info.kinetic = float(0.5 * (cloud.mass[fluid] * (cloud.v[fluid] ** 2).sum(axis=1)).sum())
@@ -481,10 +496,12 @@ def _peak_over_neighbours(cloud: ParticleCloud, shape) -> float:
     return float(cloud.p[top] / highest) if highest > 0 else math.inf
 
 
-def _nearest_distance(cloud: ParticleCloud, shape) -> np.ndarray:
-    """h_i^min of Eq. (33): distance to the closest other node of the mesh (h elsewhere)."""
+def _nearest_distance(cloud: ParticleCloud, nodes: np.ndarray) -> np.ndarray:
+    """h_i^min of Eq. (33): distance to the closest other node of the mesh (h elsewhere).
+
+    ``nodes`` are the particles that are nodes of the mesh.
+    """
     h_min = cloud.h.copy()
-    nodes = np.flatnonzero(shape.in_mesh)
     if nodes.size > 1:
         distance, _ = scipy.spatial.cKDTree(cloud.x[nodes]).query(cloud.x[nodes], k=2)
         h_min[nodes] = distance[:, 1]
