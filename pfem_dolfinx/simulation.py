@@ -169,13 +169,14 @@ class Simulation:
         return None if norm == 0 else -g / norm
 
     def _alpha_shape(self):
-        return alpha_shape(self.cloud, self.remesh, self._up()) if self.comm.rank == 0 else None
+        """The alpha shape on rank 0 (None elsewhere); its error on every rank."""
+        return _run_on(self.comm, 0, lambda: alpha_shape(self.cloud, self.remesh, self._up()),
+                       share_value=False)
 
     def _initialise_mass(self) -> float:
         """Mass of every fluid particle from its share of the initial mesh."""
         shape = self._alpha_shape()
-        volume, nodal = _volumes(self.cloud, shape) if shape is not None else (None, None)
-        volume, nodal = self.comm.bcast((volume, nodal), root=0)
+        volume, nodal = _run_on(self.comm, 0, lambda: _volumes(self.cloud, shape))
         fluid = self.cloud.kind == Kind.FLUID
         self.cloud.mass[fluid] = self._densities()[fluid] * np.where(
             nodal[fluid] > 0, nodal[fluid], self.cloud.h[fluid] ** self.cloud.gdim)
@@ -245,15 +246,15 @@ class Simulation:
         # which every rank knows from its FemMesh: the helper rank finds them while
         # rank 0 works on its alpha shape.
         helper = self._helper_rank()
-        h_min = (_nearest_distance(self.cloud, fem.particles)
+        h_min = (_attempt(lambda: _nearest_distance(self.cloud, fem.particles))
                  if self.comm.rank == helper else None)
-        prepared = self.comm.bcast(None if shape is None else (
+        prepared = _run_on(self.comm, 0, lambda: (
             _volumes(self.cloud, shape)[0], _pressure_references(self.cloud, shape, self._up()),
             shape.isolated,
             _slip_normals(self.cloud, shape) if self.cloud.slip.any() else None,
-            self._inversion_time(shape, horizon)), root=0)
+            self._inversion_time(shape, horizon)))
         volume_start, atmospheric, isolated, slip_normals, inversion = prepared
-        h_min = self.comm.bcast(h_min, root=helper)
+        h_min = _publish(self.comm, helper, h_min)
         dt = min(self._time_step(h_min), horizon)
         # A step whose cells turn inside out is redone at half the dt: a whole solve
         # lost. Where the nodes' present velocities already invert a cell within dt,
@@ -304,9 +305,9 @@ class Simulation:
 
         # The behind-wall check needs only the cloud: the helper rank does it while
         # rank 0 measures the mesh for the diagnostics.
-        escaped = _escaped(self.cloud) if self.comm.rank == helper else None
+        escaped = _attempt(lambda: _escaped(self.cloud)) if self.comm.rank == helper else None
         info = self._diagnostics(shape, isolated, dt, result, retries)
-        escaped = self.comm.bcast(escaped, root=helper)
+        escaped = _publish(self.comm, helper, escaped)
         info.escaped = int(escaped.sum())
         info.volume_recovered = recovered
         info.dt_inversion = dt_inversion
@@ -364,23 +365,21 @@ class Simulation:
         """
         if not self.remesh.volume_recovery:
             return 0.0
-        decision = None
-        if shape is not None:
+        def decide():
             target = self.volume0 - self._flying_volume(shape.isolated)
             x, recovery = recover_volume(self.cloud, shape, target,
                                          self.remesh.volume_recovery_offset)
             moved = np.flatnonzero((x != self.cloud.x).any(axis=1))
-            decision = (moved, x[moved], recovery.moved)
-        moved, positions, volume = self.comm.bcast(decision, root=0)
+            return moved, x[moved], recovery.moved
+
+        moved, positions, volume = _run_on(self.comm, 0, decide)
         self.cloud.x[moved] = positions
         return float(volume)
 
     # -- cloud health ---------------------------------------------------------------------
     def _keep_cloud_healthy(self, shape, escaped) -> tuple[int, int]:
-        decision = None
-        if self.comm.rank == 0:
-            decision = _health_decision(self.cloud, self.remesh, shape, escaped)
-        remove, new = self.comm.bcast(decision, root=0)
+        remove, new = _run_on(self.comm, 0,
+                              lambda: _health_decision(self.cloud, self.remesh, shape, escaped))
         if new is not None and new.n:
             self.cloud.add(new)
             self.flying = np.concatenate([self.flying, np.zeros(new.n, dtype=bool)])
@@ -392,14 +391,14 @@ class Simulation:
     # -- diagnostics and output -----------------------------------------------------------
     def _diagnostics(self, shape, isolated, dt, result, retries) -> StepInfo:
         cloud = self.cloud
-        volume = peak = None
-        if shape is not None:
+        def measure():
             volume, nodal = _volumes(cloud, shape)
             in_mesh = (nodal > 0) & (cloud.kind == Kind.FLUID)
-            cloud.mass[in_mesh] = self._densities()[in_mesh] * nodal[in_mesh]
-            peak = _peak_over_neighbours(cloud, shape)
-        volume, peak = self.comm.bcast((volume, peak), root=0)
-        mass = self.comm.bcast(cloud.mass, root=0)
+            mass = cloud.mass.copy()
+            mass[in_mesh] = self._densities()[in_mesh] * nodal[in_mesh]
+            return volume, _peak_over_neighbours(cloud, shape), mass
+
+        volume, peak, mass = _run_on(self.comm, 0, measure)
         cloud.mass[:] = mass
         fluid = cloud.kind == Kind.FLUID
         g = np.asarray(self.fluid.gravity, dtype=float)
@@ -425,36 +424,44 @@ class Simulation:
     def _write_row(self, info: StepInfo) -> None:
         row = info.row()
         self.history.append(row)
-        if self._out is None or self.comm.rank != 0:
+        if self._out is None:
             return
-        new = not self._csv.exists()
-        with open(self._csv, "a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(row))
-            if new:
-                writer.writeheader()
-            writer.writerow(row)
+
+        def append():
+            new = not self._csv.exists()
+            with open(self._csv, "a", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=list(row))
+                if new:
+                    writer.writeheader()
+                writer.writerow(row)
+
+        _run_on(self.comm, 0, append, share_value=False)
 
     def _write_fields(self, info: StepInfo, shape) -> None:
         if self._out is None:
             return
         if self._vtk_every and info.step % self._vtk_every == 0:
-            self._series.write(self.t, self.cloud, None if shape is None else shape.cells)
-        if (self._png_every and info.step % self._png_every == 0 and self.cloud.gdim == 2
-                and self.comm.rank == 0):
-            io.plot_flow(self._out / f"{self._series.name}_{info.step:06d}.png", self.cloud,
-                         shape.cells, f"t = {self.t:.3f} s")
+            # Collective (the cells are gathered), then rank 0 writes: its error is
+            # everyone's.
+            written = _attempt(lambda: self._series.write(
+                self.t, self.cloud, None if shape is None else shape.cells))
+            _publish(self.comm, 0, written, share_value=False)
+        if self._png_every and info.step % self._png_every == 0 and self.cloud.gdim == 2:
+            plot = lambda: io.plot_flow(self._out / f"{self._series.name}_{info.step:06d}.png",
+                                        self.cloud, shape.cells, f"t = {self.t:.3f} s")
+            _run_on(self.comm, 0, plot, share_value=False)
 
     # -- checkpoints ------------------------------------------------------------------------
     def checkpoint(self, path) -> None:
         """Write the whole state (cloud, time, step, initial volume) atomically."""
-        if self.comm.rank != 0:
-            self.comm.barrier()
-            return
-        buffer = _io.BytesIO()
-        np.savez(buffer, t=self.t, step=self.step_count, volume0=self.volume0, dt_limit=self.dt_limit,
-                 **self.cloud.as_dict())
-        io.atomic_write(path, buffer.getvalue())
-        self.comm.barrier()
+        def write():
+            buffer = _io.BytesIO()
+            np.savez(buffer, t=self.t, step=self.step_count, volume0=self.volume0,
+                     dt_limit=self.dt_limit, **self.cloud.as_dict())
+            io.atomic_write(path, buffer.getvalue())
+
+        # Every rank returns once the file is complete, or raises if it could not be.
+        _run_on(self.comm, 0, write, share_value=False)
 
     def restore(self, path) -> None:
         """Continue from a checkpoint written by :meth:`checkpoint`."""
@@ -472,6 +479,53 @@ class Simulation:
 
 
 # -- helpers -------------------------------------------------------------------------------
+def _attempt(compute):
+    """``(compute(), None)``, or ``(None, the error it raised)``."""
+    try:
+        return compute(), None
+    except Exception as err:  # noqa: BLE001  handed to _publish, raised on every rank
+        return None, err
+
+
+def _run_on(comm, root: int, compute, share_value: bool = True):
+    """``compute()`` on ``root`` only; its value on every rank (or on ``root`` only, None
+    elsewhere), its error raised on every rank."""
+    return _publish(comm, root, _attempt(compute) if comm.rank == root else None, share_value)
+
+
+def _publish(comm, root: int, attempt, share_value: bool = True):
+    """The value of ``root``'s attempt on every rank (or on ``root`` only); its error on
+    every rank.
+
+    Work done on one rank must fail on all of them: an error raised on that rank alone
+    would leave the others waiting in the next collective for ever.
+    """
+    if not share_value:
+        value, error = attempt if comm.rank == root else (None, None)
+        failed = comm.bcast(None if error is None else f"{type(error).__name__}: {error}", root=root)
+        if failed is not None:
+            raise error if comm.rank == root else RuntimeError(f"on rank {root}: {failed}")
+        return value
+    value, error = comm.bcast(_picklable(attempt) if comm.rank == root else None, root=root)
+    if error is not None:
+        own = attempt[1] if comm.rank == root else None
+        raise own if own is not None else error
+    return value
+
+
+def _picklable(attempt):
+    value, error = attempt
+    if error is None:
+        return value, None
+    try:
+        import pickle
+
+        pickle.dumps(error)
+        return None, error
+    except Exception:  # noqa: BLE001  an error that cannot travel goes as its message
+        return None, RuntimeError(f"{type(error).__name__}: {error}")
+
+
 def _volumes(cloud: ParticleCloud, shape) -> tuple[float, np.ndarray]:
     """Mesh volume and each particle's share of it (a (d+1)-th of its cells)."""
     measure = circumradius_and_measure(cloud.x, shape.cells)[1]

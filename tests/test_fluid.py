@@ -301,3 +301,20 @@ def test_time_step_after_a_cut_grows_back_and_survives_a_restart(comm, shared_tm
     again = make()
     again.restore(path)
     assert again.dt_limit == sim.dt_limit
+
+
+@pytest.mark.parametrize("where", ["alpha_shape", "_escaped", "_nearest_distance"])
+def test_an_error_on_one_rank_is_raised_on_every_rank(comm, monkeypatch, where):
+    # Rank 0 alone triangulates and decides, the helper rank (1) finds the nearest
+    # distances and the escaped particles: if one fails alone, the other ranks must
+    # not wait for it in the next collective for ever.
+    import pfem_dolfinx.simulation as simulation
+
+    sim = _run(comm, _tank(0.04), 1)
+
+    def broken(*args, **kwargs):
+        raise ValueError(f"{where} failed here")
+
+    monkeypatch.setattr(simulation, where, broken)
+    with pytest.raises((ValueError, RuntimeError), match=f"{where} failed here"):
+        sim.step()
