@@ -9,7 +9,10 @@ One step of :class:`Simulation`:
    where water advances over a dry wall; see :mod:`pfem_dolfinx.volume`); then the
    dolfinx mesh of the fluid cells (all ranks);
 2. time step from Eq. (33), ``dt = courant * min_i h_i^min / |v_i|``, capped by
-   ``dt_max``;
+   ``dt_max`` and by ``inversion_margin`` times the time at which a cell would turn
+   inside out with its fluid nodes at their present velocities (the nearest
+   distances are found on rank 1 when there is one, while rank 0 works on its alpha
+   shape; an error on either is raised on every rank);
 3. the fractional step of Section 3.4; a step that does not converge is retried, first
    with the paper's lagged projection, then with half the time step, and logged (one
    whose cells turned inside out goes straight to half the time step); after a cut
@@ -32,6 +35,7 @@ from __future__ import annotations
 import csv
 import io as _io
 import math
+import pickle
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -518,8 +522,6 @@ def _picklable(attempt):
     if error is None:
         return value, None
     try:
-        import pickle
-
         pickle.dumps(error)
         return None, error
     except Exception:  # noqa: BLE001  an error that cannot travel goes as its message
