@@ -17,6 +17,12 @@ def _tank(h=0.04, width=0.4, depth=0.32, length=None, jitter=0.0):
     return ParticleCloud.concatenate([fluid, walls])
 
 
+def _column_collapse(h=0.025):
+    """A column against the left wall of a tank, h = 0.025: it collapses at once."""
+    return ParticleCloud.concatenate([geometry.box([h, h], [0.15, 0.3], h),
+                                      geometry.tank([0.5, 0.4], h, layers=2)])
+
+
 def _run(comm, cloud, steps, fluid=None, dt=5e-3, **kwargs):
     sim = Simulation(comm, cloud, fluid or FluidSettings(), RemeshSettings(),
                      TimeSettings(dt_max=dt, courant=1.0), **kwargs)
@@ -107,9 +113,7 @@ def _isolated(sim):
 def test_kept_operator_converges_to_the_same_solution(comm):
     # The operator only sets how fast the iterations go; the residual is assembled
     # where the nodes are. With a tight tolerance both runs land on the same state.
-    h = 0.025
-    cloud = ParticleCloud.concatenate([geometry.box([h, h], [0.15, 0.3], h),
-                                       geometry.tank([0.5, 0.4], h, layers=2)])
+    cloud = _column_collapse()
     runs = [_run(comm, cloud, 8, FluidSettings(reuse_operator=reuse, tolerance=1e-7), dt=4e-3)
             for reuse in (True, False)]
     kept, fresh = runs
@@ -120,9 +124,7 @@ def test_kept_operator_converges_to_the_same_solution(comm):
 
 
 def test_one_rank_and_all_ranks_agree(comm):
-    h = 0.025
-    cloud = ParticleCloud.concatenate([geometry.box([h, h], [0.15, 0.3], h),
-                                       geometry.tank([0.5, 0.4], h, layers=2)])
+    cloud = _column_collapse()
     here = _run(comm, cloud, 12, dt=4e-3)
     alone = _run(MPI.COMM_SELF, cloud, 12, dt=4e-3)
     for a, b in zip(here.history, alone.history):

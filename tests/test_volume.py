@@ -160,13 +160,17 @@ def test_dam_break_keeps_its_volume_with_recovery_and_not_without(comm):
     assert all(r["retries"] == 0 for r in sim.history)
 
 
+def _lattice_column_3d(h=0.02):
+    """An exact lattice column in a 3-D tank: flat tetrahedra and slivers galore."""
+    column = geometry.box([h, h, h], [0.1, 0.08, 0.2], h)
+    walls = geometry.tank([0.3, 0.08 + h, 0.25], h, layers=2)
+    return ParticleCloud.concatenate([column, walls])
+
+
 def test_3d_column_keeps_its_volume_with_recovery_and_not_without(comm):
     # An exact lattice column in 3-D: its free surface is full of slivers, which must
     # not stop the recovery (they did: the column drifted to -2 % with it on).
-    h = 0.02
-    column = geometry.box([h, h, h], [0.1, 0.08, 0.2], h)
-    walls = geometry.tank([0.3, 0.08 + h, 0.25], h, layers=2)
-    cloud = ParticleCloud.concatenate([column, walls])
+    cloud = _lattice_column_3d()
     drift = {}
     for recovery in (True, False):
         sim = Simulation(comm, cloud, FluidSettings(gravity=(0.0, 0.0, -9.81)),
@@ -215,10 +219,7 @@ def test_time_to_inversion_matches_a_brute_force_search(gdim):
 def test_predicted_inversion_spares_the_3d_column_its_retries(comm):
     # The exact lattice column of the test above: its slivers turn inside out within
     # Eq. (33)'s dt, and each such step was solved twice.
-    h = 0.02
-    column = geometry.box([h, h, h], [0.1, 0.08, 0.2], h)
-    walls = geometry.tank([0.3, 0.08 + h, 0.25], h, layers=2)
-    cloud = ParticleCloud.concatenate([column, walls])
+    cloud = _lattice_column_3d()
     attempts = {}
     for margin in (0.8, 0.0):
         sim = Simulation(comm, cloud, FluidSettings(gravity=(0.0, 0.0, -9.81)),
