@@ -121,7 +121,8 @@ class FluidSettings:
             iterations and retries, hence the contraction test. False assembles it
             every iteration.
         max_iterations: most fractional-step iterations in one step.
-        tolerance: relative change of v and p that ends the iterations.
+        tolerance: relative change of v that ends the iterations.
+        pressure_tolerance: relative change of p that ends them; None: ``tolerance``.
         petsc_options: options of the pressure solve, under ``petsc_prefix``. The
             default relative tolerance, 1e-6, is two orders below ``tolerance``: the
             solve gives an increment that the next iteration corrects anyway (1e-8
@@ -141,6 +142,7 @@ class FluidSettings:
     reuse_operator: bool = True
     max_iterations: int = 20
     tolerance: float = 1e-4
+    pressure_tolerance: float | None = 1e-3
     petsc_options: dict = field(default_factory=lambda: {
         "ksp_type": "cg", "pc_type": "bjacobi", "sub_pc_type": "icc",
         "ksp_rtol": 1e-6, "ksp_atol": 1e-14, "ksp_max_it": 1000})
@@ -168,6 +170,11 @@ class FluidSettings:
             raise ValueError(f"FluidSettings.max_iterations must be an integer >= 1, got {self.max_iterations!r}")
         if not (math.isfinite(self.tolerance) and 0 < self.tolerance < 1):
             raise ValueError(f"FluidSettings.tolerance must be in (0, 1), got {self.tolerance!r}")
+        if self.pressure_tolerance is not None and not (
+                isinstance(self.pressure_tolerance, (int, float))
+                and math.isfinite(self.pressure_tolerance) and 0 < self.pressure_tolerance < 1):
+            raise ValueError(f"FluidSettings.pressure_tolerance must be in (0, 1) or None, got "
+                             f"{self.pressure_tolerance!r}")
 
     @property
     def gdim(self) -> int:
@@ -395,7 +402,7 @@ class FractionalStep:
                 # Step 5: x^{j+1} = x^n + v^{j+1} dt, fluid nodes only.
                 v_nodes = v_new.reshape(-1, step.bs)[step.node_of_dof]
                 fem.mesh.geometry.x[:, :step.bs] = x_start + dt * np.where(node_fixed, 0.0, v_nodes)
-                if dv_rel < s.tolerance and dp_rel < s.tolerance:
+                if dv_rel < s.tolerance and dp_rel < (s.pressure_tolerance or s.tolerance):
                     converged = True
                     break
             if _has_inverted_cells(fem.mesh, step.orientation):

@@ -78,13 +78,12 @@ class RemeshSettings:
             they glue the free surface to the dry wall above it).
         remove_distance: a fluid particle closer than ``remove_distance * h`` to another
             fluid particle is merged into it (near-coincident particles ruin the
-            conditioning).
+            conditioning). None: 0.5 in 2-D, 0.2 in 3-D (see :meth:`cloud_health`).
         wall_distance: a fluid particle closer than ``wall_distance * h`` to a wall or
-            body particle is removed (dam break a/38: 0.5 gave 2.9 % volume drift
-            against 4.0 %, but a front error of 14.6 % against 14.1 %).
+            body particle is removed. None: 0.5 in 2-D, 0.2 in 3-D.
         insert_factor: a particle is inserted at the centroid of an all-fluid cell whose
             measure exceeds ``insert_factor`` times that of the regular simplex of edge
-            h (0 disables insertion).
+            h (0 disables insertion). None: 2 in 2-D, 3 in 3-D.
         volume_recovery: before every solve, move the fluid free-surface particles
             along their normals so that the mesh measure is the initial fluid volume
             minus the flying particles' (:mod:`pfem_dolfinx.volume`). The alpha shape
@@ -102,9 +101,9 @@ class RemeshSettings:
     min_measure: float | None = None
     backend: str = "qhull"
     keep_dry_wall_cells: bool = False
-    remove_distance: float = 0.2
-    wall_distance: float = 0.2
-    insert_factor: float = 3.0
+    remove_distance: float | None = None
+    wall_distance: float | None = None
+    insert_factor: float | None = None
     volume_recovery: bool = True
     volume_recovery_offset: float = 0.1
 
@@ -113,6 +112,25 @@ class RemeshSettings:
         if self.min_measure is not None:
             return float(self.min_measure)
         return 1e-6 if gdim == 2 else 1e-3
+
+    def cloud_health(self, gdim: int) -> tuple[float, float, float]:
+        """``(remove_distance, wall_distance, insert_factor)`` for a cloud of dimension
+        ``gdim``, the defaults where they are None.
+
+        The time step of Eq. (33) is set by the closest pair of nodes, and after every
+        step the closest pair sits just above the removal distance: with 0.2 the dam
+        break (a/38) ran at dt = 0.22 h / |v| while the median nearest distance was
+        0.7 h, 580 steps to t = 0.3 s. Merging below 0.5 h doubles dt (275 steps,
+        3.2 instead of 3.7 iterations a step, front and volume drift unchanged:
+        10.4 % and 0.06 %), and inserting in cells above twice the regular measure
+        instead of three times keeps the particle count (2,888 at the start, 2,887 at
+        t = 0.4 s; 2,576 with 3). For comparison, PFEM3D's dam break removes below
+        0.7 h. In 3-D, 0.5 doubled the lattice column's largest drift (2.2 % against
+        1.1 % over 30 steps), so 3-D keeps 0.2, 0.2 and 3 until it is measured better.
+        """
+        defaults = (0.5, 0.5, 2.0) if gdim == 2 else (0.2, 0.2, 3.0)
+        given = (self.remove_distance, self.wall_distance, self.insert_factor)
+        return tuple(float(d if v is None else v) for v, d in zip(given, defaults))
 
     def __post_init__(self):
         if not (isinstance(self.alpha, (int, float)) and math.isfinite(self.alpha) and self.alpha > 0):
@@ -130,14 +148,15 @@ class RemeshSettings:
             raise ValueError(
                 f"RemeshSettings.min_measure must be in [0, 0.1), got {self.min_measure!r}"
             )
-        if not (math.isfinite(self.remove_distance) and 0 <= self.remove_distance < 0.9):
-            raise ValueError(f"RemeshSettings.remove_distance must be in [0, 0.9), got "
-                             f"{self.remove_distance!r}")
-        if not (math.isfinite(self.wall_distance) and 0 <= self.wall_distance < 0.9):
-            raise ValueError(f"RemeshSettings.wall_distance must be in [0, 0.9), got "
-                             f"{self.wall_distance!r}")
-        if not (math.isfinite(self.insert_factor) and (self.insert_factor == 0 or self.insert_factor > 1.5)):
-            raise ValueError(f"RemeshSettings.insert_factor must be 0 (off) or above 1.5, got "
+        for name in ("remove_distance", "wall_distance"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value)
+                                          and 0 <= value < 0.9):
+                raise ValueError(f"RemeshSettings.{name} must be in [0, 0.9) or None, got {value!r}")
+        if self.insert_factor is not None and not (
+                isinstance(self.insert_factor, (int, float)) and math.isfinite(self.insert_factor)
+                and (self.insert_factor == 0 or self.insert_factor > 1.5)):
+            raise ValueError(f"RemeshSettings.insert_factor must be 0 (off), above 1.5 or None, got "
                              f"{self.insert_factor!r}")
         if not isinstance(self.volume_recovery, bool):
             raise ValueError(f"RemeshSettings.volume_recovery must be True or False, got "

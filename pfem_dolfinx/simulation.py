@@ -629,13 +629,14 @@ def _health_decision(cloud: ParticleCloud, settings: RemeshSettings, shape, esca
     """
     fluid = np.flatnonzero(cloud.kind == Kind.FLUID)
     remove = set(np.flatnonzero(escaped).tolist())
+    remove_distance, wall_distance, insert_factor = settings.cloud_health(cloud.gdim)
     tree = scipy.spatial.cKDTree(cloud.x)
-    factor = max(settings.remove_distance, settings.wall_distance)
+    factor = max(remove_distance, wall_distance)
     for i, j in tree.query_pairs(factor * cloud.h.max(), output_type="ndarray"):
         fi, fj = cloud.kind[i] == Kind.FLUID, cloud.kind[j] == Kind.FLUID
         if not (fi or fj):
             continue
-        limit = (settings.remove_distance if fi and fj else settings.wall_distance)
+        limit = remove_distance if fi and fj else wall_distance
         if np.linalg.norm(cloud.x[i] - cloud.x[j]) >= limit * min(cloud.h[i], cloud.h[j]):
             continue
         if fi and fj and i not in remove and j not in remove:
@@ -644,12 +645,12 @@ def _health_decision(cloud: ParticleCloud, settings: RemeshSettings, shape, esca
             remove.add(i if fi else j)       # fluid too close to a wall goes
     remove = np.array(sorted(remove), dtype=np.int64)
     new = None
-    if shape is not None and settings.insert_factor > 0 and fluid.size:
-        new = _insertions(cloud, shape, settings)
+    if shape is not None and insert_factor > 0 and fluid.size:
+        new = _insertions(cloud, shape, insert_factor)
     return remove, new
 
 
-def _insertions(cloud: ParticleCloud, shape, settings: RemeshSettings):
+def _insertions(cloud: ParticleCloud, shape, insert_factor: float):
     """A particle at the centroid of every all-fluid cell grown past the threshold."""
     cells = shape.cells
     if cells.size == 0 or cells.max() >= cloud.n:
@@ -659,7 +660,7 @@ def _insertions(cloud: ParticleCloud, shape, settings: RemeshSettings):
     h = cloud.h[cells].mean(axis=1)
     regular = (math.sqrt(3) / 4 * h**2) if gdim == 2 else (h**3 / (6 * math.sqrt(2)))
     measure = circumradius_and_measure(cloud.x, cells)[1]
-    big = np.flatnonzero(all_fluid & (measure > settings.insert_factor * regular))
+    big = np.flatnonzero(all_fluid & (measure > insert_factor * regular))
     if big.size == 0:
         return None
     nodes = cells[big]

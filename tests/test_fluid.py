@@ -114,7 +114,8 @@ def test_kept_operator_converges_to_the_same_solution(comm):
     # The operator only sets how fast the iterations go; the residual is assembled
     # where the nodes are. With a tight tolerance both runs land on the same state.
     cloud = _column_collapse()
-    runs = [_run(comm, cloud, 8, FluidSettings(reuse_operator=reuse, tolerance=1e-7), dt=4e-3)
+    runs = [_run(comm, cloud, 8, FluidSettings(reuse_operator=reuse, tolerance=1e-7,
+                                                 pressure_tolerance=1e-7), dt=4e-3)
             for reuse in (True, False)]
     kept, fresh = runs
     assert np.abs(kept.cloud.x - fresh.cloud.x).max() < 1e-9
@@ -166,6 +167,8 @@ def test_checkpoint_is_complete_or_absent(comm, shared_tmp):
     (dict(pressure_operator="exact"), "pressure_operator must be one of"),
     (dict(max_iterations=0), "max_iterations must be an integer"),
     (dict(tolerance=2.0), "tolerance must be in"),
+    (dict(pressure_tolerance=0.0), "pressure_tolerance must be in"),
+    (dict(pressure_tolerance=float("nan")), "pressure_tolerance must be in"),
     (dict(projection="none"), "projection must be"),
     (dict(pressure_operator="laplacian"), "projection='implicit' needs"),
 ])
@@ -197,6 +200,29 @@ def test_bad_time_settings_name_the_problem(kwargs, message):
 def test_bad_cloud_health_settings_name_the_problem(kwargs, message):
     with pytest.raises(ValueError, match=message):
         RemeshSettings(**kwargs)
+
+
+def test_cloud_health_defaults_depend_on_the_dimension_and_given_values_win():
+    assert RemeshSettings().cloud_health(2) == (0.5, 0.5, 2.0)
+    assert RemeshSettings().cloud_health(3) == (0.2, 0.2, 3.0)
+    given = RemeshSettings(remove_distance=0.3, insert_factor=0)
+    assert given.cloud_health(2) == (0.3, 0.5, 0.0)
+    assert given.cloud_health(3) == (0.3, 0.2, 0.0)
+
+
+def test_a_pair_closer_than_the_remove_distance_is_merged():
+    # Two fluid particles 0.4 h apart in a lattice of spacing h: merged with the 2-D
+    # default (0.5 h), kept with 0.2 h.
+    from pfem_dolfinx.simulation import _health_decision
+
+    h = 0.1
+    cloud = ParticleCloud.concatenate([geometry.box([0.0, 0.0], [0.5, 0.5], h),
+                                       ParticleCloud([[0.24, 0.2]], h)])
+    escaped = np.zeros(cloud.n, bool)
+    removed = _health_decision(cloud, RemeshSettings(), None, escaped)[0]
+    assert removed.tolist() == [cloud.n - 1]
+    kept = _health_decision(cloud, RemeshSettings(remove_distance=0.2), None, escaped)[0]
+    assert kept.size == 0
 
 
 def test_no_fluid_is_a_clear_error(comm):

@@ -208,11 +208,11 @@ def test_inserted_particles_take_the_material_of_their_cell():
     class Shape:
         cells = np.array([[0, 1, 2]])
 
-    new = _insertions(cloud, Shape(), RemeshSettings())
+    new = _insertions(cloud, Shape(), RemeshSettings().cloud_health(2)[2])
     assert new.n == 1 and new.material[0] == 2       # two nodes of 2 against one of 0
     cloud.material[:3] = [4, 1, 3]                   # a tie: the node nearest the centroid
     cloud.x[1] = [0.3, 0.3]
-    new = _insertions(cloud, Shape(), RemeshSettings())
+    new = _insertions(cloud, Shape(), RemeshSettings().cloud_health(2)[2])
     assert new.material[0] == 1
 
 
