@@ -122,7 +122,8 @@ class FluidSettings:
             every iteration.
         max_iterations: most fractional-step iterations in one step.
         tolerance: relative change of v that ends the iterations.
-        pressure_tolerance: relative change of p that ends them; None: ``tolerance``.
+        pressure_tolerance: relative change of p that ends them. None: 1e-3 in 2-D,
+            ``tolerance`` in 3-D (:meth:`pressure_stop`).
         petsc_options: options of the pressure solve, under ``petsc_prefix``. The
             default relative tolerance, 1e-6, is two orders below ``tolerance``: the
             solve gives an increment that the next iteration corrects anyway (1e-8
@@ -142,7 +143,7 @@ class FluidSettings:
     reuse_operator: bool = True
     max_iterations: int = 20
     tolerance: float = 1e-4
-    pressure_tolerance: float | None = 1e-3
+    pressure_tolerance: float | None = None
     petsc_options: dict = field(default_factory=lambda: {
         "ksp_type": "cg", "pc_type": "bjacobi", "sub_pc_type": "icc",
         "ksp_rtol": 1e-6, "ksp_atol": 1e-14, "ksp_max_it": 1000})
@@ -175,6 +176,19 @@ class FluidSettings:
                 and math.isfinite(self.pressure_tolerance) and 0 < self.pressure_tolerance < 1):
             raise ValueError(f"FluidSettings.pressure_tolerance must be in (0, 1) or None, got "
                              f"{self.pressure_tolerance!r}")
+
+    def pressure_stop(self) -> float:
+        """The pressure tolerance in use: ``pressure_tolerance``, or its default.
+
+        The pressure iterates contract by about 0.05 an iteration (dam break, a/38), so
+        stopping at a change of 1e-3 leaves an error near 5e-5: 3.1 iterations a step
+        instead of 3.7, with the same front and volume. In 3-D the column's largest
+        drift was 4.3 % with it against 3.3 %, with 8 failed attempts against 5, for
+        5 % less time (one run each), so 3-D keeps ``tolerance``.
+        """
+        if self.pressure_tolerance is not None:
+            return float(self.pressure_tolerance)
+        return 1e-3 if self.gdim == 2 else self.tolerance
 
     @property
     def gdim(self) -> int:
@@ -402,7 +416,7 @@ class FractionalStep:
                 # Step 5: x^{j+1} = x^n + v^{j+1} dt, fluid nodes only.
                 v_nodes = v_new.reshape(-1, step.bs)[step.node_of_dof]
                 fem.mesh.geometry.x[:, :step.bs] = x_start + dt * np.where(node_fixed, 0.0, v_nodes)
-                if dv_rel < s.tolerance and dp_rel < (s.pressure_tolerance or s.tolerance):
+                if dv_rel < s.tolerance and dp_rel < s.pressure_stop():
                     converged = True
                     break
             if _has_inverted_cells(fem.mesh, step.orientation):

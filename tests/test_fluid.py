@@ -169,6 +169,7 @@ def test_checkpoint_is_complete_or_absent(comm, shared_tmp):
     (dict(tolerance=2.0), "tolerance must be in"),
     (dict(pressure_tolerance=0.0), "pressure_tolerance must be in"),
     (dict(pressure_tolerance=float("nan")), "pressure_tolerance must be in"),
+    (dict(pressure_tolerance=1.0), "pressure_tolerance must be in"),
     (dict(projection="none"), "projection must be"),
     (dict(pressure_operator="laplacian"), "projection='implicit' needs"),
 ])
@@ -200,6 +201,12 @@ def test_bad_time_settings_name_the_problem(kwargs, message):
 def test_bad_cloud_health_settings_name_the_problem(kwargs, message):
     with pytest.raises(ValueError, match=message):
         RemeshSettings(**kwargs)
+
+
+def test_pressure_tolerance_defaults_depend_on_the_dimension_and_a_given_one_wins():
+    assert FluidSettings().pressure_stop() == 1e-3
+    assert FluidSettings(gravity=(0.0, 0.0, -G), tolerance=2e-4).pressure_stop() == 2e-4
+    assert FluidSettings(pressure_tolerance=5e-5).pressure_stop() == 5e-5
 
 
 def test_cloud_health_defaults_depend_on_the_dimension_and_given_values_win():
