@@ -92,8 +92,8 @@ class RemeshSettings:
             falls towards one (the last gap is bridged in one step): +4 % in the dam
             break at a/38 without it. A no-op when the volume is right.
         volume_recovery_offset: the largest move of a particle per step in the
-            recovery, as a fraction of its h, so a large event is given back over
-            several steps instead of inverting cells.
+            recovery, as a fraction of its h, in (0, 1]. None: 1 in 2-D, 0.1 in 3-D
+            (:meth:`recovery_offset`).
     """
 
     alpha: float = 1.4
@@ -105,13 +105,31 @@ class RemeshSettings:
     wall_distance: float | None = None
     insert_factor: float | None = None
     volume_recovery: bool = True
-    volume_recovery_offset: float = 0.1
+    volume_recovery_offset: float | None = None
 
     def flat_measure(self, gdim: int) -> float:
         """``min_measure`` for cells of dimension ``gdim`` (its default if None)."""
         if self.min_measure is not None:
             return float(self.min_measure)
         return 1e-6 if gdim == 2 else 1e-3
+
+    def recovery_offset(self, gdim: int) -> float:
+        """``volume_recovery_offset`` for a cloud of dimension ``gdim`` (its default if None).
+
+        When water falls onto a wall, the alpha shape bridges the last gap of about
+        2.7 h in one step (falling square, h = 0.01 m: +5.3 % of the volume). With 0.1 h
+        a step the recovery gave it back over 6 ms and the drift peaked at 4.7 %; with
+        1 h it goes in the step it came (largest drift 0.09 % over the run, no step
+        retried; 5.1 % and 0.48 % at h = 0.05 and 0.025 m). The dam break never needs
+        more than 0.1 h and is the same to the last digit. The impact step then takes
+        a shorter dt, so its peak pressure is higher for the same impulse (1.6 MPa over
+        0.28 ms against 0.28 MPa over 1.7 ms). Particles whose move would invert or
+        squeeze a cell stay where they are, whatever the cap. In 3-D 1 h let the
+        column drift to 10 % (3-4 % with 0.1), so 3-D keeps 0.1.
+        """
+        if self.volume_recovery_offset is not None:
+            return float(self.volume_recovery_offset)
+        return 1.0 if gdim == 2 else 0.1
 
     def cloud_health(self, gdim: int) -> tuple[float, float, float]:
         """``(remove_distance, wall_distance, insert_factor)`` for a cloud of dimension
@@ -161,9 +179,10 @@ class RemeshSettings:
         if not isinstance(self.volume_recovery, bool):
             raise ValueError(f"RemeshSettings.volume_recovery must be True or False, got "
                              f"{self.volume_recovery!r}")
-        if not (isinstance(self.volume_recovery_offset, (int, float))
-                and 0 < self.volume_recovery_offset <= 0.5):
-            raise ValueError(f"RemeshSettings.volume_recovery_offset must be in (0, 0.5], got "
+        if self.volume_recovery_offset is not None and not (
+                isinstance(self.volume_recovery_offset, (int, float))
+                and 0 < self.volume_recovery_offset <= 1.0):
+            raise ValueError(f"RemeshSettings.volume_recovery_offset must be in (0, 1] or None, got "
                              f"{self.volume_recovery_offset!r}")
         if self.backend not in _BACKENDS:
             raise ValueError(f"RemeshSettings.backend must be one of {_BACKENDS}, got {self.backend!r}")

@@ -5,7 +5,7 @@ One step of :class:`Simulation`:
 1. alpha shape of the cloud (rank 0); volume recovery (rank 0, the positions
    broadcast): the fluid free-surface particles move along their normals so that the
    mesh measure is the initial volume minus the flying particles', at most
-   ``volume_recovery_offset * h`` per step (the alpha shape makes volume from nothing
+   ``recovery_offset(gdim) * h`` per step (the alpha shape makes volume from nothing
    where water advances over a dry wall; see :mod:`pfem_dolfinx.volume`); then the
    dolfinx mesh of the fluid cells (all ranks);
 2. time step from Eq. (33), ``dt = courant * min_i h_i^min / |v_i|``, capped by
@@ -372,7 +372,7 @@ class Simulation:
         def decide():
             target = self.volume0 - self._flying_volume(shape.isolated)
             x, recovery = recover_volume(self.cloud, shape, target,
-                                         self.remesh.volume_recovery_offset)
+                                         self.remesh.recovery_offset(self.cloud.gdim))
             moved = np.flatnonzero((x != self.cloud.x).any(axis=1))
             return moved, x[moved], recovery.moved
 

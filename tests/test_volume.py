@@ -95,6 +95,22 @@ def test_recover_volume_respects_the_offset_cap():
     assert 0.5 * 0.1 * 0.05 * 0.6 < before - _measure(x, shape.cells) < 0.1 * 0.05 * 1.5
 
 
+def test_the_2d_default_offset_gives_a_bridged_gap_back_in_one_step():
+    # 5 % of the pool is 0.4 h of its free surface: what the alpha shape adds when
+    # water lands on a wall. The 2-D default cap takes it back at once, 3-D's does not.
+    cloud = _pool()
+    shape = alpha_shape(cloud, RemeshSettings())
+    before = _measure(cloud.x, shape.cells)
+    settings = RemeshSettings()
+    assert (settings.recovery_offset(2), settings.recovery_offset(3)) == (1.0, 0.1)
+    x, recovery = recover_volume(cloud, shape, 0.95 * before, max_offset=settings.recovery_offset(2))
+    assert _measure(x, shape.cells) == pytest.approx(0.95 * before, rel=1e-6)
+    assert not recovery.capped
+    assert (np.sign(signed_measure(x, shape.cells)) == np.sign(signed_measure(cloud.x, shape.cells))).all()
+    _, capped = recover_volume(cloud, shape, 0.95 * before, max_offset=settings.recovery_offset(3))
+    assert capped.capped
+
+
 @pytest.mark.parametrize("error", [0.0, 1.4])
 def test_recover_volume_is_a_no_op_within_the_dead_band(error):
     # 1.4 h^2: what a lattice's cocircular corners flip in and out (water at rest).
@@ -127,6 +143,8 @@ def test_particles_not_in_the_mesh_never_move():
 def test_bad_volume_recovery_settings_name_the_problem():
     with pytest.raises(ValueError, match="volume_recovery_offset"):
         RemeshSettings(volume_recovery_offset=0.0)
+    with pytest.raises(ValueError, match="volume_recovery_offset"):
+        RemeshSettings(volume_recovery_offset=1.5)
     with pytest.raises(ValueError, match="volume_recovery must be"):
         RemeshSettings(volume_recovery="yes")
 
