@@ -113,6 +113,42 @@ def test_triangle_backend_gives_the_same_triangles():
     assert facet_a <= set(b[nb[0, 0]]) or nb[0, 0] < 0
 
 
+def _shallow_tank(gdim, h):
+    """A shallow jittered pool in a tall tank: most wall particles are dry and far."""
+    if gdim == 2:
+        water = geometry.box([h, h], [0.6, 0.15], h, jitter=0.2, seed=3)
+        walls = geometry.tank([0.6 + h, 1.0], h, layers=2)
+    else:
+        water = geometry.box([h, h, h], [0.3, 0.2, 0.1], h, jitter=0.2, seed=3)
+        walls = geometry.tank([0.3 + h, 0.2 + h, 0.6], h, layers=2)
+    drop = ParticleCloud([[0.2, 0.5] if gdim == 2 else [0.15, 0.12, 0.4]], h)   # flying
+    cloud = ParticleCloud.concatenate([water, walls, drop])
+    # Off the lattice, so that no cocircular tie is broken differently by the two
+    # triangulations (they are then unique).
+    cloud.x += 1e-3 * h * np.random.default_rng(1).standard_normal(cloud.x.shape)
+    return cloud
+
+
+@pytest.mark.parametrize("gdim, h", [(2, 0.02), (3, 0.04)])
+def test_dry_walls_left_out_of_the_triangulation_change_nothing(gdim, h):
+    from pfem_dolfinx.mesher import _possible_nodes, delaunay
+
+    cloud = _shallow_tank(gdim, h)
+    settings = RemeshSettings(backend="qhull", min_measure=None if gdim == 2 else 1e-3)
+    used = _possible_nodes(cloud, settings)
+    assert used is not None and used.size < 0.8 * cloud.n       # most dry walls are out
+    assert set(np.flatnonzero(cloud.kind != Kind.WALL)) <= set(used.tolist())
+    up = np.eye(gdim)[-1]
+    reduced = alpha_shape(cloud, settings, up)
+    full = filter_simplices(cloud, *delaunay(cloud.x, "qhull"), settings, up)
+    rows = lambda s: set(map(tuple, np.sort(s, axis=1).tolist()))
+    assert rows(reduced.cells) == rows(full.cells)
+    assert rows(reduced.boundary_facets) == rows(full.boundary_facets)
+    for name in ("free_surface", "isolated", "atmospheric"):
+        assert np.array_equal(np.sort(getattr(reduced, name)), np.sort(getattr(full, name)))
+    assert cloud.n - 1 in reduced.isolated
+
+
 @pytest.mark.parametrize("x, message", [
     (np.array([[0.0, 0.0], [1.0, 0.0]]), "at least 3"),
     (np.array([[0.0, 0.0, 0.0], [1, 0, 0], [0, 1, 0]]), "at least 4"),
