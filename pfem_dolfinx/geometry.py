@@ -99,13 +99,15 @@ def polygon(vertices, h, kind=Kind.FLUID, body=-1, material=0) -> ParticleCloud:
     return ParticleCloud(np.vstack([edge, inner]), h, kind=kind, body=body, material=material)
 
 
-def _polyline_normals(vertices: np.ndarray, h: float):
+def _polyline_normals(vertices: np.ndarray, h: float, closed: bool = False):
     """Unit normals on the left of travel at the points of :func:`_polyline_points`.
 
     Returns ``(normal, corner)``: an interior vertex where the direction changes is a
-    corner, with the normalised average of its two segments' normals.
+    corner, with the normalised average of its two segments' normals (every vertex of a
+    closed polyline is interior).
     """
-    step = np.diff(vertices, axis=0)
+    ends = np.vstack([vertices, vertices[:1]]) if closed else vertices
+    step = np.diff(ends, axis=0)
     length = np.linalg.norm(step, axis=1)
     if (length == 0).any():
         raise ValueError(f"wall segment {int(np.argmin(length))} has zero length "
@@ -114,9 +116,14 @@ def _polyline_normals(vertices: np.ndarray, h: float):
     left = np.column_stack([-tangent[:, 1], tangent[:, 0]])
     # Same point counts as _polyline_points, so the arrays line up point for point.
     counts = np.maximum(np.round(length / h).astype(int), 1)
-    normal = np.vstack([np.repeat(left, counts, axis=0), left[-1:]])
+    normal = np.repeat(left, counts, axis=0)
+    if not closed:
+        normal = np.vstack([normal, left[-1:]])
     corner = np.zeros(len(normal), dtype=bool)
-    for s, start in enumerate(np.cumsum(counts)[:-1], start=1):
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    for s, start in enumerate(starts):
+        if s == 0 and not closed:
+            continue
         average = left[s - 1] + left[s]
         size = np.linalg.norm(average)
         if size < 1e-12:
@@ -126,7 +133,8 @@ def _polyline_normals(vertices: np.ndarray, h: float):
     return normal, corner
 
 
-def wall(points, h, layers=1, body=0, kind=Kind.WALL, slip=False) -> ParticleCloud:
+def wall(points, h, layers=1, body=0, kind=Kind.WALL, slip=False,
+         closed=False) -> ParticleCloud:
     """Fixed particles along a 2-D polyline, ``layers`` deep, with their wall normals.
 
     The fluid side is the left of the direction of travel: walk a tank's walls with the
@@ -140,6 +148,10 @@ def wall(points, h, layers=1, body=0, kind=Kind.WALL, slip=False) -> ParticleClo
         body, kind: the wall's id and kind.
         slip: mark the particles slip (only the normal velocity prescribed), except at
             corners, which have no single slip direction.
+        closed: the polyline goes on from its last point back to its first: an obstacle
+            standing in the fluid (walk it clockwise, so that the fluid is outside).
+            Give each vertex once. Its layers lie inside, so it must be at least
+            ``2 * layers * h`` across, or they meet.
 
     Every particle's ``normal`` is the unit normal on the fluid side, the same for every
     layer; a corner particle (all layers) gets the normalised average of its two
@@ -147,10 +159,15 @@ def wall(points, h, layers=1, body=0, kind=Kind.WALL, slip=False) -> ParticleClo
     """
     h = _spacing_check(h)
     points = np.asarray(points, dtype=float)
-    if points.ndim != 2 or points.shape[1] != 2 or len(points) < 2:
-        raise ValueError("wall needs at least 2 points as an (n, 2) array")
+    if points.ndim != 2 or points.shape[1] != 2 or len(points) < (3 if closed else 2):
+        raise ValueError(f"a {'closed ' if closed else ''}wall needs at least "
+                         f"{3 if closed else 2} points as an (n, 2) array")
+    if closed and np.allclose(points[0], points[-1]):
+        raise ValueError("a closed wall gives each vertex once: its last point repeats the first")
     if int(layers) < 1:
         raise ValueError(f"wall needs at least one layer, got {layers}")
+    if closed:
+        return _closed_wall(points, h, int(layers), body, kind, bool(slip))
     line = _polyline_points(points, h, closed=False)
     normal, corner = _polyline_normals(points, h)
     # The layers are offset along the central-difference direction (at a corner it
@@ -162,6 +179,36 @@ def wall(points, h, layers=1, body=0, kind=Kind.WALL, slip=False) -> ParticleClo
     x = np.vstack([line + k * h * right for k in range(layers)])
     return ParticleCloud(x, h, kind=kind, body=body, normal=np.tile(normal, (layers, 1)),
                          slip=np.tile(bool(slip) & ~corner, layers))
+
+
+def _closed_wall(points, h, layers, body, kind, slip) -> ParticleCloud:
+    """:func:`wall` of a closed polyline: each layer is the polyline moved k h inwards
+    (to the right) and laid out again at spacing h, because the inner layers are
+    shorter and offsetting the first layer's particles would stack them at the corners."""
+    clouds = []
+    for k in range(layers):
+        vertices = _inset(points, k * h)
+        normal, corner = _polyline_normals(vertices, h, closed=True)
+        clouds.append(ParticleCloud(_polyline_points(vertices, h, closed=True), h, kind=kind,
+                                    body=body, normal=normal, slip=slip & ~corner))
+    return ParticleCloud.concatenate(clouds)
+
+
+def _inset(vertices: np.ndarray, depth: float) -> np.ndarray:
+    """A closed polyline with every segment moved ``depth`` to its right (mitred corners)."""
+    if depth == 0:
+        return vertices
+    tangent = np.roll(vertices, -1, axis=0) - vertices
+    tangent /= np.linalg.norm(tangent, axis=1)[:, None]
+    right = np.column_stack([tangent[:, 1], -tangent[:, 0]])
+    before = np.roll(right, 1, axis=0)               # the segment that ends at the vertex
+    miter = (before + right) / (1.0 + np.einsum("ij,ij->i", before, right))[:, None]
+    inset = vertices + depth * miter
+    moved = np.roll(inset, -1, axis=0) - inset
+    if (np.einsum("ij,ij->i", moved, tangent) <= 0).any():    # a segment turned round
+        raise ValueError(f"the closed wall is too thin for its layers: a layer {depth:g} inside "
+                         "it has no room (make it at least 2 * layers * h across)")
+    return inset
 
 
 def tank(size, h, layers=1, body=0, slip=False) -> ParticleCloud:

@@ -353,3 +353,22 @@ def test_an_error_on_one_rank_is_raised_on_every_rank(comm, monkeypatch, where):
     monkeypatch.setattr(simulation, where, broken)
     with pytest.raises((ValueError, RuntimeError), match=f"{where} failed here"):
         sim.step()
+
+
+def test_water_flows_around_an_obstacle_and_never_into_it(comm):
+    # A column collapses onto a block standing 3 h above the floor (a closed wall):
+    # the water splashes up its front and runs under it, and none gets inside.
+    h = 0.02
+    block = geometry.wall([[0.3, 0.06], [0.3, 0.14], [0.38, 0.14], [0.38, 0.06]], h,
+                          layers=2, closed=True, body=1)
+    cloud = ParticleCloud.concatenate([geometry.box([h, h], [0.16, 0.3], h),
+                                       geometry.tank([0.6, 0.4], h, layers=2), block])
+    sim = Simulation(comm, cloud, FluidSettings(), RemeshSettings(), TimeSettings(dt_max=5e-3))
+    sim.run(0.35, progress_every=0)
+    assert all(r["escaped"] == 0 and r["retries"] == 0 for r in sim.history)
+    fluid = sim.cloud.x[sim.cloud.kind == Kind.FLUID]
+    in_block = ((fluid > [0.3, 0.06]) & (fluid < [0.38, 0.14])).all(axis=1)
+    assert not in_block.any()
+    assert (fluid[:, 0] > 0.4).sum() >= 2                   # some ran under it
+    assert fluid[:, 1].max() > 0.2                          # and some splashed up its front
+    assert max(abs(r["total_volume"] / sim.volume0 - 1) for r in sim.history) < 0.03

@@ -133,3 +133,35 @@ def test_gmsh_nodes_become_particles():
 def test_bad_spacing_names_the_problem(h):
     with pytest.raises(ValueError, match="spacing h must be positive"):
         geometry.box([0, 0], [1, 1], h)
+
+
+# -- closed walls (obstacles) ---------------------------------------------------------------
+_BLOCK = [[0.4, 0.1], [0.4, 0.3], [0.6, 0.3], [0.6, 0.1]]     # clockwise: fluid outside
+
+
+@pytest.mark.parametrize("layers", [1, 2, 3])
+def test_closed_wall_is_an_obstacle_with_outward_normals(layers):
+    h = 0.02
+    block = geometry.wall(_BLOCK, h, layers=layers, closed=True, slip=True)
+    # Each layer is the block moved k h inwards: 8 h shorter round than the one before.
+    assert block.n == sum(int(round((0.8 - 8 * k * h) / h)) for k in range(layers))
+    spacing, _ = scipy.spatial.cKDTree(block.x).query(block.x, k=2)
+    assert spacing[:, 1].min() > 0.99 * h
+    assert np.allclose(np.linalg.norm(block.normal, axis=1), 1.0)
+    outward = np.einsum("ij,ij->i", block.x - [0.5, 0.2], block.normal)
+    assert (outward > 0).all()
+    inside = (block.x > [0.4 - 1e-12, 0.1 - 1e-12]).all(axis=1) & (block.x < [0.6 + 1e-12, 0.3 + 1e-12]).all(axis=1)
+    assert inside.all()                                   # the layers lie inside
+    corners = np.isclose(np.abs(block.normal).min(axis=1), np.sqrt(0.5))
+    assert corners.sum() == 4 * layers
+    assert not block.slip[corners].any() and block.slip[~corners].all()
+
+
+@pytest.mark.parametrize("points, layers, message", [
+    (_BLOCK + [_BLOCK[0]], 1, "each vertex once"),
+    (_BLOCK[:2], 1, "at least 3 points"),
+    ([[0.4, 0.1], [0.4, 0.14], [0.6, 0.14], [0.6, 0.1]], 3, "too thin"),
+])
+def test_bad_closed_walls_name_the_problem(points, layers, message):
+    with pytest.raises(ValueError, match=message):
+        geometry.wall(points, 0.02, layers=layers, closed=True)

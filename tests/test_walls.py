@@ -100,3 +100,13 @@ def test_slip_normals_are_the_flagged_face_particles():
     assert cloud.normal[indices].any()
     empty, none = slip_normals(geometry.tank([1.0, 0.8], H))
     assert empty.size == 0 and none.shape == (0, 2)
+
+
+def test_fluid_inside_an_obstacle_is_behind_its_wall():
+    block = geometry.wall([[0.3, 0.2], [0.3, 0.6], [0.7, 0.6], [0.7, 0.2]], H, layers=2,
+                          closed=True)
+    floor = geometry.wall([[0.0, 1.0], [0.0, 0.0], [1.0, 0.0], [1.0, 1.0]], H, layers=2, body=1)
+    walls = ParticleCloud.concatenate([block, floor])
+    inside = [[0.5, 0.4], [0.35, 0.45], [0.5, 0.55]]
+    outside = [[0.15, 0.4], [0.5, 0.75], [0.85, 0.3], [0.5, 0.1]]
+    assert _escaped_points(walls, inside + outside) == [True] * 3 + [False] * 4
