@@ -25,9 +25,10 @@ alternative, ``S`` a Laplacian, with ``p = 0`` on the free surface.
 
 Several fluids may share one cloud (oil over water, a viscous blob beside water): a
 particle's ``material`` picks its :class:`Fluid` from ``FluidSettings.fluids``, and rho
-and mu are cell-wise (DG0) coefficients of the forms, each cell the mean over its fluid
-nodes of their fluids' values (wall nodes carry no material). One fluid gives constant
-cell values, the forms of a single Newtonian fluid.
+and mu are cell-wise (DG0) coefficients of the forms, each cell the mean over the
+materials its nodes hold, each counted once (a wall node holds that of the nearest
+fluid particle; see :func:`_cell_properties`). One fluid gives constant cell values,
+the forms of a single Newtonian fluid.
 
 The stabilisation parameter of Eq. (15), ``tau = 3 h^2 / (8 mu)``, is about 10^4 times
 ``dt / rho`` for water at h = 1 cm: L then swamps dt S and the pressure collapses. The
@@ -45,6 +46,7 @@ from dataclasses import dataclass, field
 import dolfinx
 import dolfinx.fem.petsc
 import numpy as np
+import scipy.spatial
 import ufl
 from mpi4py import MPI
 from petsc4py import PETSc
@@ -371,9 +373,10 @@ class FractionalStep:
                 particles do not move; their normal velocity is that of ``v_n`` and
                 their tangential velocity is solved for like a fluid node's.
             material: per-particle index into ``settings.materials`` of the fluid
-                particles, negative where a particle carries none (walls, bodies); a
-                cell's rho and mu are the mean over its nodes that carry one. None:
-                every cell is material 0.
+                particles, negative where a particle carries none (walls, bodies; such
+                a node holds the material of the nearest fluid particle of the mesh);
+                a cell's rho and mu are the mean over the materials its nodes hold,
+                each counted once. None: every cell is material 0.
 
         Returns:
             ``(x, v, p, result)``: per-particle arrays at t_n + dt for the mesh particles
@@ -383,7 +386,7 @@ class FractionalStep:
         start = time.perf_counter()
         slipping = (np.zeros(len(fixed), bool) if slip_normals is None
                     else np.asarray(slip_normals).any(axis=1))
-        step = _Step(self, fem, v_n, p_n, fixed & ~slipping, free_surface, dt,
+        step = _Step(self, fem, x_n, v_n, p_n, fixed & ~slipping, free_surface, dt,
                      projection or s.projection, slip_normals if slipping.any() else None,
                      material)
         static = fixed | slipping
@@ -446,7 +449,7 @@ class _Step:
     methods below once per iteration, in the order of Section 3.4.
     """
 
-    def __init__(self, solver: FractionalStep, fem: FemMesh, v_n, p_n, fixed, free_surface,
+    def __init__(self, solver: FractionalStep, fem: FemMesh, x_n, v_n, p_n, fixed, free_surface,
                  dt: float, projection: str, slip_normals=None, material=None):
         s, F = solver.settings, solver.forms
         self.settings, self.dt, self.comm = s, dt, solver.comm
@@ -462,7 +465,7 @@ class _Step:
         fn = dolfinx.fem.Function
         Q = compat.cellwise_functionspace(mesh)
         self.rho, self.mu = fn(Q), fn(Q)
-        self.rho_max = _cell_properties(fem, s, material, self.rho, self.mu)
+        self.rho_max = float(_cell_properties(fem, s, x_n, material, self.rho, self.mu).max())
         self.v_j, self.v_star, self.v_old, self.res = fn(W), fn(W), fn(W), fn(W)
         self.p_j, self.dp, self.rhs = fn(V), fn(V), fn(V)
         self.pair, self.pair_mass, self.weights = fn(P), fn(P), fn(P)
@@ -745,38 +748,83 @@ def _contracting(history) -> bool:
     return dv1 < 0.5 * dv0 and dp1 < 0.5 * dp0
 
 
-def _cell_properties(fem: FemMesh, settings: FluidSettings, material, rho, mu) -> float:
-    """Set the DG0 Functions ``rho`` and ``mu``: per local cell, owned and ghost, the
-    mean over its fluid nodes of their materials' values; returns the largest rho of
-    the materials in the mesh (on every rank alike: the cloud is replicated).
+def _mesh_materials(fem: FemMesh, settings: FluidSettings, material) -> np.ndarray:
+    """The materials of the mesh's fluid particles, sorted; ``[0]`` when ``material`` is
+    None or the mesh has none. The same on every rank: the cloud is replicated."""
+    if material is None:
+        return np.zeros(1, dtype=np.int64)
+    present = np.unique(np.asarray(material)[fem.particles])
+    present = present[present >= 0]
+    count = len(settings.materials)
+    if present.size and present[-1] >= count:
+        raise ValueError(f"material {present[-1]} is in the mesh but FluidSettings has "
+                         f"{count} material(s)")
+    return present if present.size else np.zeros(1, dtype=np.int64)
 
-    The mean is taken as the fractions of the nodes of each material times that
-    material's value, so a cell of one material gets that value exactly.
+
+def _wall_materials(fem: FemMesh, x: np.ndarray, material: np.ndarray) -> np.ndarray:
+    """``material`` with every mesh particle that carries none (walls, bodies) given the
+    material of the nearest fluid particle of the mesh.
+
+    A fluid particle stands for the fluid half-way to its neighbours, so the fluid that
+    touches a wall particle is that of the nearest fluid particle. Without it, a cell
+    of the band between two layers that has wall nodes would count only its fluid
+    nodes, of one layer, and take that layer's rho where its neighbours in the band
+    take the mean of both. Ties go the same way on every rank (the same tree).
+    """
+    material = np.asarray(material).copy()
+    nodes = fem.particles
+    fluid = material[nodes] >= 0
+    if fluid.all() or not fluid.any():
+        return material
+    _, nearest = scipy.spatial.cKDTree(x[nodes[fluid]]).query(x[nodes[~fluid]])
+    material[nodes[~fluid]] = material[nodes[fluid]][nearest]
+    return material
+
+
+def _cell_properties(fem: FemMesh, settings: FluidSettings, x, material, rho, mu) -> np.ndarray:
+    """Set the DG0 Functions ``rho`` and ``mu`` of every local cell, owned and ghost:
+    the mean over the materials its nodes hold, each material counted once, a wall
+    node holding that of the nearest fluid particle (:func:`_wall_materials`).
+
+    Each particle stands for the fluid half-way to its neighbours, so an interface
+    runs half-way along every edge that joins two materials, and a cell that holds
+    two is crossed by it: ``(rho_a + rho_b) / 2``, whatever the split of its nodes.
+    That is the mean along each of its edges that cross the interface, the ones along
+    which a layered fluid's pressure changes: the P1 interpolant of the hydrostatic
+    pressure of two layers (kinked half-way between their rows) then has in every
+    cell of the band between them the gradient that balances that cell's weight. The
+    mean of the nodes (2:1 and 1:2 of the two materials in neighbouring cells of the
+    band) has no P1 pressure that balances it, and a current ran along the interface.
+    A cell of one material gets that material's values exactly.
+
+    Args:
+        fem: the mesh.
+        settings: the fluids.
+        x: the positions of all particles (for the walls' nearest fluid particles).
+        material: per-particle material, negative where a particle carries none; None
+            for material 0 everywhere.
+        rho, mu: DG0 Functions on ``fem.mesh``, set here.
+
+    Returns:
+        The rho of every material in the mesh, in the order of the materials (the same
+        on every rank: the cloud is replicated).
     """
     rho_k, mu_k = settings.properties()
+    present = _mesh_materials(fem, settings, material)
     cells = fem.cell_particles()
-    if material is None:
-        fractions = np.zeros((len(cells), rho_k.size))
-        fractions[:, 0] = 1.0
-        present = np.zeros(1, dtype=np.int64)
+    if present.size == 1:
+        # One material: every cell has it, wall nodes or not.
+        held = np.zeros((len(cells), rho_k.size), dtype=bool)
+        held[:, present[0]] = True
     else:
-        material = np.asarray(material)
-        present = np.unique(material[fem.particles])
-        present = present[present >= 0]
-        if present.size and present[-1] >= rho_k.size:
-            raise ValueError(f"material {present[-1]} is in the mesh but FluidSettings has "
-                             f"{rho_k.size} material(s)")
-        counts = (material[cells][:, :, None] == np.arange(rho_k.size)).sum(axis=1)
-        total = counts.sum(axis=1, keepdims=True)
-        # The alpha shape keeps only cells with a fluid node; a cell without one
-        # (not made here) would be material 0 rather than a division by zero.
-        counts[total[:, 0] == 0, 0] = 1
-        fractions = counts / np.maximum(total, 1)
-        present = present if present.size else np.zeros(1, dtype=np.int64)
+        nodes = _wall_materials(fem, x, material)[cells]
+        held = (nodes[:, :, None] == np.arange(rho_k.size)).any(axis=1)
+    share = held / held.sum(axis=1, keepdims=True)
     dofs = compat.cellwise_dofs(rho.function_space)
-    rho.x.array[dofs] = fractions @ rho_k
-    mu.x.array[dofs] = fractions @ mu_k
-    return float(rho_k[present].max())
+    rho.x.array[dofs] = share @ rho_k
+    mu.x.array[dofs] = share @ mu_k
+    return rho_k[present]
 
 
 def _node_of_dof(fem: FemMesh) -> np.ndarray:

@@ -61,24 +61,29 @@ def test_two_tanks_of_two_fluids_each_carry_their_own_weight(comm):
     assert _fluid_speed(c) < 1e-3 * np.sqrt(G * depth)
 
 
+def _layers(h=0.04, width=0.4, depth=0.32):
+    """Light fluid (700) over heavy (1000) in a tank: rows up to 0.16 and from 0.20 up."""
+    lower = geometry.box([h, h], [width, 0.16], h, material=0)
+    upper = geometry.box([h, 0.20], [width, depth], h, material=1)
+    walls = geometry.tank([width + h, depth + 4 * h], h, layers=2)
+    return ParticleCloud.concatenate([lower, upper, walls])
+
+
 def test_light_fluid_over_heavy_fluid_weighs_both_layers(comm):
     # Each particle stands for the fluid half-way to its neighbours, so the interface
     # is mid-way between the heavy fluid's top row (y = 0.16) and the light fluid's
     # bottom row (0.20): H1 = 0.18, H2 = 0.14 (0.16 and 0.16 would be 1.4 % lower).
-    h, width, depth = 0.04, 0.4, 0.32
-    lower = geometry.box([h, h], [width, 0.16], h, material=0)
-    upper = geometry.box([h, 0.20], [width, depth], h, material=1)
-    walls = geometry.tank([width + h, depth + 4 * h], h, layers=2)
-    sim = _run(comm, ParticleCloud.concatenate([lower, upper, walls]), 20,
-               FluidSettings(fluids=(WATER, LIGHT)))
+    depth = 0.32
+    sim = _run(comm, _layers(), 20, FluidSettings(fluids=(WATER, LIGHT)))
     c = sim.cloud
     expected = G * (WATER.rho * 0.18 + LIGHT.rho * 0.14)
     assert _floor_pressure(c, 0.1, 0.3) == pytest.approx(expected, rel=0.02)
-    # Cell-wise rho in the cells across the interface (means of 2:1 and 1:2 nodes)
-    # is not balanced exactly by a P1 pressure: a small spurious current runs along
-    # the interface (5e-3 sqrt(g H) after 20 steps here, growing slowly), where a
-    # single fluid stays below 1e-10. It stays far below the buoyancy velocity scale
-    # sqrt(g' H), g' = g (rho1 - rho2) / rho1, which is 0.55 sqrt(g H) here.
+    # Every cell of the band between the two layers has the same rho (see below), so
+    # a P1 pressure balances each cell's weight; but the projection of grad p smooths
+    # its jump between the layers, and a small current runs along the interface
+    # (1.2e-3 sqrt(g H) after 20 steps here, 5e-3 with the mean of the nodes; one
+    # fluid stays below 1e-10), far below the buoyancy velocity scale sqrt(g' H),
+    # g' = g (rho1 - rho2) / rho1, which is 0.55 sqrt(g H) here.
     assert _fluid_speed(c) < 1e-2 * np.sqrt(G * depth)
     assert sim.history[-1]["p_max_over_neighbours"] < 1.1
 
@@ -135,7 +140,7 @@ def test_viscous_and_water_blocks_side_by_side_slide_as_they_do_alone(comm):
 
 
 # -- where rho and mu come from -------------------------------------------------------------
-def test_cell_values_are_the_mean_of_their_fluid_nodes_on_every_rank(comm):
+def test_cell_values_are_the_mean_of_the_materials_they_hold_on_every_rank(comm):
     h = 0.05
     fluid = geometry.box([h, h], [0.6, 0.4], h, jitter=0.1, seed=2)
     cloud = ParticleCloud.concatenate([fluid, geometry.tank([0.6 + h, 0.6], h, layers=2)])
@@ -147,7 +152,7 @@ def test_cell_values_are_the_mean_of_their_fluid_nodes_on_every_rank(comm):
     fem = create_fem_mesh(comm, cloud, shape)
     Q = compat.cellwise_functionspace(fem.mesh)
     rho, mu = dolfinx.fem.Function(Q), dolfinx.fem.Function(Q)
-    rho_max = _cell_properties(fem, settings, material, rho, mu)
+    present = _cell_properties(fem, settings, cloud.x, material, rho, mu)
     x = ufl.SpatialCoordinate(fem.mesh)
     measured = np.array([dolfinx.fem.assemble_scalar(compat.form(f * ufl.dx))
                          for f in (rho, mu, rho * x[0], mu * x[1])])
@@ -158,15 +163,43 @@ def test_cell_values_are_the_mean_of_their_fluid_nodes_on_every_rank(comm):
         area = circumradius_and_measure(cloud.x, cells)[1]
         centroid = cloud.x[cells].mean(axis=1)
         rho_k, mu_k = settings.properties()
-        fluid_node = material[cells] >= 0
-        count = fluid_node.sum(axis=1)
-        cell_rho = np.where(fluid_node, rho_k[material[cells]], 0.0).sum(axis=1) / count
-        cell_mu = np.where(fluid_node, mu_k[material[cells]], 0.0).sum(axis=1) / count
+        # A wall node holds the material of the nearest fluid particle of the mesh.
+        nodes = np.unique(cells)
+        fluid_nodes, wall_nodes = nodes[material[nodes] >= 0], nodes[material[nodes] < 0]
+        distance = np.linalg.norm(cloud.x[wall_nodes][:, None] - cloud.x[fluid_nodes][None], axis=2)
+        held_by = material.copy()
+        held_by[wall_nodes] = material[fluid_nodes[distance.argmin(axis=1)]]
+        held = np.stack([(held_by[cells] == k).any(axis=1) for k in range(3)], axis=1)
+        cell_rho = held @ rho_k / held.sum(axis=1)
+        cell_mu = held @ mu_k / held.sum(axis=1)
+        assert (held.sum(axis=1) > 1).any() and (held.sum(axis=1) == 1).any()
         expected = np.array([area @ cell_rho, area @ cell_mu, area @ (cell_rho * centroid[:, 0]),
                              area @ (cell_mu * centroid[:, 1])])
     expected = comm.bcast(expected, root=0)
     assert measured == pytest.approx(expected, rel=1e-12)
-    assert rho_max == 3000.0
+    assert present.tolist() == [1000.0, 800.0, 3000.0]
+    for f in (rho, mu):
+        compat.petsc_vec(f).destroy()
+
+
+def test_every_cell_between_two_layers_has_the_same_rho_walls_too(comm):
+    # The band between the heavy fluid's top row and the light fluid's bottom row: the
+    # mean of its nodes would give 900 and 800 in neighbouring cells (2:1 and 1:2),
+    # and 1000 or 700 where a cell's fluid nodes are of one row and the rest walls.
+    cloud = _layers()
+    shape = rank0_shape(comm, cloud)
+    fem = create_fem_mesh(comm, cloud, shape)
+    Q = compat.cellwise_functionspace(fem.mesh)
+    rho, mu = dolfinx.fem.Function(Q), dolfinx.fem.Function(Q)
+    material = np.where(cloud.kind == Kind.FLUID, cloud.material, -1)
+    _cell_properties(fem, FluidSettings(fluids=(WATER, LIGHT)), cloud.x, material, rho, mu)
+    y = cloud.x[fem.cell_particles(), 1]
+    band = (y.min(axis=1) > 0.15) & (y.max(axis=1) < 0.21)
+    values = rho.x.array[compat.cellwise_dofs(Q)]
+    walls = (cloud.kind[fem.cell_particles()] != Kind.FLUID).any(axis=1)
+    assert comm.allreduce(int((band & walls).sum()), op=MPI.SUM) >= 4
+    assert np.all(values[band] == 850.0)
+    assert np.all((values[~band] == 1000.0) | (values[~band] == 700.0))
     for f in (rho, mu):
         compat.petsc_vec(f).destroy()
 
