@@ -27,8 +27,11 @@ Several fluids may share one cloud (oil over water, a viscous blob beside water)
 particle's ``material`` picks its :class:`Fluid` from ``FluidSettings.fluids``, and rho
 and mu are cell-wise (DG0) coefficients of the forms, each cell the mean over the
 materials its nodes hold, each counted once (a wall node holds that of the nearest
-fluid particle; see :func:`_cell_properties`). One fluid gives constant cell values,
-the forms of a single Newtonian fluid.
+fluid particle; see :func:`_cell_properties`). Where the mesh holds fluids of
+different rho, the projection pi and the stabilisation term L act on grad p - rho g
+rather than grad p (see :meth:`_Step.project`): with both, a layered fluid at rest is
+an exact discrete solution. One fluid gives constant cell values and the forms of a
+single Newtonian fluid, unchanged.
 
 The stabilisation parameter of Eq. (15), ``tau = 3 h^2 / (8 mu)``, is about 10^4 times
 ``dt / rho`` for water at h = 1 cm: L then swamps dt S and the pressure collapses. The
@@ -258,8 +261,9 @@ class _Forms:
     weighted product. The lumped M_d and M^ are one vector in the same way.
     """
 
-    __slots__ = ("v_j", "dt", "rho", "mu", "g", "residual", "gradients", "masses",
-                 "stabilised_laplacian", "plain_laplacian")
+    __slots__ = ("v_j", "dt", "rho", "mu", "excess", "g", "residual", "gradients", "masses",
+                 "stabilised_laplacian", "plain_laplacian", "projected_weight",
+                 "stabilised_weight")
 
     def __init__(self, comm, settings: FluidSettings, jit_options=None):
         gdim = settings.gdim
@@ -271,6 +275,8 @@ class _Forms:
         cellwise = compat.abstract_cellwise_space(domain)
         self.rho = compat.coefficient(cellwise, 1)
         self.mu = compat.coefficient(cellwise, 2)
+        # rho minus the densest fluid's, where the mesh holds fluids of different rho.
+        self.excess = compat.coefficient(cellwise, 3)
         self.g = ufl.Constant(domain, shape=(gdim,))
         w = ufl.TestFunction(Ws)
         q, dp = ufl.TestFunction(Vs), ufl.TrialFunction(Vs)
@@ -303,6 +309,11 @@ class _Forms:
         self.gradients = compile_((dp * ufl.div(w_v)                            # G
                                    + tau * ufl.inner(w_pi, ufl.grad(dp))) * dx_tau)  # Q^T
         self.stabilised_laplacian = compile_(tau * ufl.inner(ufl.grad(dp), ufl.grad(q)) * dx_tau)  # L
+        # With fluids of different rho, pi projects grad p - rho g and L carries it too
+        # (see _Step.project): these are the rho g parts, beyond the densest fluid's.
+        weight = self.excess * self.g
+        self.projected_weight = compile_(tau * ufl.inner(weight, w_pi) * dx_tau)
+        self.stabilised_weight = compile_(tau * ufl.inner(weight, ufl.grad(q)) * dx_tau)
         # 1/rho per cell: the Laplacian that approximates G^T M_d^-1 G where rho varies.
         self.plain_laplacian = compile_(ufl.inner(ufl.grad(dp), ufl.grad(q)) / self.rho * dx)
 
@@ -465,7 +476,10 @@ class _Step:
         fn = dolfinx.fem.Function
         Q = compat.cellwise_functionspace(mesh)
         self.rho, self.mu = fn(Q), fn(Q)
-        self.rho_max = float(_cell_properties(fem, s, x_n, material, self.rho, self.mu).max())
+        rho_present = _cell_properties(fem, s, x_n, material, self.rho, self.mu)
+        self.rho_max = float(rho_present.max())
+        # Decided from the whole mesh, so alike on every rank (the assembly is collective).
+        self.layered = bool(rho_present.min() < self.rho_max)
         self.v_j, self.v_star, self.v_old, self.res = fn(W), fn(W), fn(W), fn(W)
         self.p_j, self.dp, self.rhs = fn(V), fn(V), fn(V)
         self.pair, self.pair_mass, self.weights = fn(P), fn(P), fn(P)
@@ -474,11 +488,17 @@ class _Step:
         fem.to_function(p_n, self.p_j)
         self.pi_j = np.zeros_like(self.v_j.x.array)
         self.mass = self.mhat = None
+        self.excess = self.weight_pi = self.weight_q = None
         coeffs = {F.v_j: self.v_j, F.rho: self.rho, F.mu: self.mu}
+        bound = [("residual", [W]), ("masses", [P]), ("gradients", [P, V]),
+                 ("stabilised_laplacian", [V, V]), ("plain_laplacian", [V, V])]
+        if self.layered:
+            self.excess, self.weight_pi, self.weight_q = fn(Q), fn(P), fn(V)
+            self.excess.x.array[:] = self.rho.x.array - self.rho_max
+            coeffs[F.excess] = self.excess
+            bound += [("projected_weight", [P]), ("stabilised_weight", [V])]
         self.forms = {name: getattr(F, name).bind(mesh, spaces, coeffs, consts)
-                      for name, spaces in (
-                          ("residual", [W]), ("masses", [P]), ("gradients", [P, V]),
-                          ("stabilised_laplacian", [V, V]), ("plain_laplacian", [V, V]))}
+                      for name, spaces in bound}
         create = lambda name: dolfinx.fem.petsc.create_matrix(self.forms[name])
         self.B = create("gradients")            # [G; Q^T]
         self.L = create("stabilised_laplacian")
@@ -527,7 +547,10 @@ class _Step:
     def assemble(self, first: bool) -> np.ndarray:
         """M_d, M^, K v - f, [G; Q^T], L where the nodes are; returns M_d^-1."""
         tic = time.perf_counter()
-        for f, name in ((self.pair_mass, "masses"), (self.res, "residual")):
+        vectors = [(self.pair_mass, "masses"), (self.res, "residual")]
+        if self.layered:
+            vectors += [(self.weight_pi, "projected_weight"), (self.weight_q, "stabilised_weight")]
+        for f, name in vectors:
             vec = compat.petsc_vec(f)
             _zero(vec)
             dolfinx.fem.petsc.assemble_vector(vec, self.forms[name])
@@ -541,7 +564,7 @@ class _Step:
         halves = self._halves(self.pair_mass)
         self.mass, self.mhat = halves[:, 0].ravel(), halves[:, 1].ravel()
         if first:   # pi^1 is the projection of p^n on this mesh (Step 4 at j = 0)
-            self.pi_j = -self._gradients(self.p_j)[1] / self.mhat
+            self.project()
         self.timings["assembly"] += time.perf_counter() - tic
         return 1.0 / self.mass
 
@@ -569,6 +592,8 @@ class _Step:
         self.L.mult(vec(self.p_j), Lp)
         b.axpy(1.0, Lp)
         Lp.destroy()
+        if self.layered:   # L carries grad p - rho g: its rho g part (see project)
+            b.axpy(-1.0, vec(self.weight_q))
         b.scale(-1.0)
         ksp, dp = self.ksp, vec(self.dp)
         if not (reuse and keep and s.reuse_operator):
@@ -634,8 +659,21 @@ class _Step:
         return v_new
 
     def project(self) -> None:
-        """Step 4: pi^{j+1} = -M^_d^-1 Q^T p^{j+1}."""
+        """Step 4: pi^{j+1} = -M^_d^-1 Q^T p^{j+1}, or with fluids of different rho in
+        the mesh, the projection of grad p - rho g.
+
+        At hydrostatic rest grad p - rho g is zero in every cell, but grad p jumps
+        between layers of different rho, and its nodal projection smooths the jump:
+        ``L p + Q pi`` is then not zero at the interface and drives a current. Both pi
+        and L act on grad p - rho g instead, which vanishes there: it is the momentum
+        residual without inertia and viscosity, which the stabilisation stands for.
+        For one rho the two are the same (the lumped projection gives a constant rho g
+        back), so the forms of one fluid are left as they were; rho g enters as
+        ``(rho - rho_max) g`` (the same for the same reason), nearer zero.
+        """
         self.pi_j = -self._gradients(self.p_j)[1] / self.mhat
+        if self.layered:
+            self.pi_j += self._halves(self.weight_pi)[:, 1].ravel() / self.mhat
 
     def destroy(self) -> None:
         """Free every PETSc object: with a new mesh each step, leaks add up."""
@@ -646,8 +684,10 @@ class _Step:
         # On 0.5 the PETSc vector of a Function outlives it unless destroyed: about
         # 1 MB a step at 20k particles otherwise.
         for f in (self.v_j, self.v_star, self.v_old, self.res, self.p_j, self.dp, self.rhs,
-                  self.pair, self.pair_mass, self.weights, self.rho, self.mu):
-            compat.petsc_vec(f).destroy()
+                  self.pair, self.pair_mass, self.weights, self.rho, self.mu,
+                  self.excess, self.weight_pi, self.weight_q):
+            if f is not None:
+                compat.petsc_vec(f).destroy()
 
 
 class _SlipWalls:

@@ -77,15 +77,30 @@ def test_light_fluid_over_heavy_fluid_weighs_both_layers(comm):
     sim = _run(comm, _layers(), 20, FluidSettings(fluids=(WATER, LIGHT)))
     c = sim.cloud
     expected = G * (WATER.rho * 0.18 + LIGHT.rho * 0.14)
-    assert _floor_pressure(c, 0.1, 0.3) == pytest.approx(expected, rel=0.02)
-    # Every cell of the band between the two layers has the same rho (see below), so
-    # a P1 pressure balances each cell's weight; but the projection of grad p smooths
-    # its jump between the layers, and a small current runs along the interface
-    # (1.2e-3 sqrt(g H) after 20 steps here, 5e-3 with the mean of the nodes; one
-    # fluid stays below 1e-10), far below the buoyancy velocity scale sqrt(g' H),
-    # g' = g (rho1 - rho2) / rho1, which is 0.55 sqrt(g H) here.
-    assert _fluid_speed(c) < 1e-2 * np.sqrt(G * depth)
+    # The cells of the band between the rows take (rho1 + rho2) / 2, which is the same
+    # weight: measured to 1e-10.
+    assert _floor_pressure(c, 0.1, 0.3) == pytest.approx(expected, rel=1e-6)
+    # Measured: 3e-11 sqrt(g H), as for one fluid (5e-3 with the mean of the nodes).
+    assert _fluid_speed(c) < 1e-6 * np.sqrt(G * depth)
     assert sim.history[-1]["p_max_over_neighbours"] < 1.1
+
+
+def test_layered_fluid_stays_at_rest(comm):
+    # Before, a current ran along the interface and grew: 2e-2 sqrt(g H) after 1 s,
+    # 0.1-0.3 after 2 s. Now hydrostatic rest is an exact discrete state (measured:
+    # 6e-10 sqrt(g H) after 2 s, the particles within 1e-8 h of where they started).
+    depth, h = 0.32, 0.04
+    cloud = _layers(h=h, depth=depth)
+    sim = Simulation(comm, cloud, FluidSettings(fluids=(WATER, LIGHT)), RemeshSettings(),
+                     TimeSettings(dt_max=5e-3, courant=1.0))
+    sim.run(2.0, progress_every=0)
+    c = sim.cloud
+    assert _fluid_speed(c) < 1e-6 * np.sqrt(G * depth)
+    assert c.n == cloud.n and np.abs(c.x - cloud.x).max() < 1e-6 * h
+    assert np.array_equal(c.material, cloud.material)
+    # What the solve did to the volume (the remesh may add or drop half a corner cell
+    # of the tank, whose Delaunay diagonal is a tie: 0.57 % either way, one fluid too).
+    assert abs(sum(row["volume_solve"] for row in sim.history)) < 1e-8 * sim.volume0
 
 
 # -- viscosity per particle -----------------------------------------------------------------
