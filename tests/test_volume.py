@@ -243,7 +243,10 @@ def test_predicted_inversion_spares_the_3d_column_its_retries(comm):
         sim = Simulation(comm, cloud, FluidSettings(gravity=(0.0, 0.0, -9.81)),
                          RemeshSettings(min_measure=1e-3),
                          TimeSettings(dt_max=2.5e-3, courant=1.0, inversion_margin=margin))
-        sim.run(0.06, progress_every=0)
+        sim.run(0.12, progress_every=0)
         attempts[margin] = sum(r["retries"] for r in sim.history)
-    # Measured (0.5.2, 1 rank): 0 failed attempts against 5 (to t = 0.12 s: 0 against 12).
-    assert attempts[0.8] <= 1 and attempts[0.0] >= 3
+    # The counts hang on how Qhull breaks the lattice's ties, which moves with the
+    # dolfinx version and the rank count. Measured to t = 0.12 s, failed attempts with
+    # the bound against without: 0.5.2 4/15 (1 rank) and 0/13 (2 ranks), 0.9.0 1/9
+    # and 2/15.
+    assert attempts[0.8] <= 0.4 * attempts[0.0] and attempts[0.0] >= 6
