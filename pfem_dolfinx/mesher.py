@@ -426,7 +426,13 @@ def alpha_shape(cloud: ParticleCloud, settings: RemeshSettings | None = None,
     if used is None:
         simplices, neighbors = delaunay(cloud.x, settings.backend)
     else:
-        simplices, neighbors = delaunay(cloud.x[used], settings.backend)
+        try:
+            simplices, neighbors = delaunay(cloud.x[used], settings.backend)
+        except ValueError:
+            # Its message would number the particles of the subset: the whole cloud's
+            # triangulation raises it again with the cloud's numbers.
+            delaunay(cloud.x, settings.backend)
+            raise
         simplices = used[simplices]
     return filter_simplices(cloud, simplices, neighbors, settings, up)
 

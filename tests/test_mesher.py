@@ -170,6 +170,16 @@ def test_duplicate_particles_in_a_cloud_are_reported():
         alpha_shape(cloud)
 
 
+def test_duplicates_are_reported_by_the_cloud_numbers_when_dry_walls_are_left_out():
+    cloud = _shallow_tank(3, 0.04)
+    first = int(np.flatnonzero(cloud.kind == Kind.FLUID)[5])
+    cloud.add(cloud.subset([first]))
+    with pytest.raises(ValueError, match=f"particle {cloud.n - 1} .* coincides with particle "
+                                         f"{first}|particle {first} .* coincides with particle "
+                                         f"{cloud.n - 1}"):
+        alpha_shape(cloud, RemeshSettings(min_measure=1e-3))
+
+
 @pytest.mark.parametrize("kwargs, message", [
     (dict(alpha=0.0), "alpha must be a positive number"),
     (dict(alpha=-1.4), "alpha must be a positive number"),
