@@ -292,6 +292,8 @@ def delaunay(x: np.ndarray, backend: str = "qhull") -> tuple[np.ndarray, np.ndar
         simplices = out["triangles"].astype(np.int64)
         neighbors = out["neighbors"].astype(np.int64)
         # Triangle orders neighbour k opposite vertex k too.
+    elif gdim == 3:
+        simplices, neighbors = _lifted_delaunay(x)
     else:
         try:
             tri = scipy.spatial.Delaunay(x)
@@ -302,6 +304,44 @@ def delaunay(x: np.ndarray, backend: str = "qhull") -> tuple[np.ndarray, np.ndar
     used = _mask(x.shape[0], simplices)
     if not used.all():
         _report_duplicates(x, np.flatnonzero(~used))
+    return simplices, neighbors
+
+
+# Size of the lift that breaks cospherical ties, in units of the squared spacing: far
+# above rounding (about 1e-10 here), far below any real difference between spheres.
+_TIE_LIFT = 1e-6
+
+
+def _lifted_delaunay(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """3-D Delaunay with cospherical ties broken consistently: the lower hull of the
+    points lifted to ``|y|^2 + eps w``, y the points in units of their mean spacing and
+    w in [0, 1) a fixed function of the position.
+
+    The eight corners of a lattice cube are cospherical, and Qhull's Delaunay (option
+    Qt) fills such ties with flat tetrahedra wherever two cubes split their shared face
+    along different diagonals: 1,269 of 6,799 cells in a small lattice tank. Dropped,
+    they leave cracks, and the divergence form of G then pushes water at rest by its
+    own hydrostatic pressure (a median of 1 g at the interior nodes of that tank). A
+    generic lift makes the triangulation a regular one, which has no flat cell: every
+    cube is split into thick tetrahedra whose faces match (0 flat cells, the smallest
+    h^3 / 6), and away from ties it is the Delaunay triangulation itself. w depends
+    only on the position, so a restart triangulates the same cloud the same way.
+    """
+    centre = x.mean(axis=0)
+    extent = np.ptp(x, axis=0)
+    spacing = float(np.prod(np.maximum(extent, 1e-300)) / len(x)) ** (1.0 / 3.0)
+    y = (x - centre) / spacing
+    w = np.modf(np.abs(np.sin(y @ np.array([12.9898, 78.233, 37.719])) * 43758.5453))[0]
+    lifted = np.column_stack([y, (y * y).sum(axis=1) + _TIE_LIFT * w])
+    try:
+        hull = scipy.spatial.ConvexHull(lifted, qhull_options="Qt")
+    except QhullError as err:
+        raise ValueError(f"Delaunay triangulation failed (degenerate point set): {err}") from None
+    lower = np.flatnonzero(hull.equations[:, 3] < 0)
+    index = np.full(len(hull.simplices), -1, dtype=np.int64)
+    index[lower] = np.arange(lower.size)
+    simplices = hull.simplices[lower].astype(np.int64)
+    neighbors = index[hull.neighbors[lower]]
     return simplices, neighbors
 
 
@@ -526,14 +566,19 @@ def filter_simplices(cloud: ParticleCloud, simplices: np.ndarray, neighbors: np.
         # climbs the wall there. Cells of a wall facet below or beside the node are the
         # fluid-wall contact of Section 6.1 and stay.
         on_surface = _mask(cloud.n, _facets_where(simplices, open_facet))
-        lone = (solid_nodes == gdim) & fluid_cell
+        # In 3-D a cell of two free-surface fluid nodes and two wall nodes, one of
+        # them above the water line, is such a wedge too: it adds to the fluid nodes'
+        # mass and, all its nodes at p = 0, nothing to their support (a lattice tank
+        # at rest: its surface nodes at the walls fell at 0.25 g). In 2-D only the
+        # cells of one fluid node are judged (cells of two change the dam break).
+        lone = ((solid_nodes == gdim) if gdim == 2 else (solid_nodes >= 2)) & fluid_cell
         lone &= ~(fluid_node & ~on_surface[simplices]).any(axis=1)
         if lone.any():
             rows = np.flatnonzero(lone)
             height = cloud.x[simplices[rows]] @ np.asarray(up, dtype=float)
             is_fluid = fluid_node[rows]
-            wall_height = np.where(is_fluid, 0.0, height).sum(axis=1) / gdim
-            fluid_height = np.where(is_fluid, height, 0.0).sum(axis=1)
+            wall_height = np.where(is_fluid, 0.0, height).sum(axis=1) / (~is_fluid).sum(axis=1)
+            fluid_height = np.where(is_fluid, height, 0.0).sum(axis=1) / is_fluid.sum(axis=1)
             dry = rows[wall_height > fluid_height]
             if dry.size:
                 fluid_cell[dry] = False

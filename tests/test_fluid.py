@@ -46,6 +46,26 @@ def test_hydrostatic_tank(comm, fluid):
     assert sim.history[-1]["p_max_over_neighbours"] < 1.1   # no peak stands alone
 
 
+def test_hydrostatic_tank_3d(comm):
+    # The exact lattice of geometry.box: its cospherical cubes must be split without
+    # flat cells (cracks pushed water at rest at 1 g), and the air wedges at the walls
+    # above the water line must not weigh on the surface (they pushed it at 0.25 g).
+    h, depth = 0.04, 0.24
+    water = geometry.box([h, h, h], [0.32, 0.24, depth], h)
+    tank = geometry.tank([0.32 + h, 0.24 + h, 0.4], h, layers=2)
+    sim = Simulation(comm, ParticleCloud.concatenate([water, tank]),
+                     FluidSettings(gravity=(0.0, 0.0, -G)), RemeshSettings(min_measure=1e-3),
+                     TimeSettings(dt_max=5e-3))
+    sim.run(np.inf, max_steps=40, progress_every=0)
+    c = sim.cloud
+    floor = ((c.kind == Kind.WALL) & np.isclose(c.x[:, 2], 0.0)
+             & (np.abs(c.x[:, 0] - 0.18) < 0.1) & (np.abs(c.x[:, 1] - 0.14) < 0.06))
+    assert c.p[floor].mean() == pytest.approx(1000 * G * depth, rel=0.02)   # p = 0 at the top row
+    assert np.linalg.norm(c.v[c.kind == Kind.FLUID], axis=1).max() < 1e-3 * np.sqrt(G * depth)
+    assert max(abs(r["total_volume"] / sim.volume0 - 1) for r in sim.history) < 1e-6
+    assert all(r["retries"] == 0 for r in sim.history)
+
+
 def test_resting_column_keeps_its_volume_over_50_steps(comm):
     # A little jitter: on an exact lattice the fluid particle at the tank's corner lies
     # on the circle of the three corner wall particles, and which way Delaunay breaks

@@ -5,6 +5,7 @@ import warnings
 import dolfinx
 import numpy as np
 import pytest
+import scipy.spatial
 import ufl
 from mpi4py import MPI
 
@@ -279,15 +280,34 @@ def test_exact_3d_lattice_makes_a_working_fem_mesh(comm):
 
 def test_many_flat_simplices_warn_once(monkeypatch):
     monkeypatch.setattr(mesher, "_flat_warning_given", False)
+    exact = _column_3d(0.0)[0]
     with warnings.catch_warnings():
         warnings.simplefilter("error", FlatSimplexWarning)
         alpha_shape(_column_3d(0.1)[0])                     # jittered: no warning
-    exact = _column_3d(0.0)[0]
+        alpha_shape(exact)                                  # ties broken: no flat cell
+    # Qhull's own Delaunay of the exact lattice fills its ties with flat cells.
+    tri = scipy.spatial.Delaunay(exact.x)
+    simplices, neighbors = tri.simplices.astype(np.int64), tri.neighbors.astype(np.int64)
     with pytest.warns(FlatSimplexWarning, match=r"\d+ of the \d+ Delaunay simplices with a fluid node"):
-        alpha_shape(exact)
+        filter_simplices(exact, simplices, neighbors, RemeshSettings())
     with warnings.catch_warnings():
         warnings.simplefilter("error", FlatSimplexWarning)
-        alpha_shape(exact)                                  # once
+        filter_simplices(exact, simplices, neighbors, RemeshSettings())   # once
+
+
+def test_3d_lattice_ties_make_no_flat_cell_and_generic_points_the_delaunay_cells():
+    exact = _column_3d(0.0)[0]
+    simplices, neighbors = delaunay(exact.x)
+    measure = circumradius_and_measure(exact.x, simplices)[1]
+    assert measure.min() > 0.1 * 0.02**3                     # a lattice cube's 1/6 is 0.17
+    assert measure.sum() == pytest.approx(scipy.spatial.ConvexHull(exact.x).volume, rel=1e-12)
+    for i in range(0, len(simplices), 13):                   # neighbour k lies opposite k
+        for k in range(4):
+            if neighbors[i, k] >= 0:
+                assert set(np.delete(simplices[i], k)) <= set(simplices[neighbors[i, k]])
+    x = np.random.default_rng(3).random((2000, 3))
+    rows = lambda s: set(map(tuple, np.sort(s, axis=1).tolist()))
+    assert rows(delaunay(x)[0]) == rows(scipy.spatial.Delaunay(x).simplices)
 
 
 def _neighbors(simplices):
