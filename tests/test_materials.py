@@ -369,3 +369,19 @@ def test_fluids_must_be_fluids():
     assert FluidSettings(rho=900.0, mu=0.2).materials == (Fluid(900.0, 0.2),)
     rho, mu = settings.properties()
     assert rho.tolist() == [1000.0, 2000.0] and mu.tolist() == [1e-3, 1e-3]
+
+
+def test_layered_fluid_stays_at_rest_in_3d(comm):
+    # The 3-D lattice: its ties split without flat cells, the band between the layers
+    # one rho, walls included.
+    h = 0.04
+    cloud = ParticleCloud.concatenate([
+        geometry.box([h, h, h], [0.32, 0.24, 0.12], h, material=0),
+        geometry.box([h, h, 0.16], [0.32, 0.24, 0.24], h, material=1),
+        geometry.tank([0.32 + h, 0.24 + h, 0.4], h, layers=2)])
+    sim = Simulation(comm, cloud, FluidSettings(gravity=(0.0, 0.0, -G), fluids=(WATER, LIGHT)),
+                     RemeshSettings(min_measure=1e-3), TimeSettings(dt_max=5e-3))
+    sim.run(0.25, progress_every=0)
+    speed = np.linalg.norm(sim.cloud.v[sim.cloud.kind == Kind.FLUID], axis=1).max()
+    assert speed < 1e-6 * np.sqrt(G * 0.24)
+    assert max(abs(r["total_volume"] / sim.volume0 - 1) for r in sim.history) < 1e-9
