@@ -31,6 +31,16 @@ def rank0_shape(comm, cloud, settings=None):
     return alpha_shape(cloud, settings) if comm.rank == 0 else None
 
 
+def lattice_tank_3d(h=0.04, top=0.24, interface=None):
+    """Water on the exact lattice of geometry.box in a 3-D tank (two wall layers), up to
+    ``top``; with ``interface``, material 1 above that height and material 0 below."""
+    water = geometry.box([h, h, h], [0.32, 0.24, top], h)
+    if interface is not None:
+        water.material[water.x[:, 2] > interface] = 1
+    tank = geometry.tank([0.32 + h, 0.24 + h, 0.4], h, layers=2)
+    return ParticleCloud.concatenate([water, tank])
+
+
 @pytest.fixture
 def column_in_tank():
     """A jittered 2-D water column in a tank with two flying droplets."""

@@ -8,6 +8,8 @@ from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry
 from pfem_dolfinx.fluid import FluidSettings
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
+from conftest import lattice_tank_3d
+
 G = 9.81
 
 
@@ -50,10 +52,8 @@ def test_hydrostatic_tank_3d(comm):
     # The exact lattice of geometry.box: its cospherical cubes must be split without
     # flat cells (cracks pushed water at rest at 1 g), and the air wedges at the walls
     # above the water line must not weigh on the surface (they pushed it at 0.25 g).
-    h, depth = 0.04, 0.24
-    water = geometry.box([h, h, h], [0.32, 0.24, depth], h)
-    tank = geometry.tank([0.32 + h, 0.24 + h, 0.4], h, layers=2)
-    sim = Simulation(comm, ParticleCloud.concatenate([water, tank]),
+    depth = 0.24
+    sim = Simulation(comm, lattice_tank_3d(top=depth),
                      FluidSettings(gravity=(0.0, 0.0, -G)), RemeshSettings(min_measure=1e-3),
                      TimeSettings(dt_max=5e-3))
     sim.run(np.inf, max_steps=40, progress_every=0)

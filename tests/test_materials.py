@@ -11,7 +11,7 @@ from pfem_dolfinx.fluid import Fluid, FluidSettings, _cell_properties
 from pfem_dolfinx.mesher import circumradius_and_measure
 from pfem_dolfinx.simulation import Simulation, TimeSettings, _insertions
 
-from conftest import rank0_shape
+from conftest import lattice_tank_3d, rank0_shape
 
 G = 9.81
 WATER, HEAVY, LIGHT = Fluid(1000.0, 1e-3), Fluid(2000.0, 1e-3), Fluid(700.0, 1e-3)
@@ -374,11 +374,7 @@ def test_fluids_must_be_fluids():
 def test_layered_fluid_stays_at_rest_in_3d(comm):
     # The 3-D lattice: its ties split without flat cells, the band between the layers
     # one rho, walls included.
-    h = 0.04
-    cloud = ParticleCloud.concatenate([
-        geometry.box([h, h, h], [0.32, 0.24, 0.12], h, material=0),
-        geometry.box([h, h, 0.16], [0.32, 0.24, 0.24], h, material=1),
-        geometry.tank([0.32 + h, 0.24 + h, 0.4], h, layers=2)])
+    cloud = lattice_tank_3d(interface=0.14)
     sim = Simulation(comm, cloud, FluidSettings(gravity=(0.0, 0.0, -G), fluids=(WATER, LIGHT)),
                      RemeshSettings(min_measure=1e-3), TimeSettings(dt_max=5e-3))
     sim.run(0.25, progress_every=0)
