@@ -125,7 +125,8 @@ class RemeshSettings:
         a shorter dt, so its peak pressure is higher for the same impulse (1.6 MPa over
         0.28 ms against 0.28 MPa over 1.7 ms). Particles whose move would invert or
         squeeze a cell stay where they are, whatever the cap. In 3-D 1 h let the
-        column drift to 10 % (3-4 % with 0.1), so 3-D keeps 0.1.
+        column demo drift to 10 % before the lifted triangulation and 21 % after it
+        (3-5 % with 0.1), so 3-D keeps 0.1.
         """
         if self.volume_recovery_offset is not None:
             return float(self.volume_recovery_offset)
@@ -143,8 +144,11 @@ class RemeshSettings:
         10.4 % and 0.06 %), and inserting in cells above twice the regular measure
         instead of three times keeps the particle count (2,888 at the start, 2,887 at
         t = 0.4 s; 2,576 with 3). For comparison, PFEM3D's dam break removes below
-        0.7 h. In 3-D, 0.5 doubled the lattice column's largest drift (2.2 % against
-        1.1 % over 30 steps), so 3-D keeps 0.2, 0.2 and 3 until it is measured better.
+        0.7 h. In 3-D, 0.5 / 0.5 / 2 gives the lattice column of the tests a smaller
+        drift over 30 steps (largest 0.58 % against 1.49 %) but 4 retried steps
+        against 1, and the column demo loses 15 % of its fluid particles (200 -> 171;
+        179 with insertion at 1.6), so 3-D keeps 0.2, 0.2 and 3 until it is measured
+        better.
         """
         defaults = (0.5, 0.5, 2.0) if gdim == 2 else (0.2, 0.2, 3.0)
         given = (self.remove_distance, self.wall_distance, self.insert_factor)
