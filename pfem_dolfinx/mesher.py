@@ -84,6 +84,11 @@ class RemeshSettings:
         insert_factor: a particle is inserted at the centroid of an all-fluid cell whose
             measure exceeds ``insert_factor`` times that of the regular simplex of edge
             h (0 disables insertion). None: 2 in 2-D, 3 in 3-D.
+        insert_at_walls: also insert in the contact layer, at the centroid of a cell of
+            one wall (or body) node grown past ``insert_factor``, when none of its
+            nodes is on the free surface and the new particle is more than 1.2
+            ``wall_distance * h`` from every solid particle. None: on in 2-D, off in
+            3-D (see :meth:`inserts_at_walls`).
         volume_recovery: before every solve, move the fluid free-surface particles
             along their normals so that the mesh measure is the initial fluid volume
             minus the flying particles' (:mod:`pfem_dolfinx.volume`). The alpha shape
@@ -104,6 +109,7 @@ class RemeshSettings:
     remove_distance: float | None = None
     wall_distance: float | None = None
     insert_factor: float | None = None
+    insert_at_walls: bool | None = None
     volume_recovery: bool = True
     volume_recovery_offset: float | None = None
 
@@ -154,6 +160,29 @@ class RemeshSettings:
         given = (self.remove_distance, self.wall_distance, self.insert_factor)
         return tuple(float(d if v is None else v) for v, d in zip(given, defaults))
 
+    def inserts_at_walls(self, gdim: int) -> bool:
+        """``insert_at_walls`` for a cloud of dimension ``gdim`` (its default if None).
+
+        A flow that stretches along a wall thins out the fluid row next to it, and
+        cells of only fluid nodes are not where that happens: the dam break's first
+        row above the no-slip floor opened to 2.4 h spacing, cells just past
+        ``alpha`` were dropped, and an air pocket inside the water, under the flow,
+        put p = 0 on nodes 1.5 h above the floor. When the next mesh closed it, the
+        pressure over the patch jumped from 0.3 to 3.5-6 kPa in one step (up to 4
+        times the hydrostatic pressure at the floor). With insertion in the contact
+        layer the a/38 dam break has 1 step to t = 0.28 s over 3 kPa instead of 7
+        (largest 4.3 kPa against 6.1), a/77 5 instead of 67 (5.3 kPa against 9.5),
+        and the falling square at h = 0.01 m 44 steps with a single-node peak
+        instead of 66. Cells that touch the free surface are left out: at the surge
+        tip their centroid lies ahead of the water, and inserting there took the
+        front error from 10.4 % to 14.6 %. In 3-D the column demo's largest drift
+        was 6.2 % with it against 5.0 % without (its tie-breaking noise is about
+        1.5 %), so 3-D leaves it off until it is measured better.
+        """
+        if self.insert_at_walls is not None:
+            return bool(self.insert_at_walls)
+        return gdim == 2
+
     def __post_init__(self):
         if not (isinstance(self.alpha, (int, float)) and math.isfinite(self.alpha) and self.alpha > 0):
             raise ValueError(f"RemeshSettings.alpha must be a positive number, got {self.alpha!r}")
@@ -180,6 +209,9 @@ class RemeshSettings:
                 and (self.insert_factor == 0 or self.insert_factor > 1.5)):
             raise ValueError(f"RemeshSettings.insert_factor must be 0 (off), above 1.5 or None, got "
                              f"{self.insert_factor!r}")
+        if self.insert_at_walls is not None and not isinstance(self.insert_at_walls, bool):
+            raise ValueError(f"RemeshSettings.insert_at_walls must be True, False or None, got "
+                             f"{self.insert_at_walls!r}")
         if not isinstance(self.volume_recovery, bool):
             raise ValueError(f"RemeshSettings.volume_recovery must be True or False, got "
                              f"{self.volume_recovery!r}")

@@ -49,7 +49,7 @@ from mpi4py import MPI
 from . import io
 from .fem_mesh import create_fem_mesh
 from .fluid import INVERTED, FluidSettings, FractionalStep
-from .mesher import RemeshSettings, alpha_shape, circumradius_and_measure
+from .mesher import RemeshSettings, _mask, alpha_shape, circumradius_and_measure
 from .particles import Kind, ParticleCloud
 from .volume import facet_normals, recover_volume, time_to_inversion
 from .walls import behind_wall, slip_normals
@@ -646,25 +646,46 @@ def _health_decision(cloud: ParticleCloud, settings: RemeshSettings, shape, esca
     remove = np.array(sorted(remove), dtype=np.int64)
     new = None
     if shape is not None and insert_factor > 0 and fluid.size:
-        new = _insertions(cloud, shape, insert_factor)
+        new = _insertions(cloud, shape, insert_factor, settings.inserts_at_walls(cloud.gdim),
+                          wall_distance)
     return remove, new
 
 
-def _insertions(cloud: ParticleCloud, shape, insert_factor: float):
-    """A particle at the centroid of every all-fluid cell grown past the threshold."""
+def _insertions(cloud: ParticleCloud, shape, insert_factor: float, at_walls: bool = False,
+                wall_distance: float = 0.0):
+    """A particle at the centroid of every fluid cell grown past the threshold.
+
+    Cells of only fluid nodes always; with ``at_walls`` also cells of one solid node
+    (the contact layer, see :meth:`RemeshSettings.inserts_at_walls`) that do not touch
+    the free surface, where the new particle is more than 1.2 ``wall_distance`` h from
+    every solid particle (a fifth to spare, so that the next step's check does not
+    take it straight back).
+    """
     cells = shape.cells
     if cells.size == 0 or cells.max() >= cloud.n:
         return None
     gdim = cloud.gdim
-    all_fluid = (cloud.kind[cells] == Kind.FLUID).all(axis=1)
+    fluid = cloud.kind == Kind.FLUID
+    fluid_nodes = fluid[cells].sum(axis=1)
+    eligible = fluid_nodes == gdim + 1
+    if at_walls:
+        surface = _mask(cloud.n, np.union1d(shape.atmospheric, shape.free_surface))
+        eligible |= (fluid_nodes == gdim) & ~surface[cells].any(axis=1)
     h = cloud.h[cells].mean(axis=1)
     regular = (math.sqrt(3) / 4 * h**2) if gdim == 2 else (h**3 / (6 * math.sqrt(2)))
     measure = circumradius_and_measure(cloud.x, cells)[1]
-    big = np.flatnonzero(all_fluid & (measure > insert_factor * regular))
+    big = np.flatnonzero(eligible & (measure > insert_factor * regular))
+    centroid = cloud.x[cells[big]].mean(axis=1)
+    contact = fluid_nodes[big] < gdim + 1
+    if contact.any():
+        gap = scipy.spatial.cKDTree(cloud.x[~fluid]).query(centroid[contact])[0]
+        keep = np.ones(big.size, dtype=bool)
+        keep[contact] = gap > 1.2 * wall_distance * h[big[contact]]
+        big, centroid = big[keep], centroid[keep]
     if big.size == 0:
         return None
     nodes = cells[big]
-    centroid = cloud.x[nodes].mean(axis=1)
+    # Interpolated at the centroid: a no-slip wall node's zero velocity counts.
     new = ParticleCloud(centroid, h[big], v=cloud.v[nodes].mean(axis=1),
                         p=cloud.p[nodes].mean(axis=1),
                         material=_majority_material(cloud, nodes, centroid))
@@ -676,7 +697,10 @@ def _majority_material(cloud: ParticleCloud, nodes: np.ndarray, centroid: np.nda
     """The material most of each cell's (fluid) nodes have; a tie goes to the node
     nearest the centroid, so a new particle is of a fluid that is there."""
     material = cloud.material[nodes]                                   # (cells, d + 1)
-    votes = (material[:, :, None] == material[:, None, :]).sum(axis=2)
+    fluid = cloud.kind[nodes] == Kind.FLUID
+    # Only fluid nodes vote, and only for themselves (a wall node's material means nothing).
+    votes = ((material[:, :, None] == material[:, None, :]) & fluid[:, None, :]).sum(axis=2)
+    votes[~fluid] = -1
     distance = np.linalg.norm(cloud.x[nodes] - centroid[:, None, :], axis=2)
     distance[votes < votes.max(axis=1, keepdims=True)] = np.inf
     return material[np.arange(len(nodes)), np.argmin(distance, axis=1)]

@@ -217,6 +217,7 @@ def test_bad_time_settings_name_the_problem(kwargs, message):
     (dict(remove_distance=1.0), "remove_distance"),
     (dict(insert_factor=1.0), "insert_factor"),
     (dict(wall_distance=-0.5), "wall_distance"),
+    (dict(insert_at_walls=1), "insert_at_walls"),
 ])
 def test_bad_cloud_health_settings_name_the_problem(kwargs, message):
     with pytest.raises(ValueError, match=message):
@@ -235,6 +236,47 @@ def test_cloud_health_defaults_depend_on_the_dimension_and_given_values_win():
     given = RemeshSettings(remove_distance=0.3, insert_factor=0)
     assert given.cloud_health(2) == (0.3, 0.5, 0.0)
     assert given.cloud_health(3) == (0.3, 0.2, 0.0)
+    assert RemeshSettings().inserts_at_walls(2) and not RemeshSettings().inserts_at_walls(3)
+    assert RemeshSettings(insert_at_walls=True).inserts_at_walls(3)
+    assert not RemeshSettings(insert_at_walls=False).inserts_at_walls(2)
+
+
+class _ContactShape:
+    """One cell of a floor wall node and two fluid nodes, no node on the free surface."""
+    cells = np.array([[0, 1, 2]])
+    atmospheric = free_surface = np.zeros(0, dtype=np.int64)
+
+
+def _contact_cell(height):
+    cloud = ParticleCloud([[0.5, 0.0], [0.0, height], [1.0, height]], 0.1,
+                          kind=[Kind.WALL, Kind.FLUID, Kind.FLUID], material=[0, 1, 1])
+    cloud.v[1:] = [2.0, 0.0]
+    return cloud
+
+
+def test_a_grown_cell_of_the_contact_layer_gets_a_particle():
+    from pfem_dolfinx.simulation import _insertions
+
+    cloud = _contact_cell(1.0)
+    new = _insertions(cloud, _ContactShape(), 2.0, at_walls=True, wall_distance=0.5)
+    assert new.n == 1
+    assert np.allclose(new.x[0], [0.5, 2 / 3])
+    # The velocity interpolated at the centroid counts the no-slip wall node's zero;
+    # the material is the fluid's, which the wall node has no vote in.
+    assert np.allclose(new.v[0], [4 / 3, 0.0]) and new.material[0] == 1
+    assert _insertions(cloud, _ContactShape(), 2.0, at_walls=False, wall_distance=0.5) is None
+
+
+def test_no_particle_goes_into_a_contact_cell_at_the_free_surface_or_near_the_wall():
+    from pfem_dolfinx.simulation import _insertions
+
+    at_surface = _ContactShape()
+    at_surface.free_surface = np.array([2])
+    assert _insertions(_contact_cell(1.0), at_surface, 2.0, True, 0.5) is None
+    # Flat against the floor: the centroid is 0.053 from the wall node, below
+    # 1.2 * 0.5 h = 0.06, and the next step would take the particle back out.
+    assert _insertions(_contact_cell(0.08), _ContactShape(), 2.0, True, 0.5) is None
+    assert _insertions(_contact_cell(0.08), _ContactShape(), 2.0, True, 0.4).n == 1
 
 
 def test_a_pair_closer_than_the_remove_distance_is_merged():
