@@ -685,7 +685,11 @@ def _insertions(cloud: ParticleCloud, shape, insert_factor: float, at_walls: boo
     if big.size == 0:
         return None
     nodes = cells[big]
-    # Interpolated at the centroid: a no-slip wall node's zero velocity counts.
+    # The velocity interpolated at the centroid, a no-slip wall node's zero included:
+    # the cell split in three carries the same linear field, so the integral of
+    # rho v over it is unchanged. (The mean of the fluid nodes' velocities instead
+    # adds momentum with the wall node's share of the cell: it took the a/38 front
+    # error from 9.9 to 11.6 % and a/77's from 12.3 to 13.8 %.)
     new = ParticleCloud(centroid, h[big], v=cloud.v[nodes].mean(axis=1),
                         p=cloud.p[nodes].mean(axis=1),
                         material=_majority_material(cloud, nodes, centroid))
