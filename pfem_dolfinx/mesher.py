@@ -177,7 +177,10 @@ class RemeshSettings:
         tip their centroid lies ahead of the water, and inserting there took the
         front error from 10.4 % to 14.6 %. In 3-D the column demo's largest drift
         was 6.2 % with it against 5.0 % without (its tie-breaking noise is about
-        1.5 %), so 3-D leaves it off until it is measured better.
+        1.5 %), so 3-D leaves it off until it is measured better. The cost in 2-D:
+        the dam break's front error is 9.9 % at a/38 and 12.3 % at a/77 (10.4 and
+        11.9 % without), so the two resolutions differ by 2.5 % on average instead of
+        1.6 %, and there are 7 % more particles by t = 0.3 s.
         """
         if self.insert_at_walls is not None:
             return bool(self.insert_at_walls)
