@@ -279,6 +279,45 @@ def test_no_particle_goes_into_a_contact_cell_at_the_free_surface_or_near_the_wa
     assert _insertions(_contact_cell(0.08), _ContactShape(), 2.0, True, 0.4).n == 1
 
 
+def _floor_pockets(sim, a):
+    """Floor wall nodes at p = 0 (atmospheric) in the mesh the next step will use, with
+    more than 6 h of water above them: the free surface of an air pocket under the flow."""
+    from pfem_dolfinx import alpha_shape
+
+    cloud = sim.cloud
+    h = cloud.h.max()
+    fluid = cloud.kind == Kind.FLUID
+    front = cloud.x[fluid & (cloud.x[:, 1] < 0.5 * a), 0].max()
+    floor = np.flatnonzero((cloud.kind == Kind.WALL) & (np.abs(cloud.x[:, 1]) < 1e-9)
+                           & (cloud.x[:, 0] > 3 * h) & (cloud.x[:, 0] < front - 4 * h))
+    atmospheric = alpha_shape(cloud, sim.remesh, np.array([0.0, 1.0])).atmospheric
+    pockets = 0
+    for i in np.intersect1d(floor, atmospheric):
+        above = fluid & (np.abs(cloud.x[:, 0] - cloud.x[i, 0]) < h)
+        pockets += int(above.any() and cloud.x[above, 1].max() > 6 * h)
+    return pockets
+
+
+def test_the_dam_break_opens_no_air_pocket_under_the_flow(comm):
+    # The benchmark case (a/38, tank 4a) to t = 0.25 s, while the flow stretches along
+    # the no-slip floor. Without insertion in the contact layer 49 of its 208 steps
+    # have such a pocket, and closing them makes pressure blobs up to 2.27 rho g 2a
+    # (5 steps over 3 kPa); with it none, and at most 0.87 rho g 2a.
+    a = 0.146
+    h = a / 38
+    cloud = ParticleCloud.concatenate([geometry.box([h, h], [a, 2 * a], h),
+                                       geometry.tank([4 * a + h, 3 * a], h, layers=2)])
+    sim = Simulation(comm, cloud, FluidSettings(gravity=(0.0, -G)),
+                     RemeshSettings(alpha=1.4, backend="auto"),
+                     TimeSettings(dt_max=5e-3, courant=1.0))
+    pockets = 0
+    while sim.t < 0.25:
+        sim.step(0.25)
+        pockets += _floor_pockets(sim, a)
+    assert pockets == 0
+    assert max(r["p_max"] for r in sim.history) < 1.5 * 1000.0 * G * 2 * a
+
+
 def test_a_pair_closer_than_the_remove_distance_is_merged():
     # Two fluid particles 0.4 h apart in a lattice of spacing h: merged with the 2-D
     # default (0.5 h), kept with 0.2 h.
