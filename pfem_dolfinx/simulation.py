@@ -307,11 +307,16 @@ class Simulation:
         self.t += dt
         self.step_count += 1
 
-        # The behind-wall check needs only the cloud: the helper rank does it while
-        # rank 0 measures the mesh for the diagnostics.
-        escaped = _attempt(lambda: _escaped(self.cloud)) if self.comm.rank == helper else None
+        # The cloud's health, decided from this step's cloud and mesh and applied last.
+        # What needs only the cloud (behind a wall, pairs too close) the helper rank
+        # decides while rank 0 measures the mesh and picks the cells to insert in.
+        checked = (_attempt(lambda: _cloud_checks(self.cloud, self.remesh))
+                   if self.comm.rank == helper else None)
+        grown = (_attempt(lambda: _new_particles(self.cloud, self.remesh, shape))
+                 if self.comm.rank == 0 else None)
         info = self._diagnostics(shape, isolated, dt, result, retries)
-        escaped = _publish(self.comm, helper, escaped)
+        escaped, remove = _publish(self.comm, helper, checked)
+        new = _publish(self.comm, 0, grown)
         info.escaped = int(escaped.sum())
         info.volume_recovered = recovered
         info.dt_inversion = dt_inversion
@@ -321,8 +326,8 @@ class Simulation:
         info.volume_remesh = volume_start - self._previous_volume
         self._previous_volume = info.volume
         self._write_fields(info, shape)
-        # Health last, from this step's mesh: the cloud alone is then the state to restart.
-        info.removed, info.inserted = self._keep_cloud_healthy(shape, escaped)
+        # Health last: the cloud alone is then the state to restart.
+        info.removed, info.inserted = self._keep_cloud_healthy(remove, new)
         elapsed = time.perf_counter() - start
         phases = np.array([elapsed, remesh_time, solver_time["assembly"], solver_time["solve"]])
         self.comm.Allreduce(MPI.IN_PLACE, phases, op=MPI.MAX)
@@ -381,9 +386,8 @@ class Simulation:
         return float(volume)
 
     # -- cloud health ---------------------------------------------------------------------
-    def _keep_cloud_healthy(self, shape, escaped) -> tuple[int, int]:
-        remove, new = _run_on(self.comm, 0,
-                              lambda: _health_decision(self.cloud, self.remesh, shape, escaped))
+    def _keep_cloud_healthy(self, remove: np.ndarray, new) -> tuple[int, int]:
+        """Add the new particles, then remove (indices of the cloud before the adding)."""
         if new is not None and new.n:
             self.cloud.add(new)
             self.flying = np.concatenate([self.flying, np.zeros(new.n, dtype=bool)])
@@ -621,15 +625,34 @@ def _pressure_references(cloud: ParticleCloud, shape, up) -> np.ndarray:
 
 
 def _health_decision(cloud: ParticleCloud, settings: RemeshSettings, shape, escaped):
-    """Particles to remove and to insert (rank 0 decides, every rank applies).
+    """Particles to remove and to insert: :func:`_removals` and :func:`_new_particles`."""
+    return _removals(cloud, settings, escaped), _new_particles(cloud, settings, shape)
+
+
+def _cloud_checks(cloud: ParticleCloud, settings: RemeshSettings):
+    """What the cloud alone decides: the escaped particles and the particles to remove."""
+    escaped = _escaped(cloud)
+    return escaped, _removals(cloud, settings, escaped)
+
+
+def _new_particles(cloud: ParticleCloud, settings: RemeshSettings, shape):
+    """The particles to insert in this step's grown cells (None for none)."""
+    _, wall_distance, insert_factor = settings.cloud_health(cloud.gdim)
+    if shape is None or insert_factor <= 0 or not (cloud.kind == Kind.FLUID).any():
+        return None
+    return _insertions(cloud, shape, insert_factor, settings.inserts_at_walls(cloud.gdim),
+                       wall_distance)
+
+
+def _removals(cloud: ParticleCloud, settings: RemeshSettings, escaped) -> np.ndarray:
+    """Sorted indices of the particles to remove: merged, too near a wall, or escaped.
 
     Fluid particles inside or behind a wall go (the diagnostics counted them as
     escaped first): they cannot come back through the wall, and shut in between its
     layers they make a piece of mesh the pressure has no hold on.
     """
-    fluid = np.flatnonzero(cloud.kind == Kind.FLUID)
     remove = set(np.flatnonzero(escaped).tolist())
-    remove_distance, wall_distance, insert_factor = settings.cloud_health(cloud.gdim)
+    remove_distance, wall_distance, _ = settings.cloud_health(cloud.gdim)
     tree = scipy.spatial.cKDTree(cloud.x)
     factor = max(remove_distance, wall_distance)
     for i, j in tree.query_pairs(factor * cloud.h.max(), output_type="ndarray"):
@@ -643,12 +666,7 @@ def _health_decision(cloud: ParticleCloud, settings: RemeshSettings, shape, esca
             remove.add(max(i, j))
         elif fi != fj:
             remove.add(i if fi else j)       # fluid too close to a wall goes
-    remove = np.array(sorted(remove), dtype=np.int64)
-    new = None
-    if shape is not None and insert_factor > 0 and fluid.size:
-        new = _insertions(cloud, shape, insert_factor, settings.inserts_at_walls(cloud.gdim),
-                          wall_distance)
-    return remove, new
+    return np.array(sorted(remove), dtype=np.int64)
 
 
 def _insertions(cloud: ParticleCloud, shape, insert_factor: float, at_walls: bool = False,
