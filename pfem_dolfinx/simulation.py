@@ -240,7 +240,7 @@ class Simulation:
         """One PFEM step; returns its :class:`StepInfo`."""
         start = time.perf_counter()
         shape = self._alpha_shape()
-        recovered = self._recover_volume(shape)
+        recovered, volume_start = self._recover_volume(shape)
         fem = create_fem_mesh(self.comm, self.cloud, shape)
         remesh_time = time.perf_counter() - start
         # What rank 0 derives from its alpha shape, in one broadcast. Slip walls: only
@@ -253,11 +253,11 @@ class Simulation:
         h_min = (_attempt(lambda: _nearest_distance(self.cloud, fem.particles))
                  if self.comm.rank == helper else None)
         prepared = _run_on(self.comm, 0, lambda: (
-            _volumes(self.cloud, shape)[0], _pressure_references(self.cloud, shape, self._up()),
+            _pressure_references(self.cloud, shape, self._up()),
             shape.isolated,
             _slip_normals(self.cloud, shape) if self.cloud.slip.any() else None,
             self._inversion_time(shape, horizon)))
-        volume_start, atmospheric, isolated, slip_normals, inversion = prepared
+        atmospheric, isolated, slip_normals, inversion = prepared
         h_min = _publish(self.comm, helper, h_min)
         dt = min(self._time_step(h_min), horizon)
         # A step whose cells turn inside out is redone at half the dt: a whole solve
@@ -365,25 +365,26 @@ class Simulation:
         self.cloud.x[isolated] += dt * self.cloud.v[isolated]
         self.cloud.p[isolated] = 0.0
 
-    def _recover_volume(self, shape) -> float:
-        """Move the free surface to the target volume (rank 0); the signed volume moved.
+    def _recover_volume(self, shape) -> tuple[float, float]:
+        """Move the free surface to the target volume (rank 0); the signed volume moved
+        and the mesh measure after the move, on every rank.
 
         The target is the initial fluid volume minus what flies: the cells of this
         step's shape should hold the rest. Rank 0 decides and broadcasts the moved
         positions, so every rank's cloud stays identical (as for the cloud's health).
         """
         if not self.remesh.volume_recovery:
-            return 0.0
+            return 0.0, _run_on(self.comm, 0, lambda: _volumes(self.cloud, shape)[0])
         def decide():
             target = self.volume0 - self._flying_volume(shape.isolated)
             x, recovery = recover_volume(self.cloud, shape, target,
                                          self.remesh.recovery_offset(self.cloud.gdim))
             moved = np.flatnonzero((x != self.cloud.x).any(axis=1))
-            return moved, x[moved], recovery.moved
+            return moved, x[moved], recovery.moved, recovery.after
 
-        moved, positions, volume = _run_on(self.comm, 0, decide)
+        moved, positions, volume, after = _run_on(self.comm, 0, decide)
         self.cloud.x[moved] = positions
-        return float(volume)
+        return float(volume), float(after)
 
     # -- cloud health ---------------------------------------------------------------------
     def _keep_cloud_healthy(self, remove: np.ndarray, new) -> tuple[int, int]:

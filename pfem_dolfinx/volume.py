@@ -252,11 +252,13 @@ def recover_volume(cloud: ParticleCloud, shape, target: float, max_offset: float
     """
     x = cloud.x.copy()
     cells = shape.cells
-    facets = np.asarray(shape.free_surface_facets, dtype=np.int64)
-    if cells.size == 0 or facets.size == 0:
+    if cells.size == 0:
         return x, Recovery()
-    reference = signed_measure(x, cells)
     before = volume = float(circumradius_and_measure(x, cells)[1].sum())
+    facets = np.asarray(shape.free_surface_facets, dtype=np.int64)
+    if facets.size == 0:   # no free surface to move
+        return x, Recovery(before=before, after=before)
+    reference = signed_measure(x, cells)
     band = dead_band * float(np.mean(cloud.h[shape.free_surface])) ** cloud.gdim \
         if len(shape.free_surface) else 0.0
     if abs(target - volume) <= max(band, tolerance * abs(target)):
