@@ -625,11 +625,6 @@ def _pressure_references(cloud: ParticleCloud, shape, up) -> np.ndarray:
     return np.union1d(shape.atmospheric, highest)
 
 
-def _health_decision(cloud: ParticleCloud, settings: RemeshSettings, shape, escaped):
-    """Particles to remove and to insert: :func:`_removals` and :func:`_new_particles`."""
-    return _removals(cloud, settings, escaped), _new_particles(cloud, settings, shape)
-
-
 def _cloud_checks(cloud: ParticleCloud, settings: RemeshSettings):
     """What the cloud alone decides: the escaped particles and the particles to remove."""
     escaped = _escaped(cloud)
@@ -688,7 +683,8 @@ def _insertions(cloud: ParticleCloud, shape, insert_factor: float, at_walls: boo
     fluid_nodes = fluid[cells].sum(axis=1)
     eligible = fluid_nodes == gdim + 1
     if at_walls:
-        surface = _mask(cloud.n, np.union1d(shape.atmospheric, shape.free_surface))
+        # Atmospheric: the free surface and the wall nodes wetted only by it.
+        surface = _mask(cloud.n, shape.atmospheric)
         eligible |= (fluid_nodes == gdim) & ~surface[cells].any(axis=1)
     h = cloud.h[cells].mean(axis=1)
     regular = (math.sqrt(3) / 4 * h**2) if gdim == 2 else (h**3 / (6 * math.sqrt(2)))

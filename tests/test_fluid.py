@@ -271,7 +271,8 @@ def test_no_particle_goes_into_a_contact_cell_at_the_free_surface_or_near_the_wa
     from pfem_dolfinx.simulation import _insertions
 
     at_surface = _ContactShape()
-    at_surface.free_surface = np.array([2])
+    # As an AlphaShape has it: a free-surface node is atmospheric too.
+    at_surface.free_surface = at_surface.atmospheric = np.array([2])
     assert _insertions(_contact_cell(1.0), at_surface, 2.0, True, 0.5) is None
     # Flat against the floor: the centroid is 0.053 from the wall node, below
     # 1.2 * 0.5 h = 0.06, and the next step would take the particle back out.
@@ -321,15 +322,15 @@ def test_the_dam_break_opens_no_air_pocket_under_the_flow(comm):
 def test_a_pair_closer_than_the_remove_distance_is_merged():
     # Two fluid particles 0.4 h apart in a lattice of spacing h: merged with the 2-D
     # default (0.5 h), kept with 0.2 h.
-    from pfem_dolfinx.simulation import _health_decision
+    from pfem_dolfinx.simulation import _removals
 
     h = 0.1
     cloud = ParticleCloud.concatenate([geometry.box([0.0, 0.0], [0.5, 0.5], h),
                                        ParticleCloud([[0.24, 0.2]], h)])
     escaped = np.zeros(cloud.n, bool)
-    removed = _health_decision(cloud, RemeshSettings(), None, escaped)[0]
+    removed = _removals(cloud, RemeshSettings(), escaped)
     assert removed.tolist() == [cloud.n - 1]
-    kept = _health_decision(cloud, RemeshSettings(remove_distance=0.2), None, escaped)[0]
+    kept = _removals(cloud, RemeshSettings(remove_distance=0.2), escaped)
     assert kept.size == 0
 
 
