@@ -1,6 +1,7 @@
 """Every demo runs, coarse and short, on the ranks pytest runs on (1, and 2 under mpirun)."""
 
 import importlib.util
+from types import SimpleNamespace
 from pathlib import Path
 
 import numpy as np
@@ -39,8 +40,6 @@ def test_water_column_only_isolated_droplets_fly(shared_tmp, comm):
 
 
 def test_dam_break_front_is_the_surge_not_a_droplet_landed_ahead():
-    from types import SimpleNamespace
-
     from pfem_dolfinx import Kind, ParticleCloud, geometry
 
     demo = _load(DEMOS[[p.stem for p in DEMOS].index("dam_break")])
@@ -57,3 +56,27 @@ def test_dam_break_front_is_the_surge_not_a_droplet_landed_ahead():
     fluid_x = cloud.x[cloud.kind == Kind.FLUID, 0]
     assert row["front_any"] == pytest.approx(fluid_x.max())
     assert row["front"] == pytest.approx(surge.x[:, 0].max())
+
+
+def test_front_validation_compares_successive_resolutions(shared_tmp, comm):
+    path = Path(__file__).parents[1] / "validation" / "dam_break_front.py"
+    validation = _load(path)
+    # A table of the experiment's form (six lines of header): the clone CI tests has no
+    # ../shared, and the numbers here need not be the experiment's.
+    reference = shared_tmp / "front_reference.csv"
+    if comm.rank == 0:
+        reference.write_text("#\n#\n#\n#\n#\nT,Z\n0.41,1.11\n0.84,1.22\n1.19,1.44\n")
+    comm.barrier()
+    results = validation.main(["--resolutions", "10", "20", "--t-end", "0.1",
+                               "--reference", str(reference),
+                               "--out", str(shared_tmp / "front_validation")])
+    assert sorted(results) == [10, 20] and all(sim is not None for sim, _, _ in results.values())
+    # A run 2 % ahead of another at every time is 2 % ahead on average and at most.
+    demo = validation.load_demo()
+    coarse = [{"t": t, "front": 0.146 * (1 + 3 * t)} for t in np.linspace(0, 0.3, 31)]
+    fine = [dict(row, front=1.02 * row["front"]) for row in coarse]
+    mean, largest = validation.resolution_gap(demo, SimpleNamespace(history=coarse),
+                                              SimpleNamespace(history=fine), reference)
+    assert mean == pytest.approx(0.02) and largest == pytest.approx(0.02)
+    with pytest.raises(SystemExit, match="reference data .* is not there"):
+        validation.main(["--reference", str(shared_tmp / "missing.csv")])

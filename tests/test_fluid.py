@@ -319,6 +319,35 @@ def test_the_dam_break_opens_no_air_pocket_under_the_flow(comm):
     assert max(r["p_max"] for r in sim.history) < 1.5 * 1000.0 * G * 2 * a
 
 
+def _toe_acceleration(comm, resolution, dt=1e-4):
+    a = 0.146
+    h = a / resolution
+    cloud = ParticleCloud.concatenate([geometry.box([h, h], [a, 2 * a], h),
+                                       geometry.tank([2 * a + h, 3 * a], h, layers=2)])
+    sim = Simulation(comm, cloud, FluidSettings(gravity=(0.0, -G)),
+                     RemeshSettings(alpha=1.4, backend="auto"), TimeSettings(dt_max=dt))
+    sim.step(dt)
+    c = sim.cloud
+    bottom = np.flatnonzero((c.kind == Kind.FLUID) & (c.x[:, 1] < 1.5 * h))
+    toe = bottom[np.argmax(c.x[bottom, 0])]
+    return c.v[toe, 0] / sim.t / G
+
+
+def test_the_toe_of_the_dam_break_starts_with_a_logarithmic_singularity(comm):
+    # Where the column's free surface meets the floor, the initial pressure near the
+    # corner is p = -(2 rho g / pi) xi ln(xi) + O(xi) along the floor (xi the distance
+    # from the corner; harmonic, p = 0 on the free surface, dp/dy = -rho g on the
+    # floor), so the horizontal acceleration grows like (2 g / pi) ln(1 / xi): every
+    # halving of h starts the toe faster by the same amount, (2 / pi) ln 2 g = 0.44 g
+    # in the limit (measured 0.34-0.37 g from a/19 to a/154). The toe's first
+    # acceleration does not converge in h; its position does, as the singular region
+    # shrinks with h (README, the two resolutions).
+    coarse, middle, fine = (_toe_acceleration(comm, r) for r in (19, 38, 77))
+    first, second = middle - coarse, fine - middle
+    assert 0.25 < first < 0.55 and 0.25 < second < 0.55
+    assert abs(second / first - 1) < 0.25
+
+
 def test_a_pair_closer_than_the_remove_distance_is_merged():
     # Two fluid particles 0.4 h apart in a lattice of spacing h: merged with the 2-D
     # default (0.5 h), kept with 0.2 h.

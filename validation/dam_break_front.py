@@ -1,10 +1,11 @@
 """Surge front of the dam break against Martin & Moyce (1952), n^2 = 2.
 
-Runs ``demos/dam_break.py`` at h = a/38 (and at a/77 with ``--fine``) to t = 0.4 s and
-prints, per resolution, the RMS relative error of the front Z = x/a at the measured
-points the run reached (the demo's ``front_error``: the surge front, and in brackets
-any fluid particle of the mesh), the largest volume drift and the cost; with ``--fine``
-also the largest difference between the two resolutions at the data points. Writes
+Runs ``demos/dam_break.py`` at h = a/38 (and at a/77 with ``--fine``, or at any list
+of resolutions with ``--resolutions``) to t = 0.4 s and prints, per resolution, the RMS
+relative error of the front Z = x/a at the measured points the run reached (the demo's
+``front_error``: the surge front, and in brackets any fluid particle of the mesh), the
+largest volume drift and the cost; for each pair of successive resolutions also the
+mean and the largest difference of Z at the data points both reached. Writes
 ``front.png`` (every resolution against the experiment) to ``--out``.
 
 The reference data is ``../shared/validation/martin_moyce_1952_front_n2_2.csv``
@@ -47,11 +48,11 @@ def run(demo, resolution: float, t_end: float, out: Path, extra=()):
     return sim, time.perf_counter() - start, failure
 
 
-def summary(demo, resolution, sim, wall, failure) -> str:
+def summary(demo, resolution, sim, wall, failure, reference) -> str:
     if sim is None:
         return f"a/{resolution:g}: FAILED after {wall:.0f} s: {failure}"
-    error = demo.front_error(sim.history, A)[0]
-    error_any = demo.front_error(sim.history, A, key="front_any")[0]
+    error = demo.front_error(sim.history, A, reference)[0]
+    error_any = demo.front_error(sim.history, A, reference, key="front_any")[0]
     drift = max(abs(r["total_volume"] / sim.volume0 - 1) for r in sim.history)
     fluid = sim.history[0]["fluid_particles"]
     return (f"a/{resolution:g}: {fluid} fluid particles, {sim.step_count} steps to "
@@ -60,17 +61,19 @@ def summary(demo, resolution, sim, wall, failure) -> str:
             f"{100 * error_any:.1f} %), largest volume drift {100 * drift:.2f} %")
 
 
-def resolution_gap(demo, coarse, fine, key: str = "front") -> float:
-    """Largest relative difference of the two runs' Z at the data points both reached."""
-    _, data, T0, Z0 = demo.front_error(coarse.history, A, key=key)
-    _, _, T1, Z1 = demo.front_error(fine.history, A, key=key)
+def resolution_gap(demo, coarse, fine, reference, key: str = "front") -> tuple[float, float]:
+    """Mean and largest relative difference of the two runs' Z (fine over coarse, minus 1)
+    at the data points both reached (T <= 3.3)."""
+    _, data, T0, Z0 = demo.front_error(coarse.history, A, reference, key=key)
+    _, _, T1, Z1 = demo.front_error(fine.history, A, reference, key=key)
     points = data[(data[:, 0] <= min(T0.max(), T1.max(), 3.3)), 0]
     if points.size == 0:
-        return float("nan")
-    return float(np.max(np.abs(np.interp(points, T1, Z1) / np.interp(points, T0, Z0) - 1)))
+        return float("nan"), float("nan")
+    ratio = np.interp(points, T1, Z1) / np.interp(points, T0, Z0) - 1
+    return float(np.mean(ratio)), float(np.max(np.abs(ratio)))
 
 
-def plot(path, demo, results: dict) -> None:
+def plot(path, demo, results: dict, reference) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -81,7 +84,7 @@ def plot(path, demo, results: dict) -> None:
     for resolution, (sim, _, _) in results.items():
         if sim is None:
             continue
-        error, data, T, Z = demo.front_error(sim.history, A)
+        error, data, T, Z = demo.front_error(sim.history, A, reference)
         ax.plot(T, Z, "-", label=f"h = a/{resolution:g}: RMS error {100 * error:.1f} %")
     if data is not None:
         ax.plot(data[:, 0], data[:, 1], "ko", ms=4, label="Martin & Moyce (1952), $n^2 = 2$")
@@ -92,29 +95,43 @@ def plot(path, demo, results: dict) -> None:
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--fine", action="store_true", help="also run h = a/77 (long)")
+    parser.add_argument("--resolutions", type=float, nargs="+", default=None,
+                        help="the resolutions a/h to run (instead of 38, or 38 77 with --fine)")
     parser.add_argument("--t-end", type=float, default=0.4, help="end time [s]")
     parser.add_argument("--out", type=Path, default=Path("output/validation/dam_break"))
     parser.add_argument("--no-volume-recovery", action="store_true",
                         help="leave the free surface where the alpha shape puts it")
+    parser.add_argument("--reference", type=Path, default=None,
+                        help="the experiment's table (default: the demo's, in ../shared/validation)")
     args = parser.parse_args(argv)
+    demo = load_demo()
+    args.reference = args.reference or demo.REFERENCE
+    if not args.reference.exists():
+        # Checked before the runs: the point of this script is the comparison.
+        raise SystemExit(f"dam_break_front: the reference data {args.reference} is not there; "
+                         "give its path with --reference")
     extra = ["--no-volume-recovery"] if args.no_volume_recovery else []
 
-    demo = load_demo()
     comm = MPI.COMM_WORLD
-    resolutions = [38, 77] if args.fine else [38]
+    resolutions = args.resolutions or ([38, 77] if args.fine else [38])
     results = {r: run(demo, r, args.t_end, args.out / f"a{r}", extra) for r in resolutions}
     if comm.rank == 0:
         print("\ndam break against Martin & Moyce (1952):")
         for r, result in results.items():
-            print(summary(demo, r, *result))
-        sims = [sim for sim, _, _ in results.values()]
-        if len(sims) == 2 and all(sim is not None for sim in sims):
-            print("the two resolutions at the data points: largest difference "
-                  f"{100 * resolution_gap(demo, *sims):.1f} % (any mesh particle "
-                  f"{100 * resolution_gap(demo, *sims, key='front_any'):.1f} %)")
+            print(summary(demo, r, *result, args.reference))
+        pairs = list(zip(resolutions, resolutions[1:]))
+        for coarse, fine in pairs:
+            sims = results[coarse][0], results[fine][0]
+            if None in sims:
+                continue
+            mean, largest = resolution_gap(demo, *sims, args.reference)
+            any_mean, any_largest = resolution_gap(demo, *sims, args.reference, key="front_any")
+            print(f"a/{fine:g} against a/{coarse:g} at the data points: {100 * mean:+.1f} % on "
+                  f"average, at most {100 * largest:.1f} % (any mesh particle "
+                  f"{100 * any_mean:+.1f} %, {100 * any_largest:.1f} %)")
         if any(sim is not None for sim, _, _ in results.values()):
             args.out.mkdir(parents=True, exist_ok=True)
-            plot(args.out / "front.png", demo, results)
+            plot(args.out / "front.png", demo, results, args.reference)
             print(f"wrote {args.out / 'front.png'}", flush=True)
     return results
 
