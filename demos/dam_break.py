@@ -143,6 +143,9 @@ def plot_front(path, history, a: float) -> float:
     ax2.plot(T, np.array([r["p_max_over_rho_g_2a"] for r in history]), label=r"$p_{max} / \rho g 2a$")
     ax2.plot(T, np.array([r["p_max_over_neighbours"] for r in history]), lw=0.8,
              label=r"$p_{max}$ / its largest neighbour")
+    remesh = np.array([r["p_remesh_max"] for r in history]) / (1000.0 * G * 2 * a)
+    if remesh.any():   # with --remesh-projection: the impulses the new cells made
+        ax2.plot(T, remesh, lw=0.8, label=r"remesh projection $|\psi|_{max} / \rho g 2a$")
     io.finish_axes(ax2, r"$T = t\sqrt{2g/a}$", r"column height / a;  $p_{max} / \rho g 2a$")
     io.save_figure(fig, path)
     return error
@@ -167,6 +170,8 @@ def main(argv=None):
     parser.add_argument("--ci", action="store_true", help="coarse and short, for CI")
     parser.add_argument("--no-volume-recovery", action="store_true",
                         help="leave the free surface where the alpha shape puts it")
+    parser.add_argument("--remesh-projection", action="store_true",
+                        help="correct v^n onto each new mesh before the step (FluidSettings.remesh_projection)")
     args = parser.parse_args(argv)
     if args.ci:
         args.resolution, args.t_end = 10, 0.06
@@ -174,7 +179,8 @@ def main(argv=None):
     comm = MPI.COMM_WORLD
     a, h = args.a, args.a / args.resolution
     sim = Simulation(comm, make_cloud(a, h, args.length),
-                     FluidSettings(rho=1000.0, mu=1e-3, gravity=(0.0, -G)),
+                     FluidSettings(rho=1000.0, mu=1e-3, gravity=(0.0, -G),
+                                   remesh_projection=args.remesh_projection),
                      RemeshSettings(alpha=1.4, backend="auto",
                                     volume_recovery=not args.no_volume_recovery),
                      TimeSettings(dt_max=args.dt_max, courant=1.0),

@@ -107,18 +107,21 @@ def tag(h: float) -> str:
 
 
 # +
-def make_simulation(comm, h: float, volume_recovery: bool = True) -> Simulation:
+def make_simulation(comm, h: float, volume_recovery: bool = True,
+                    remesh_projection: bool = False) -> Simulation:
     return Simulation(comm, make_cloud(h),
-                      FluidSettings(rho=1000.0, mu=1e-3, gravity=(0.0, -G)),
+                      FluidSettings(rho=1000.0, mu=1e-3, gravity=(0.0, -G),
+                                    remesh_projection=remesh_projection),
                       RemeshSettings(alpha=1.4, backend="auto", volume_recovery=volume_recovery),
                       TimeSettings(dt_max=5e-3, courant=1.0))
 
 
 def simulate(comm, h: float, t_end: float, out: Path, max_steps=None, vtk_every=None,
-             png_every=None, log=print, volume_recovery=True) -> tuple[Simulation, str]:
+             png_every=None, log=print, volume_recovery=True,
+             remesh_projection=False) -> tuple[Simulation, str]:
     """Run one element size; returns the simulation and why it stopped early ('' if not)."""
     scale = max(1, round(0.05 / h))
-    sim = make_simulation(comm, h, volume_recovery)
+    sim = make_simulation(comm, h, volume_recovery, remesh_projection)
     sim.output(out, every=vtk_every or 10 * scale, png_every=png_every or 40 * scale,
                name=f"falling_square_{tag(h)}")
     if comm.rank == 0:
@@ -209,6 +212,8 @@ def main(argv=None):
     parser.add_argument("--ci", action="store_true", help="coarse and short, for CI")
     parser.add_argument("--no-volume-recovery", action="store_true",
                         help="leave the free surface where the alpha shape puts it")
+    parser.add_argument("--remesh-projection", action="store_true",
+                        help="correct v^n onto each new mesh before the step (FluidSettings.remesh_projection)")
     args = parser.parse_args(argv)
     comm = MPI.COMM_WORLD
     steps = vtk_every = png_every = None
@@ -216,7 +221,8 @@ def main(argv=None):
         args.sizes, args.t_end, steps, vtk_every, png_every = [0.05], 0.05, 10, 5, 5
 
     runs = {h: simulate(comm, h, args.t_end, args.out, steps, vtk_every, png_every,
-                        volume_recovery=not args.no_volume_recovery)
+                        volume_recovery=not args.no_volume_recovery,
+                        remesh_projection=args.remesh_projection)
             for h in args.sizes}
     if comm.rank == 0:
         plot_volume(args.out / "volume.png", runs)

@@ -125,6 +125,16 @@ class FluidSettings:
             where slivers move far within a step, keeping it regardless cost
             iterations and retries, hence the contraction test. False assembles it
             every iteration.
+        remesh_projection: before Step 1, correct v^n so that it meets the continuity
+            equation of the new mesh (assembled at x^n, where the last step left those
+            terms in balance on the old cells): the divergence that new cells bring
+            (a contact, a splash merging with the pool, an inserted particle) is then
+            taken out by a velocity correction instead of the step's pressure, which
+            otherwise stops it within one dt as a peak of about rho |dv| h / dt at one
+            node. The velocity change is the same; what the step reports as p is then
+            the pressure of the flow, and the impulse of the correction is reported
+            per step as ``p_remesh_max``. Not in the paper. Costs an assembly at x^n
+            and one more pressure solve per step (see the README).
         max_iterations: most fractional-step iterations in one step.
         tolerance: relative change of v that ends the iterations.
         pressure_tolerance: relative change of p that ends them. None: 1e-3 in 2-D,
@@ -146,6 +156,7 @@ class FluidSettings:
     projection: str = "implicit"
     reuse_preconditioner: bool = True
     reuse_operator: bool = True
+    remesh_projection: bool = False
     max_iterations: int = 20
     tolerance: float = 1e-4
     pressure_tolerance: float | None = None
@@ -172,6 +183,9 @@ class FluidSettings:
             raise ValueError(f"FluidSettings.projection must be 'lagged' or 'implicit', got {self.projection!r}")
         if self.projection == "implicit" and self.pressure_operator != "schur":
             raise ValueError("FluidSettings.projection='implicit' needs pressure_operator='schur'")
+        if not isinstance(self.remesh_projection, bool):
+            raise ValueError(f"FluidSettings.remesh_projection must be True or False, got "
+                             f"{self.remesh_projection!r}")
         if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
             raise ValueError(f"FluidSettings.max_iterations must be an integer >= 1, got {self.max_iterations!r}")
         if not (math.isfinite(self.tolerance) and 0 < self.tolerance < 1):
@@ -232,11 +246,12 @@ class StepResult:
     """What one fractional-step solve did."""
 
     __slots__ = ("converged", "iterations", "velocity_change", "pressure_change",
-                 "ksp_iterations", "failure", "history", "timings")
+                 "ksp_iterations", "failure", "history", "timings", "remesh_pressure")
 
     def __init__(self, converged, iterations, velocity_change, pressure_change, ksp_iterations,
-                 failure="", history=(), timings=None):
+                 failure="", history=(), timings=None, remesh_pressure=0.0):
         self.failure = failure
+        self.remesh_pressure = remesh_pressure   # largest |psi| of the remesh projection [Pa]
         self.timings = timings or {}  # seconds: assembly, solve, total
         self.history = list(history)  # (velocity change, pressure change) per iteration
         self.converged = converged
@@ -406,8 +421,9 @@ class FractionalStep:
         # Step 5 before the first iteration, with v^n: the first matrices are then
         # assembled about where the nodes end up, not at x^n, which saves one or two
         # iterations a step (dam break: 3.1 instead of 4.5).
-        fem.mesh.geometry.x[:, :step.bs] = x_start + dt * np.where(node_fixed, 0.0,
-                                                                    v_n[fem.node_particle])
+        remesh_pressure = step.remesh_projection() if s.remesh_projection else 0.0
+        v_start = step.v_old.x.array.reshape(-1, step.bs)[step.node_of_dof]
+        fem.mesh.geometry.x[:, :step.bs] = x_start + dt * np.where(node_fixed, 0.0, v_start)
         converged, dv_rel, dp_rel, it, failure, history = False, np.inf, np.inf, 0, "", []
         try:
             for it in range(1, s.max_iterations + 1):
@@ -450,7 +466,7 @@ class FractionalStep:
         step.destroy()
         timings = dict(step.timings, total=time.perf_counter() - start)
         return x, v, p, StepResult(converged, it, dv_rel, dp_rel, step.ksp_iterations,
-                                   failure, history, timings)
+                                   failure, history, timings, remesh_pressure)
 
 
 class _Step:
@@ -514,6 +530,7 @@ class _Step:
         self.p_zero = (free_surface[fem.dof_particle] if s.free_surface_pressure
                        else np.zeros(len(fem.dof_particle), bool))
         self.p_j.x.array[self.p_zero] = 0.0
+        self.num_owned = fem.num_owned
         self.owned_p = np.flatnonzero(self.p_zero[: fem.num_owned])
         start = V.dofmap.index_map.local_range[0]
         self.zero_rows = (self.owned_p + start).astype(PETSc.IntType)
@@ -581,13 +598,49 @@ class _Step:
 
     def pressure_increment(self, minv: np.ndarray, reuse: bool, keep: bool = True) -> np.ndarray:
         """Step 2: (L + dt S) dp = -(G^T v* + Q pi^j + L p^j), dp = 0 where p = 0."""
-        s, dt, vec = self.settings, self.dt, compat.petsc_vec
         tic = time.perf_counter()
+        b = self._continuity(self.v_star)
+        self._prepare_operator(minv, reuse and keep and self.settings.reuse_operator, reuse)
+        self.timings["assembly"] += time.perf_counter() - tic
+        return self._solve(b)
+
+    def remesh_projection(self) -> float:
+        """Correct v^n by dt M_d^-1 G psi, (L + dt S) psi = -(G^T v^n + Q pi + L p^n), all
+        on this mesh at x^n, before the nodes move: v^n then meets the continuity
+        equation of this mesh, and Step 2 solves only for the step's own forces.
+
+        The last step ended with these terms in balance on the old cells at the same
+        positions, so the residual is what the new cells changed. At x^n, not at the
+        predicted positions: there G^T v^n also holds how the cells deform with v^n,
+        the physics of the step, which the projection would then take out of p (the
+        dam break's largest pressure to t = 0.3 s fell from 0.83 to 0.50 rho g 2a that
+        way). Returns the largest |psi|: the pressure that, held over the step, gives
+        the impulse of the correction (an impact the new cells make shows there).
+        """
+        minv = self.assemble(first=True)
+        tic = time.perf_counter()
+        b = self._continuity(self.v_old)
+        self._prepare_operator(minv, keep=False, reuse_pc=False)
+        self.timings["assembly"] += time.perf_counter() - tic
+        psi = self._solve(b)
+        grad = self._gradients(self.dp)[0]
+        if self.slip is not None:
+            self.slip.tangential(grad)
+        change = self.dt * minv * grad
+        change[self.fixed_rows] = 0.0
+        for f in (self.v_old, self.v_j):
+            f.x.array[:] += change
+        local = float(np.abs(psi[: self.num_owned]).max(initial=0.0))
+        return self.comm.allreduce(local, op=MPI.MAX)
+
+    def _continuity(self, v):
+        """The PETSc vector -(G^T v + Q pi^j + L p^j) (the right-hand side of Eq. 30a)."""
+        vec = compat.petsc_vec
         halves = self._halves(self.pair)
-        halves[:, 0] = self.v_star.x.array.reshape(-1, self.bs)
+        halves[:, 0] = v.x.array.reshape(-1, self.bs)
         halves[:, 1] = self.pi_j.reshape(-1, self.bs)
         b = vec(self.rhs)
-        self.B.multTranspose(vec(self.pair), b)       # G^T v* + Q pi^j
+        self.B.multTranspose(vec(self.pair), b)       # G^T v + Q pi^j
         Lp = b.duplicate()
         self.L.mult(vec(self.p_j), Lp)
         b.axpy(1.0, Lp)
@@ -595,19 +648,27 @@ class _Step:
         if self.layered:   # L carries grad p - rho g: its rho g part (see project)
             b.axpy(-1.0, vec(self.weight_q))
         b.scale(-1.0)
-        ksp, dp = self.ksp, vec(self.dp)
-        if not (reuse and keep and s.reuse_operator):
-            A = self._operator(np.where(self.fixed_rows, 0.0, minv))
-            if self.any_zero_rows:   # collective: every rank calls it
-                # Dirichlet rows get a diagonal of the matrix's own size, or AMG suffers.
-                # Its value does not change dp (row and column are zeroed, b is 0
-                # there): one density, the densest fluid's, sets the size well enough.
-                A.zeroRowsColumns(self.zero_rows, diag=dt / self.rho_max)
-            ksp.setOperators(A)
-            # The operator changes little within a step: keep the first preconditioner.
-            ksp.getPC().setReusePreconditioner(reuse and s.reuse_preconditioner)
+        return b
+
+    def _prepare_operator(self, minv: np.ndarray, keep: bool, reuse_pc: bool) -> None:
+        """Give the KSP L + dt S assembled where the nodes are, unless ``keep``."""
+        if keep:
+            return
+        dt, ksp = self.dt, self.ksp
+        A = self._operator(np.where(self.fixed_rows, 0.0, minv))
+        if self.any_zero_rows:   # collective: every rank calls it
+            # Dirichlet rows get a diagonal of the matrix's own size, or AMG suffers.
+            # Its value does not change dp (row and column are zeroed, b is 0
+            # there): one density, the densest fluid's, sets the size well enough.
+            A.zeroRowsColumns(self.zero_rows, diag=dt / self.rho_max)
+        ksp.setOperators(A)
+        # The operator changes little within a step: keep the first preconditioner.
+        ksp.getPC().setReusePreconditioner(reuse_pc and self.settings.reuse_preconditioner)
+
+    def _solve(self, b) -> np.ndarray:
+        """dp from (L + dt S) dp = b, with dp = 0 where p = 0; ghosts updated."""
+        ksp, dp = self.ksp, compat.petsc_vec(self.dp)
         b.array[self.owned_p] = 0.0
-        self.timings["assembly"] += time.perf_counter() - tic
         tic = time.perf_counter()
         _zero(dp)
         ksp.solve(b, dp)

@@ -109,12 +109,14 @@ class StepInfo:
     solve (new cells, merged and inserted particles, and the volume recovery);
     ``volume_recovered`` the part of it the volume recovery made. ``dt_inversion`` is the
     bound on dt from the predicted inversion of a cell (``inf`` when none was due).
+    ``p_remesh_max`` is the largest pressure of the remesh projection (0 without it,
+    see ``FluidSettings.remesh_projection``).
     """
 
     __slots__ = ("step", "t", "dt", "iterations", "retries", "particles", "fluid_particles",
                  "isolated", "removed", "inserted", "escaped", "volume", "total_volume",
                  "volume_solve", "volume_remesh", "volume_recovered", "kinetic", "potential", "p_max",
-                 "p_max_over_neighbours", "dt_inversion", "ms",
+                 "p_max_over_neighbours", "p_remesh_max", "dt_inversion", "ms",
                  "ms_remesh", "ms_assembly", "ms_solve", "extra")
 
     def row(self) -> dict:
@@ -423,6 +425,7 @@ class Simulation:
         info.potential = float(-(cloud.mass[fluid] * (cloud.x[fluid] @ g)).sum())
         info.p_max = float(cloud.p[fluid].max(initial=0.0))
         info.p_max_over_neighbours = peak
+        info.p_remesh_max = float(result.remesh_pressure)
         info.extra = {}
         self.flying = np.zeros(cloud.n, dtype=bool)
         self.flying[isolated] = True

@@ -36,7 +36,8 @@ def _run(comm, cloud, steps, fluid=None, dt=5e-3, **kwargs):
     FluidSettings(),
     FluidSettings(projection="lagged"),
     FluidSettings(pressure_operator="laplacian", projection="lagged", max_iterations=60),
-], ids=["implicit", "lagged", "laplacian"])
+    FluidSettings(remesh_projection=True),
+], ids=["implicit", "lagged", "laplacian", "remesh_projection"])
 def test_hydrostatic_tank(comm, fluid):
     h, depth = 0.04, 0.32
     sim = _run(comm, _tank(h, depth=depth), 20, fluid)
@@ -346,6 +347,40 @@ def test_the_toe_of_the_dam_break_starts_with_a_logarithmic_singularity(comm):
     first, second = middle - coarse, fine - middle
     assert 0.25 < first < 0.55 and 0.25 < second < 0.55
     assert abs(second / first - 1) < 0.25
+
+
+def _kicked_tank(comm, remesh_projection):
+    """A settled tank in which one interior particle is given 0.5 m/s downwards, as a
+    splash merging with the pool leaves one: v^n is not divergence-free there."""
+    # Jittered: on an exact lattice every square is a cocircular tie, and rounding picks
+    # its diagonal differently on 1 and 2 ranks.
+    sim = _run(comm, _tank(jitter=0.1), 20, FluidSettings(remesh_projection=remesh_projection))
+    c = sim.cloud
+    fluid = np.flatnonzero(c.kind == Kind.FLUID)
+    node = fluid[np.argmin(np.linalg.norm(c.x[fluid] - [0.2, 0.16], axis=1))]
+    c.v[node] = [0.0, -0.5]
+    sim.step()
+    disturbance = np.abs(c.p[fluid] - 1000.0 * G * (0.32 - c.x[fluid, 1])).max()
+    return disturbance, c.v[node].copy(), sim.history[-1]["p_remesh_max"]
+
+
+def test_the_remesh_projection_takes_the_divergence_of_v_n_out_of_the_pressure(comm):
+    # Without the projection the step's pressure stops the divergent motion: the
+    # pressure around the node moves 0.94 kPa off hydrostatic. With it a velocity
+    # correction does that before Step 1, the pressure moves 0.35 kPa, the impulse is
+    # reported (0.94 kPa over the step), and the node ends with nearly the same
+    # velocity (0.367 against 0.404 m/s down).
+    plain, v_plain, none = _kicked_tank(comm, False)
+    projected, v_projected, impulse = _kicked_tank(comm, True)
+    assert none == 0.0
+    assert projected < 0.5 * plain
+    assert impulse == pytest.approx(plain, rel=0.3)
+    assert np.linalg.norm(v_projected - v_plain) < 0.1 * 0.5
+
+
+def test_remesh_projection_must_be_a_bool():
+    with pytest.raises(ValueError, match="remesh_projection must be True or False"):
+        FluidSettings(remesh_projection="yes")
 
 
 def test_a_pair_closer_than_the_remove_distance_is_merged():

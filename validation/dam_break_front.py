@@ -101,6 +101,8 @@ def main(argv=None):
     parser.add_argument("--out", type=Path, default=Path("output/validation/dam_break"))
     parser.add_argument("--no-volume-recovery", action="store_true",
                         help="leave the free surface where the alpha shape puts it")
+    parser.add_argument("--remesh-projection", action="store_true",
+                        help="correct v^n onto each new mesh before the step (FluidSettings.remesh_projection)")
     parser.add_argument("--reference", type=Path, default=None,
                         help="the experiment's table (default: the demo's, in ../shared/validation)")
     args = parser.parse_args(argv)
@@ -110,7 +112,8 @@ def main(argv=None):
         # Checked before the runs: the point of this script is the comparison.
         raise SystemExit(f"dam_break_front: the reference data {args.reference} is not there; "
                          "give its path with --reference")
-    extra = ["--no-volume-recovery"] if args.no_volume_recovery else []
+    extra = (["--no-volume-recovery"] if args.no_volume_recovery else []) + \
+        (["--remesh-projection"] if args.remesh_projection else [])
 
     comm = MPI.COMM_WORLD
     resolutions = args.resolutions or ([38, 77] if args.fine else [38])

@@ -94,11 +94,14 @@ def main(argv=None):
     parser.add_argument("--out", type=Path, default=Path("output/validation/falling_square"))
     parser.add_argument("--no-volume-recovery", action="store_true",
                         help="leave the free surface where the alpha shape puts it")
+    parser.add_argument("--remesh-projection", action="store_true",
+                        help="correct v^n onto each new mesh before the step (FluidSettings.remesh_projection)")
     args = parser.parse_args(argv)
 
     comm = MPI.COMM_WORLD
     runs = {h: demo.simulate(comm, h, args.t_end, args.out,
-                             volume_recovery=not args.no_volume_recovery) for h in args.sizes}
+                             volume_recovery=not args.no_volume_recovery,
+                             remesh_projection=args.remesh_projection) for h in args.sizes}
     if comm.rank == 0:
         print("\nfalling square, alpha = 1.4, V = fluid mesh + flying particles:")
         for h, (sim, failure) in runs.items():
