@@ -127,6 +127,8 @@ def main(argv=None):
     parser.add_argument("--t-end", type=float, default=0.4, help="end time [s]")
     parser.add_argument("--out", type=Path, default=Path("output/column_3d"))
     parser.add_argument("--ci", action="store_true", help="a few steps, for CI")
+    parser.add_argument("--remesh-projection", action="store_true",
+                        help="correct v^n onto each new mesh before the step (FluidSettings.remesh_projection)")
     args = parser.parse_args(argv)
     steps = None
     if args.ci:
@@ -139,7 +141,8 @@ def main(argv=None):
     comm = MPI.COMM_WORLD
     a = 0.1
     sim = Simulation(comm, make_cloud(args.h, a),
-                     FluidSettings(rho=1000.0, mu=1e-3, gravity=(0.0, 0.0, -G)),
+                     FluidSettings(rho=1000.0, mu=1e-3, gravity=(0.0, 0.0, -G),
+                                   remesh_projection=args.remesh_projection),
                      RemeshSettings(alpha=1.4),
                      TimeSettings(dt_max=5e-3, courant=1.0),
                      extractors=[front(a)])
