@@ -49,14 +49,15 @@ def test_hydrostatic_tank(comm, fluid):
     assert sim.history[-1]["p_max_over_neighbours"] < 1.1   # no peak stands alone
 
 
-def test_hydrostatic_tank_3d(comm):
+@pytest.mark.parametrize("remesh_projection", [False, True], ids=["plain", "remesh_projection"])
+def test_hydrostatic_tank_3d(comm, remesh_projection):
     # The exact lattice of geometry.box: its cospherical cubes must be split without
     # flat cells (cracks pushed water at rest at 1 g), and the air wedges at the walls
     # above the water line must not weigh on the surface (they pushed it at 0.25 g).
     depth = 0.24
     sim = Simulation(comm, lattice_tank_3d(top=depth),
-                     FluidSettings(gravity=(0.0, 0.0, -G)), RemeshSettings(min_measure=1e-3),
-                     TimeSettings(dt_max=5e-3))
+                     FluidSettings(gravity=(0.0, 0.0, -G), remesh_projection=remesh_projection),
+                     RemeshSettings(min_measure=1e-3), TimeSettings(dt_max=5e-3))
     sim.run(np.inf, max_steps=40, progress_every=0)
     c = sim.cloud
     floor = ((c.kind == Kind.WALL) & np.isclose(c.x[:, 2], 0.0)
