@@ -194,6 +194,7 @@ def test_checkpoint_is_complete_or_absent(comm, shared_tmp):
     (dict(pressure_tolerance=1.0), "pressure_tolerance must be in"),
     (dict(projection="none"), "projection must be"),
     (dict(pressure_operator="laplacian"), "projection='implicit' needs"),
+    (dict(remesh_projection="yes"), "remesh_projection must be True or False"),
 ])
 def test_bad_fluid_settings_name_the_problem(kwargs, message):
     with pytest.raises(ValueError, match=message):
@@ -377,11 +378,6 @@ def test_the_remesh_projection_takes_the_divergence_of_v_n_out_of_the_pressure(c
     assert projected < 0.5 * plain
     assert impulse == pytest.approx(plain, rel=0.3)
     assert np.linalg.norm(v_projected - v_plain) < 0.1 * 0.5
-
-
-def test_remesh_projection_must_be_a_bool():
-    with pytest.raises(ValueError, match="remesh_projection must be True or False"):
-        FluidSettings(remesh_projection="yes")
 
 
 def test_a_pair_closer_than_the_remove_distance_is_merged():
