@@ -562,10 +562,11 @@ class _Step:
         halves = self._halves(self.pair)
         return halves[:, 0].ravel(), halves[:, 1].ravel()
 
-    def assemble(self, first: bool) -> np.ndarray:
-        """M_d, M^, K v - f, [G; Q^T], L where the nodes are; returns M_d^-1."""
+    def assemble(self, first: bool, residual: bool = True) -> np.ndarray:
+        """M_d, M^, K v - f (unless not ``residual``), [G; Q^T], L where the nodes are;
+        returns M_d^-1."""
         tic = time.perf_counter()
-        vectors = [(self.pair_mass, "masses"), (self.res, "residual")]
+        vectors = [(self.pair_mass, "masses")] + ([(self.res, "residual")] if residual else [])
         if self.layered:
             vectors += [(self.weight_pi, "projected_weight"), (self.weight_q, "stabilised_weight")]
         for f, name in vectors:
@@ -618,7 +619,7 @@ class _Step:
         way). Returns the largest |psi|: the pressure that, held over the step, gives
         the impulse of the correction (an impact the new cells make shows there).
         """
-        minv = self.assemble(first=True)
+        minv = self.assemble(first=True, residual=False)   # K v - f is not in it
         tic = time.perf_counter()
         b = self._continuity(self.v_old)
         self._prepare_operator(minv, keep=False, reuse_pc=False)
