@@ -380,7 +380,8 @@ class FractionalStep:
     # -----------------------------------------------------------------------------------
     def solve(self, fem: FemMesh, x_n: np.ndarray, v_n: np.ndarray, p_n: np.ndarray,
               fixed: np.ndarray, free_surface: np.ndarray, dt: float, projection=None,
-              slip_normals: np.ndarray | None = None, material: np.ndarray | None = None):
+              slip_normals: np.ndarray | None = None, material: np.ndarray | None = None,
+              balanced: bool = True):
         """One time step of Steps 1-6 on the mesh ``fem``.
 
         Args:
@@ -403,6 +404,10 @@ class FractionalStep:
                 a node holds the material of the nearest fluid particle of the mesh);
                 a cell's rho and mu are the mean over the materials its nodes hold,
                 each counted once. None: every cell is material 0.
+            balanced: whether ``v_n`` and ``p_n`` come from a converged step (False for
+                the first step of a run, whose p = 0 holds nothing): only then does the
+                remesh projection run, since it takes what is out of balance on the new
+                mesh for what the new cells brought.
 
         Returns:
             ``(x, v, p, result)``: per-particle arrays at t_n + dt for the mesh particles
@@ -422,7 +427,7 @@ class FractionalStep:
         # assembled about where the nodes end up, not at x^n, which saves one or two
         # iterations a step (dam break: 3.1 instead of 4.5). With the remesh projection,
         # with the corrected v^n: 2.8 iterations instead of 3.2.
-        remesh_pressure = step.remesh_projection() if s.remesh_projection else 0.0
+        remesh_pressure = step.remesh_projection() if s.remesh_projection and balanced else 0.0
         v_start = step.v_old.x.array.reshape(-1, step.bs)[step.node_of_dof]
         fem.mesh.geometry.x[:, :step.bs] = x_start + dt * np.where(node_fixed, 0.0, v_start)
         converged, dv_rel, dp_rel, it, failure, history = False, np.inf, np.inf, 0, "", []

@@ -278,7 +278,7 @@ class Simulation:
         while True:
             x, v, p, result = self.solver.solve(fem, self.cloud.x, self.cloud.v, self.cloud.p,
                                                 fixed, surface, dt, projection, slip_normals,
-                                                self._materials())
+                                                self._materials(), balanced=self.step_count > 0)
             for key in solver_time:
                 solver_time[key] += result.timings[key]
             if result.converged:

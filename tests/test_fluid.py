@@ -405,11 +405,13 @@ def test_gravity_of_the_wrong_dimension_is_a_clear_error(comm):
         Simulation(comm, _tank(), FluidSettings(gravity=(0.0, 0.0, -G)))
 
 
-def test_slip_tank_is_hydrostatic(comm):
+@pytest.mark.parametrize("remesh_projection", [False, True], ids=["plain", "remesh_projection"])
+def test_slip_tank_is_hydrostatic(comm, remesh_projection):
     h, depth = 0.04, 0.32
     fluid = geometry.box([h, h], [0.4, depth], h)
     walls = geometry.tank([0.4 + h, depth + 4 * h], h, layers=2, slip=True)
-    sim = _run(comm, ParticleCloud.concatenate([fluid, walls]), 20)
+    sim = _run(comm, ParticleCloud.concatenate([fluid, walls]), 20,
+               FluidSettings(remesh_projection=remesh_projection))
     c = sim.cloud
     floor = (c.kind == Kind.WALL) & np.isclose(c.x[:, 1], 0.0) & (c.x[:, 0] > 0.1) & (c.x[:, 0] < 0.3)
     assert c.p[floor].mean() == pytest.approx(1000 * G * depth, rel=0.02)

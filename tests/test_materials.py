@@ -85,14 +85,19 @@ def test_light_fluid_over_heavy_fluid_weighs_both_layers(comm):
     assert sim.history[-1]["p_max_over_neighbours"] < 1.1
 
 
-def test_layered_fluid_stays_at_rest(comm):
+@pytest.mark.parametrize("remesh_projection", [False, True], ids=["plain", "remesh_projection"])
+def test_layered_fluid_stays_at_rest(comm, remesh_projection):
     # Before, a current ran along the interface and grew: 2e-2 sqrt(g H) after 1 s,
     # 0.1-0.3 after 2 s. Now hydrostatic rest is an exact discrete state (measured:
     # 6e-10 sqrt(g H) after 2 s, the particles within 1e-8 h of where they started).
+    # With the remesh projection too (5e-10), because it skips the first step: there
+    # p = 0 leaves the layers' weight out of balance, which it took for remesh
+    # divergence and turned into a current (1.8e-4 sqrt(g H) after 2 s).
     depth, h = 0.32, 0.04
     cloud = _layers(h=h, depth=depth)
-    sim = Simulation(comm, cloud, FluidSettings(fluids=(WATER, LIGHT)), RemeshSettings(),
-                     TimeSettings(dt_max=5e-3, courant=1.0))
+    sim = Simulation(comm, cloud, FluidSettings(fluids=(WATER, LIGHT),
+                                                remesh_projection=remesh_projection),
+                     RemeshSettings(), TimeSettings(dt_max=5e-3, courant=1.0))
     sim.run(2.0, progress_every=0)
     c = sim.cloud
     assert _fluid_speed(c) < 1e-6 * np.sqrt(G * depth)
