@@ -630,13 +630,11 @@ class _Step:
         self._prepare_operator(minv, keep=False, reuse_pc=False)
         self.timings["assembly"] += time.perf_counter() - tic
         psi = self._solve(b)
-        grad = self._gradients(self.dp)[0]
-        if self.slip is not None:
-            self.slip.tangential(grad)
-        change = self.dt * minv * grad
-        change[self.fixed_rows] = 0.0
+        # Step 3's correction, from v^n instead of v* (Step 1 sets v* afresh).
+        self.v_star.x.array[:] = self.v_old.x.array
+        corrected = self.correct_velocity(minv)
         for f in (self.v_old, self.v_j):
-            f.x.array[:] += change
+            f.x.array[:] = corrected
         local = float(np.abs(psi[: self.num_owned]).max(initial=0.0))
         return self.comm.allreduce(local, op=MPI.MAX)
 
