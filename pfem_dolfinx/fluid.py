@@ -859,12 +859,10 @@ def _mesh_materials(fem: FemMesh, settings: FluidSettings, material) -> np.ndarr
     None or the mesh has none. The same on every rank: the cloud is replicated."""
     if material is None:
         return np.zeros(1, dtype=np.int64)
-    present = np.unique(np.asarray(material)[fem.particles])
-    present = present[present >= 0]
-    count = len(settings.materials)
-    if present.size and present[-1] >= count:
-        raise ValueError(f"material {present[-1]} is in the mesh but FluidSettings has "
-                         f"{count} material(s)")
+    held = np.asarray(material)[fem.particles]
+    # Negative: a particle that carries none (what check_materials takes for not fluid).
+    settings.check_materials(np.where(held >= 0, Kind.FLUID, Kind.WALL), held)
+    present = np.unique(held[held >= 0])
     return present if present.size else np.zeros(1, dtype=np.int64)
 
 

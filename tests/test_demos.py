@@ -1,11 +1,14 @@
 """Every demo runs, coarse and short, on the ranks pytest runs on (1, and 2 under mpirun)."""
 
 import importlib.util
+import warnings
 from types import SimpleNamespace
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from pfem_dolfinx.mesher import FlatSimplexWarning
 
 DEMOS = sorted((Path(__file__).parents[1] / "demos").glob("*.py"))
 
@@ -20,7 +23,12 @@ def _load(path):
 @pytest.mark.parametrize("path", DEMOS, ids=[p.stem for p in DEMOS])
 def test_demo_runs_and_writes_its_output(path, shared_tmp, comm):
     out = shared_tmp / path.stem
-    _load(path).main(["--ci", "--out", str(out)])
+    with warnings.catch_warnings():
+        if path.stem == "column_3d":
+            # Its exact lattice, once moved, makes slivers at the walls: the demo says
+            # it warns, and that warning is not news in a test log.
+            warnings.simplefilter("ignore", FlatSimplexWarning)
+        _load(path).main(["--ci", "--out", str(out)])
     comm.barrier()
     assert list(out.glob("*.pvd")), "no ParaView file"
     assert list(out.glob("*.png")), "no PNG snapshot"
