@@ -20,7 +20,10 @@
 # its initial value, and the kinetic energy rises as the column falls, peaks when the
 # surge runs along the floor and is dissipated at the far wall. 3-D is expensive: a
 # particle spacing $h = 0.02$ m gives 200 fluid and about 1700 wall particles; each
-# step tetrahedralises all of them.
+# step tetrahedralises all of them. So coarse a column moves its volume by up to 5 %
+# when cells are remade (each of its cells is about half a percent of it); at
+# `--h 0.01` (1,800 fluid particles, 580 steps, about 4 minutes on 2 ranks) the
+# largest drift is 0.57 %.
 #
 # Run it: `mpirun -n 2 python3 demos/column_3d.py` (to $t = 0.4$ s, when the surge has
 # hit the far wall and fallen back: about 190 steps, one minute). It writes to
@@ -94,9 +97,9 @@ def plot_diagnostics(path, sim: Simulation) -> None:
 
     t = np.array([r["t"] for r in sim.history])
     column = lambda key: np.array([r[key] for r in sim.history])
-    drift = 100 * (column("total_volume") / sim.volume0 - 1)
+    drift = 100 * column("volume_drift")
     fig, (top, middle, bottom) = plt.subplots(3, 1, figsize=(6, 7.5), dpi=110, sharex=True)
-    top.plot(t, drift, label="mesh + flying particles")
+    top.plot(t, drift, label="mesh + flying + escaped particles")
     top.plot(t, 100 * (column("volume") / sim.volume0 - 1), "--", lw=0.8, label="mesh only")
     top.set_ylabel("volume drift [%]")
     top.legend(fontsize=8)
@@ -160,7 +163,7 @@ def main(argv=None):
     wall = time.perf_counter() - start
     if comm.rank == 0 and sim.history:
         plot_diagnostics(args.out / "diagnostics.png", sim)
-        drift = max(abs(r["total_volume"] / sim.volume0 - 1) for r in sim.history)
+        drift = max(abs(r["volume_drift"]) for r in sim.history)
         print(f"{sim.step_count} steps to t = {sim.t:.3f} s in {wall:.1f} s "
               f"({1e3 * wall / max(sim.step_count, 1):.0f} ms/step); largest volume drift "
               f"{100 * drift:.2f} %; wrote {args.out}", flush=True)

@@ -199,7 +199,7 @@ def main(argv=None):
     if comm.rank == 0:
         error = plot_front(args.out / "front.png", sim.history, a)
         error_any = front_error(sim.history, a, key="front_any")[0] if REFERENCE.exists() else math.nan
-        drift = max(abs(r["total_volume"] / sim.volume0 - 1) for r in sim.history)
+        drift = max(abs(r["volume_drift"]) for r in sim.history)
         print(f"{sim.step_count} steps in {wall:.1f} s ({1e3 * wall / max(len(sim.history), 1):.1f} "
               f"ms/step); front RMS error {100 * error:.1f} % (any mesh particle: "
               f"{100 * error_any:.1f} %); largest volume drift {100 * drift:.2f} %; wrote {args.out}",

@@ -146,7 +146,7 @@ def simulate(comm, h: float, t_end: float, out: Path, max_steps=None, vtk_every=
 def relative_volume(sim: Simulation) -> tuple[np.ndarray, np.ndarray]:
     """Time and V(t)/V(0), starting from (0, 1)."""
     t = np.array([0.0] + [r["t"] for r in sim.history])
-    v = np.array([1.0] + [r["total_volume"] / sim.volume0 for r in sim.history])
+    v = np.array([1.0] + [1.0 + r["volume_drift"] for r in sim.history])
     return t, v
 
 

@@ -111,11 +111,19 @@ class StepInfo:
     bound on dt from the predicted inversion of a cell (``inf`` when none was due).
     ``p_remesh_max`` is the largest pressure of the remesh projection (0 without it,
     see ``FluidSettings.remesh_projection``).
+
+    ``escaped`` counts the fluid particles this step found inside or behind a wall or
+    below every wall (water that went over a wall's top and fell outside, or through a
+    wall); they are removed at the end of the step. ``volume_escaped`` is the volume all
+    such particles took with them before this step (their mass over their rho), and
+    ``volume_drift`` is ``(total_volume + volume_escaped) / volume0 - 1``: water that
+    left the container is not a loss of the solver, and the volume recovery does not
+    make it again inside.
     """
 
     __slots__ = ("step", "t", "dt", "iterations", "retries", "particles", "fluid_particles",
                  "isolated", "removed", "inserted", "escaped", "volume", "total_volume",
-                 "volume_solve", "volume_remesh", "volume_recovered", "kinetic", "potential", "p_max",
+                 "volume_escaped", "volume_drift", "volume_solve", "volume_remesh", "volume_recovered", "kinetic", "potential", "p_max",
                  "p_max_over_neighbours", "p_remesh_max", "dt_inversion", "ms",
                  "ms_remesh", "ms_assembly", "ms_solve", "extra")
 
@@ -142,7 +150,7 @@ class Simulation:
     __slots__ = ("comm", "cloud", "fluid", "remesh", "time_settings", "solver", "t",
                  "step_count", "volume0", "extractors", "history", "_series", "_csv",
                  "_out", "_png_every", "_vtk_every", "_previous_volume", "dt_limit",
-                 "flying")
+                 "flying", "volume_escaped")
 
     def __init__(self, comm, cloud: ParticleCloud, fluid: FluidSettings | None = None,
                  remesh: RemeshSettings | None = None, time_settings: TimeSettings | None = None,
@@ -167,6 +175,7 @@ class Simulation:
         self._series = self._csv = self._out = None
         self._png_every = self._vtk_every = 0
         self.volume0 = self._initialise_mass()
+        self.volume_escaped = 0.0   # taken out of the container by escaped particles
 
     # -- set-up -------------------------------------------------------------------------
     def _up(self):
@@ -233,7 +242,7 @@ class Simulation:
                 log(f"step {info.step:5d}  t={info.t:.4f}  dt={info.dt:.2e}  "
                     f"particles={info.particles} (isolated {info.isolated})  "
                     f"iterations={info.iterations}  volume drift="
-                    f"{100 * (info.total_volume / self.volume0 - 1):+.3f} %  "
+                    f"{100 * info.volume_drift:+.3f} %  "
                     f"p_max={info.p_max:.0f} Pa  {info.ms:.1f} ms/step", flush=True)
             if checkpoint_every and checkpoint_path and self.step_count % checkpoint_every == 0:
                 self.checkpoint(checkpoint_path)
@@ -320,6 +329,10 @@ class Simulation:
         escaped, remove = _publish(self.comm, helper, checked)
         new = _publish(self.comm, 0, grown)
         info.escaped = int(escaped.sum())
+        info.volume_escaped = self.volume_escaped
+        info.volume_drift = (info.total_volume + self.volume_escaped) / self.volume0 - 1
+        # After this row: its volumes still hold the escaped particles.
+        self.volume_escaped += self._flying_volume(np.flatnonzero(escaped))
         info.volume_recovered = recovered
         info.dt_inversion = dt_inversion
         # Where the volume went: the solve (same cells, moved nodes) or the remesh
@@ -371,14 +384,15 @@ class Simulation:
         """Move the free surface to the target volume (rank 0); the signed volume moved
         and the mesh measure after the move, on every rank.
 
-        The target is the initial fluid volume minus what flies: the cells of this
-        step's shape should hold the rest. Rank 0 decides and broadcasts the moved
+        The target is the initial fluid volume minus what flies and what escaped
+        particles took out of the container: the cells of this step's shape should
+        hold the rest. Rank 0 decides and broadcasts the moved
         positions, so every rank's cloud stays identical (as for the cloud's health).
         """
         if not self.remesh.volume_recovery:
             return 0.0, _run_on(self.comm, 0, lambda: _volumes(self.cloud, shape)[0])
         def decide():
-            target = self.volume0 - self._flying_volume(shape.isolated)
+            target = self.volume0 - self.volume_escaped - self._flying_volume(shape.isolated)
             x, recovery = recover_volume(self.cloud, shape, target,
                                          self.remesh.recovery_offset(self.cloud.gdim))
             moved = np.flatnonzero((x != self.cloud.x).any(axis=1))
@@ -418,7 +432,8 @@ class Simulation:
         info.iterations, info.retries = result.iterations, retries
         info.particles, info.fluid_particles = cloud.n, int(fluid.sum())
         info.isolated, info.removed, info.inserted = len(isolated), 0, 0
-        info.escaped = 0   # the caller counts them
+        info.escaped = 0   # the caller counts them, and sets the two below
+        info.volume_escaped = info.volume_drift = math.nan
         info.volume = float(volume)
         info.total_volume = float(volume + self._flying_volume(isolated))
         info.kinetic = float(0.5 * (cloud.mass[fluid] * (cloud.v[fluid] ** 2).sum(axis=1)).sum())
@@ -469,6 +484,7 @@ class Simulation:
         def write():
             buffer = _io.BytesIO()
             np.savez(buffer, t=self.t, step=self.step_count, volume0=self.volume0,
+                     volume_escaped=self.volume_escaped,
                      dt_limit=self.dt_limit, **self.cloud.as_dict())
             io.atomic_write(path, buffer.getvalue())
 
@@ -485,6 +501,7 @@ class Simulation:
             self.t = float(data["t"])
             self.step_count = int(data["step"])
             self.volume0 = float(data["volume0"])
+            self.volume_escaped = float(data["volume_escaped"]) if "volume_escaped" in data else 0.0
             self.dt_limit = float(data["dt_limit"]) if "dt_limit" in data else self.time_settings.dt_max
         self._previous_volume = math.nan   # a diagnostic only: unknown after a restart
         self.flying = np.zeros(self.cloud.n, dtype=bool)

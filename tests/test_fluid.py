@@ -126,6 +126,37 @@ def test_flying_droplet_follows_a_parabola_and_rejoins(comm):
     assert index not in _isolated(sim), "the droplet should have rejoined the pool"
 
 
+def test_water_thrown_out_of_the_tank_is_accounted_for_and_not_made_again(comm, shared_tmp):
+    # Two droplets thrown high over the rims of a tank of water at rest fly (they
+    # touch nothing) until they are below every wall, escape and are removed. The
+    # volume they take with them, h^2 each, is counted as escaped; the volume recovery
+    # must not put it back into the tank (2 h^2 is past its dead band of 1.5 h^2), and
+    # the drift, which counts it, does not move when they go.
+    h = 0.04
+    pool = _tank(h, width=0.4, depth=0.16)
+    droplets = ParticleCloud([[0.3, 0.5], [0.1, 0.5]], h, v=[[2.0, 1.0], [-2.0, 1.0]])
+    sim = Simulation(comm, ParticleCloud.concatenate([pool, droplets]), FluidSettings(),
+                     RemeshSettings(), TimeSettings(dt_max=5e-3, courant=1.0))
+    fluid_in_pool = int((pool.kind == Kind.FLUID).sum())
+    sim.run(np.inf, max_steps=100, progress_every=0)
+    assert sum(r["escaped"] for r in sim.history) == 2
+    assert int((sim.cloud.kind == Kind.FLUID).sum()) == fluid_in_pool
+    assert sim.volume_escaped == pytest.approx(2 * h**2, rel=1e-9)   # their initial h^2 each
+    before = next(r for r in sim.history if r["escaped"])   # its volumes still hold them
+    last = sim.history[-1]
+    assert last["step"] > before["step"] + 5
+    # The tank's water: the same but for the cell of h^2 / 2 that its lattice corners
+    # flip in and out (where rounding decides; not at the same step on 2 ranks). With
+    # the escaped water made again, it grows by 2 h^2.
+    assert abs(last["volume"] - before["volume"]) < 0.75 * h**2
+    assert abs(last["volume_drift"] - before["volume_drift"]) < 0.75 * h**2 / sim.volume0
+    # A restart keeps the account (the recovery's target depends on it).
+    sim.checkpoint(shared_tmp / "escaped.npz")
+    again = Simulation(comm, pool, FluidSettings(), RemeshSettings(), TimeSettings())
+    again.restore(shared_tmp / "escaped.npz")
+    assert again.volume_escaped == sim.volume_escaped
+
+
 def _isolated(sim):
     from pfem_dolfinx import alpha_shape
 

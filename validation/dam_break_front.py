@@ -53,7 +53,7 @@ def summary(demo, resolution, sim, wall, failure, reference) -> str:
         return f"a/{resolution:g}: FAILED after {wall:.0f} s: {failure}"
     error = demo.front_error(sim.history, A, reference)[0]
     error_any = demo.front_error(sim.history, A, reference, key="front_any")[0]
-    drift = max(abs(r["total_volume"] / sim.volume0 - 1) for r in sim.history)
+    drift = max(abs(r["volume_drift"]) for r in sim.history)
     fluid = sim.history[0]["fluid_particles"]
     return (f"a/{resolution:g}: {fluid} fluid particles, {sim.step_count} steps to "
             f"t = {sim.t:.3f} s in {wall:.0f} s ({1e3 * wall / max(sim.step_count, 1):.0f} "

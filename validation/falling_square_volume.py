@@ -35,13 +35,16 @@ def volume_shares(sim) -> dict:
 
     The solve and remesh shares are the Simulation's ``volume_solve`` and
     ``volume_remesh`` columns; what the mesh lost to flying particles is the total
-    minus the mesh volume. The three add up to V(t)/V(0) - 1.
+    minus the mesh volume, and what escaped particles took out of the recipient is
+    ``volume_escaped``. The four add up to the drift, V(t)/V(0) - 1 with V the water in
+    the recipient plus what left it.
     """
     rows = sim.history
     share = lambda key: np.cumsum([r.get(key, np.nan) for r in rows]) / sim.volume0
     flying = np.array([r["total_volume"] - r["volume"] for r in rows]) / sim.volume0
+    escaped = np.array([r["volume_escaped"] for r in rows]) / sim.volume0
     return {"t": np.array([r["t"] for r in rows]), "solve": share("volume_solve"),
-            "remesh": share("volume_remesh"), "flying": flying}
+            "remesh": share("volume_remesh"), "flying": flying, "escaped": escaped}
 
 
 def summary(h: float, sim, failure: str, demo) -> str:
@@ -54,7 +57,7 @@ def summary(h: float, sim, failure: str, demo) -> str:
             f"to t = {sim.t:.3f} s, {ms:6.1f} ms/step: largest |volume drift| "
             f"{100 * demo.largest_drift(sim):6.2f} %, final {100 * demo.final_drift(sim):+6.2f} % "
             f"= solve {last('solve'):+.2f} % + remesh {last('remesh'):+.2f} % "
-            f"+ flying {last('flying'):+.2f} %")
+            f"+ flying {last('flying'):+.2f} % + escaped {last('escaped'):+.2f} %")
     return line + (f"  STOPPED: {failure}" if failure else "")
 
 
