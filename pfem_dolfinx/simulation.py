@@ -49,7 +49,7 @@ from mpi4py import MPI
 from . import io
 from .fem_mesh import create_fem_mesh
 from .fluid import INVERTED, FluidSettings, FractionalStep
-from .mesher import RemeshSettings, _mask, alpha_shape, circumradius_and_measure
+from .mesher import RemeshSettings, _mask, alpha_shape, simplex_measure
 from .particles import Kind, ParticleCloud
 from .volume import facet_normals, recover_volume, time_to_inversion
 from .walls import behind_wall, slip_normals
@@ -555,7 +555,7 @@ def _picklable(attempt):
 
 def _volumes(cloud: ParticleCloud, shape) -> tuple[float, np.ndarray]:
     """Mesh volume and each particle's share of it (a (d+1)-th of its cells)."""
-    measure = circumradius_and_measure(cloud.x, shape.cells)[1]
+    measure = simplex_measure(cloud.x, shape.cells)
     nodal = np.bincount(shape.cells.ravel(), np.repeat(measure / shape.cells.shape[1],
                                                         shape.cells.shape[1]),
                         minlength=cloud.n)
@@ -708,7 +708,7 @@ def _insertions(cloud: ParticleCloud, shape, insert_factor: float, at_walls: boo
         eligible |= (fluid_nodes == gdim) & ~surface[cells].any(axis=1)
     h = cloud.h[cells].mean(axis=1)
     regular = (math.sqrt(3) / 4 * h**2) if gdim == 2 else (h**3 / (6 * math.sqrt(2)))
-    measure = circumradius_and_measure(cloud.x, cells)[1]
+    measure = simplex_measure(cloud.x, cells)
     big = np.flatnonzero(eligible & (measure > insert_factor * regular))
     centroid = cloud.x[cells[big]].mean(axis=1)
     contact = fluid_nodes[big] < gdim + 1

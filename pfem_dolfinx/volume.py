@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .mesher import circumradius_and_measure
+from .mesher import simplex_measure
 from .particles import Kind, ParticleCloud
 
 __all__ = ["free_surface_normals", "facet_normals", "signed_measure", "time_to_inversion",
@@ -76,6 +76,11 @@ def time_to_inversion(x: np.ndarray, v: np.ndarray, cells: np.ndarray, horizon: 
     c = _measure_polynomial(x, v, cells)
     c = c[c[:, 0] != 0] * np.sign(c[c[:, 0] != 0, :1])   # orientation: positive at t = 0
     c = c[(c[:, 1:] < 0).any(axis=1)]                      # only a shrinking cell can invert
+    # On [0, horizon] each term is at least min(c_k, 0) horizon^k: a cell whose sum of
+    # those stays above zero (with a margin far above rounding) cannot invert, and most
+    # cannot; leaving them out spares the sampling below the bulk of its work.
+    bound = c[:, 0] + (np.minimum(c[:, 1:], 0.0) * horizon ** np.arange(1, c.shape[1])).sum(axis=1)
+    c = c[bound <= 1e-9 * c[:, 0]]
     if c.shape[0] == 0:
         return np.inf
 
@@ -254,7 +259,7 @@ def recover_volume(cloud: ParticleCloud, shape, target: float, max_offset: float
     cells = shape.cells
     if cells.size == 0:
         return x, Recovery()
-    before = volume = float(circumradius_and_measure(x, cells)[1].sum())
+    before = volume = float(simplex_measure(x, cells).sum())
     facets = np.asarray(shape.free_surface_facets, dtype=np.int64)
     if facets.size == 0:   # no free surface to move
         return x, Recovery(before=before, after=before)
@@ -291,7 +296,7 @@ def recover_volume(cloud: ParticleCloud, shape, target: float, max_offset: float
         if s == 0.0:
             break
         x, used, moves = trial, used + abs(s), moves + 1
-        volume = float(circumradius_and_measure(x, cells)[1].sum())
+        volume = float(simplex_measure(x, cells).sum())
     capped = used >= max_offset * (1 - 1e-12) and abs(target - volume) > tolerance * abs(target)
     return x, Recovery(moved=volume - before, before=before, after=volume, offset=used,
                        iterations=moves, capped=capped, frozen=int(frozen.sum()))
