@@ -554,11 +554,23 @@ def _picklable(attempt):
 
 
 def _volumes(cloud: ParticleCloud, shape) -> tuple[float, np.ndarray]:
-    """Mesh volume and each particle's share of it (a (d+1)-th of its cells)."""
-    measure = simplex_measure(cloud.x, shape.cells)
-    nodal = np.bincount(shape.cells.ravel(), np.repeat(measure / shape.cells.shape[1],
-                                                        shape.cells.shape[1]),
-                        minlength=cloud.n)
+    """Mesh volume and each fluid particle's share of it: of every cell, the same part
+    to each of its fluid nodes (walls and bodies hold no water).
+
+    So the fluid particles' shares add up to the mesh volume, and a particle that only
+    touches a wall (a droplet grazing a rim, the tip of a surge on the floor) holds the
+    whole of the cells it makes with the wall: when it flies off again, the mesh loses
+    those cells and the particle carries their volume. With a (d+1)-th of each cell
+    to every node, walls included, it carried a third of them and the rest was lost
+    (a droplet over a rim left with 0.32 h^2 of its h^2).
+    """
+    cells = shape.cells
+    measure = simplex_measure(cloud.x, cells)
+    fluid = (cloud.kind == Kind.FLUID)[cells]
+    holders = fluid.sum(axis=1, keepdims=True)
+    # A cell without a fluid node (none is kept, but be safe) is shared by all.
+    share = np.where(holders > 0, fluid / np.maximum(holders, 1), 1.0 / cells.shape[1])
+    nodal = np.bincount(cells.ravel(), (share * measure[:, None]).ravel(), minlength=cloud.n)
     return float(measure.sum()), nodal
 
 

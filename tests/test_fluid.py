@@ -157,6 +157,22 @@ def test_water_thrown_out_of_the_tank_is_accounted_for_and_not_made_again(comm, 
     assert again.volume_escaped == sim.volume_escaped
 
 
+def test_the_fluid_masses_add_up_to_the_mesh_volume(comm):
+    # Walls hold no water: each cell's volume goes to its fluid nodes only, so a
+    # particle that only touches a wall carries the cells it makes with it (a droplet
+    # grazing a rim kept a third of them before), and the masses of the fluid in the
+    # mesh add up to rho times the mesh's volume.
+    sim = Simulation(comm, _column_collapse(), FluidSettings(), RemeshSettings(),
+                     TimeSettings(dt_max=5e-3, courant=1.0))
+    for _ in range(8):
+        info = sim.step()
+        in_mesh = (sim.cloud.kind == Kind.FLUID) & ~sim.flying
+        # Before this step's removals and insertions, which the row's volume predates.
+        if info.removed or info.inserted:
+            continue
+        assert sim.cloud.mass[in_mesh].sum() / 1000.0 == pytest.approx(info.volume, rel=1e-12)
+
+
 def _isolated(sim):
     from pfem_dolfinx import alpha_shape
 
