@@ -150,11 +150,19 @@ def test_water_thrown_out_of_the_tank_is_accounted_for_and_not_made_again(comm, 
     # the escaped water made again, it grows by 2 h^2.
     assert abs(last["volume"] - before["volume"]) < 0.75 * h**2
     assert abs(last["volume_drift"] - before["volume_drift"]) < 0.75 * h**2 / sim.volume0
-    # A restart keeps the account (the recovery's target depends on it).
-    sim.checkpoint(shared_tmp / "escaped.npz")
-    again = Simulation(comm, pool, FluidSettings(), RemeshSettings(), TimeSettings())
+    # A restart after the escape keeps the account (the recovery's target depends on
+    # it) and continues exactly as the run that was not stopped.
+    settings = (FluidSettings(), RemeshSettings(), TimeSettings(dt_max=5e-3, courant=1.0))
+    first = Simulation(comm, ParticleCloud.concatenate([pool, droplets]), *settings)
+    first.run(np.inf, max_steps=before["step"] + 2, progress_every=0)
+    first.checkpoint(shared_tmp / "escaped.npz")
+    again = Simulation(comm, pool, *settings)
     again.restore(shared_tmp / "escaped.npz")
-    assert again.volume_escaped == sim.volume_escaped
+    assert again.volume_escaped == first.volume_escaped == pytest.approx(2 * h**2, rel=1e-9)
+    again.run(np.inf, max_steps=sim.step_count - again.step_count, progress_every=0)
+    assert again.t == sim.t and again.volume_escaped == sim.volume_escaped
+    for name, array in sim.cloud.as_dict().items():
+        assert np.array_equal(array, getattr(again.cloud, name)), name
 
 
 def test_the_fluid_masses_add_up_to_the_mesh_volume(comm):
