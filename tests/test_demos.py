@@ -88,3 +88,10 @@ def test_front_validation_compares_successive_resolutions(shared_tmp, comm):
     assert mean == pytest.approx(0.02) and largest == pytest.approx(0.02)
     with pytest.raises(SystemExit, match="reference data .* is not there"):
         validation.main(["--reference", str(shared_tmp / "missing.csv")])
+
+
+def test_falling_square_validation_counts_single_node_peaks():
+    validation = _load(Path(__file__).parents[1] / "validation" / "falling_square_volume.py")
+    rows = [{"p_max_over_neighbours": r, "p_max": p}
+            for r, p in [(0.9, 100.0), (1.6, 900.0), (1.5, 300.0), (3.0, 2500.0)]]
+    assert validation.pressure_peaks(SimpleNamespace(history=rows)) == (2, 2500.0)

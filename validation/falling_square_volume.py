@@ -2,10 +2,12 @@
 
 Runs ``demos/falling_square.py`` at the element sizes of the paper (0.05, 0.025 and
 0.01 m, alpha = 1.4) and prints one line per size: particles, steps, ms per step, the
-largest |V(t)/V(0) - 1| (V = fluid mesh plus flying particles) and where the change
-came from: the solve (same cells, nodes moved: the discrete incompressibility), the
-remesh (new cells: the alpha shape, merged and inserted particles) and the particles
-in flight. Writes ``volume.png`` (Fig. 10 and the shares) to ``--out``.
+largest |V(t)/V(0) - 1| (V = fluid mesh plus flying particles plus what escaped the
+recipient) and where the change came from: the solve (same cells, nodes moved: the
+discrete incompressibility), the remesh (new cells: the alpha shape, merged and
+inserted particles), the particles in flight and the water that splashed out; and the
+steps with a single-node pressure peak and the largest pressure. Writes ``volume.png``
+(Fig. 10 and the shares) to ``--out``.
 
 Run it: ``mpirun -n 2 python3 validation/falling_square_volume.py`` (the demo's
 default end time; see validation/README.md for the run times and measured numbers).
@@ -47,6 +49,15 @@ def volume_shares(sim) -> dict:
             "remesh": share("volume_remesh"), "flying": flying, "escaped": escaped}
 
 
+def pressure_peaks(sim, above: float = 1.5) -> tuple[int, float]:
+    """Steps whose largest fluid pressure is more than ``above`` times the largest of
+    that node's mesh neighbours (a single-node peak, ``p_max_over_neighbours``), and
+    the largest nodal pressure of the run [Pa]."""
+    ratios = np.array([r["p_max_over_neighbours"] for r in sim.history])
+    largest = max((r["p_max"] for r in sim.history), default=float("nan"))
+    return int((ratios > above).sum()), float(largest)
+
+
 def summary(h: float, sim, failure: str, demo) -> str:
     shares = volume_shares(sim)
     ms = np.mean([r["ms"] for r in sim.history]) if sim.history else float("nan")
@@ -58,6 +69,9 @@ def summary(h: float, sim, failure: str, demo) -> str:
             f"{100 * demo.largest_drift(sim):6.2f} %, final {100 * demo.final_drift(sim):+6.2f} % "
             f"= solve {last('solve'):+.2f} % + remesh {last('remesh'):+.2f} % "
             f"+ flying {last('flying'):+.2f} % + escaped {last('escaped'):+.2f} %")
+    peaks, p_max = pressure_peaks(sim)
+    line += (f"; {peaks} steps with a single-node pressure peak (over 1.5 times its "
+             f"largest neighbour's), largest p {p_max / 1e3:.1f} kPa")
     return line + (f"  STOPPED: {failure}" if failure else "")
 
 
