@@ -24,7 +24,6 @@ import scipy.spatial
 from .particles import Kind, ParticleCloud
 
 __all__ = ["RemeshSettings", "AlphaShape", "delaunay", "alpha_shape", "circumradius_and_measure",
-           "simplex_measure",
            "FlatSimplexWarning"]
 
 
@@ -386,18 +385,6 @@ def _lifted_delaunay(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 # -- alpha shape ---------------------------------------------------------------------------
-def simplex_measure(x: np.ndarray, simplices: np.ndarray) -> np.ndarray:
-    """Area (volume) of every simplex; the same numbers as :func:`circumradius_and_measure`
-    gives, without the circumradius (which only the alpha criterion needs)."""
-    p0 = x[simplices[:, 0]]
-    a = x[simplices[:, 1]] - p0
-    b = x[simplices[:, 2]] - p0
-    if x.shape[1] == 2:
-        return 0.5 * np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
-    c = x[simplices[:, 3]] - p0
-    return np.abs((a * np.cross(b, c)).sum(axis=1)) / 6.0
-
-
 def circumradius_and_measure(x: np.ndarray, simplices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Circumradius and area (volume) of every simplex, in closed form."""
     p0 = x[simplices[:, 0]]

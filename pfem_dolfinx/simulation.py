@@ -49,9 +49,9 @@ from mpi4py import MPI
 from . import io
 from .fem_mesh import create_fem_mesh
 from .fluid import INVERTED, FluidSettings, FractionalStep
-from .mesher import RemeshSettings, _mask, alpha_shape, simplex_measure
+from .mesher import RemeshSettings, _mask, alpha_shape
 from .particles import Kind, ParticleCloud
-from .volume import facet_normals, recover_volume, time_to_inversion
+from .volume import facet_normals, recover_volume, signed_measure, time_to_inversion
 from .walls import behind_wall, slip_normals
 
 __all__ = ["TimeSettings", "Simulation", "StepInfo"]
@@ -329,8 +329,6 @@ class Simulation:
         escaped, remove = _publish(self.comm, helper, checked)
         new = _publish(self.comm, 0, grown)
         info.escaped = int(escaped.sum())
-        info.volume_escaped = self.volume_escaped
-        info.volume_drift = (info.total_volume + self.volume_escaped) / self.volume0 - 1
         # After this row: its volumes still hold the escaped particles.
         self.volume_escaped += self._flying_volume(np.flatnonzero(escaped))
         info.volume_recovered = recovered
@@ -390,7 +388,7 @@ class Simulation:
         positions, so every rank's cloud stays identical (as for the cloud's health).
         """
         if not self.remesh.volume_recovery:
-            return 0.0, _run_on(self.comm, 0, lambda: _volumes(self.cloud, shape)[0])
+            return 0.0, _run_on(self.comm, 0, lambda: _mesh_volume(self.cloud, shape))
         def decide():
             target = self.volume0 - self.volume_escaped - self._flying_volume(shape.isolated)
             x, recovery = recover_volume(self.cloud, shape, target,
@@ -432,10 +430,11 @@ class Simulation:
         info.iterations, info.retries = result.iterations, retries
         info.particles, info.fluid_particles = cloud.n, int(fluid.sum())
         info.isolated, info.removed, info.inserted = len(isolated), 0, 0
-        info.escaped = 0   # the caller counts them, and sets the two below
-        info.volume_escaped = info.volume_drift = math.nan
+        info.escaped = 0   # the caller counts them
         info.volume = float(volume)
         info.total_volume = float(volume + self._flying_volume(isolated))
+        info.volume_escaped = self.volume_escaped   # before this step's escaped go
+        info.volume_drift = (info.total_volume + self.volume_escaped) / self.volume0 - 1
         info.kinetic = float(0.5 * (cloud.mass[fluid] * (cloud.v[fluid] ** 2).sum(axis=1)).sum())
         info.potential = float(-(cloud.mass[fluid] * (cloud.x[fluid] @ g)).sum())
         info.p_max = float(cloud.p[fluid].max(initial=0.0))
@@ -553,6 +552,10 @@ def _picklable(attempt):
         return None, RuntimeError(f"{type(error).__name__}: {error}")
 
 
+def _mesh_volume(cloud: ParticleCloud, shape) -> float:
+    return float(np.abs(signed_measure(cloud.x, shape.cells)).sum())
+
+
 def _volumes(cloud: ParticleCloud, shape) -> tuple[float, np.ndarray]:
     """Mesh volume and each fluid particle's share of it: of every cell, the same part
     to each of its fluid nodes (walls and bodies hold no water).
@@ -565,7 +568,7 @@ def _volumes(cloud: ParticleCloud, shape) -> tuple[float, np.ndarray]:
     (a droplet over a rim left with 0.32 h^2 of its h^2).
     """
     cells = shape.cells
-    measure = simplex_measure(cloud.x, cells)
+    measure = np.abs(signed_measure(cloud.x, cells))
     fluid = (cloud.kind == Kind.FLUID)[cells]
     holders = fluid.sum(axis=1, keepdims=True)
     # A cell without a fluid node (none is kept, but be safe) is shared by all.
@@ -720,7 +723,7 @@ def _insertions(cloud: ParticleCloud, shape, insert_factor: float, at_walls: boo
         eligible |= (fluid_nodes == gdim) & ~surface[cells].any(axis=1)
     h = cloud.h[cells].mean(axis=1)
     regular = (math.sqrt(3) / 4 * h**2) if gdim == 2 else (h**3 / (6 * math.sqrt(2)))
-    measure = simplex_measure(cloud.x, cells)
+    measure = np.abs(signed_measure(cloud.x, cells))
     big = np.flatnonzero(eligible & (measure > insert_factor * regular))
     centroid = cloud.x[cells[big]].mean(axis=1)
     contact = fluid_nodes[big] < gdim + 1

@@ -26,7 +26,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .mesher import simplex_measure
 from .particles import Kind, ParticleCloud
 
 __all__ = ["free_surface_normals", "facet_normals", "signed_measure", "time_to_inversion",
@@ -35,7 +34,9 @@ __all__ = ["free_surface_normals", "facet_normals", "signed_measure", "time_to_i
 
 # -- geometry --------------------------------------------------------------------------------
 def signed_measure(x: np.ndarray, cells: np.ndarray) -> np.ndarray:
-    """Signed area (volume) of every simplex: its sign is its orientation."""
+    """Signed area (volume) of every simplex: its sign is its orientation (its
+    absolute value the measure, as :func:`~pfem_dolfinx.mesher.circumradius_and_measure`
+    gives it, to the last bit)."""
     p0 = x[cells[:, 0]]
     edges = [x[cells[:, k]] - p0 for k in range(1, cells.shape[1])]
     if x.shape[1] == 2:
@@ -259,11 +260,11 @@ def recover_volume(cloud: ParticleCloud, shape, target: float, max_offset: float
     cells = shape.cells
     if cells.size == 0:
         return x, Recovery()
-    before = volume = float(simplex_measure(x, cells).sum())
+    reference = signed_measure(x, cells)
+    before = volume = float(np.abs(reference).sum())
     facets = np.asarray(shape.free_surface_facets, dtype=np.int64)
     if facets.size == 0:   # no free surface to move
         return x, Recovery(before=before, after=before)
-    reference = signed_measure(x, cells)
     band = dead_band * float(np.mean(cloud.h[shape.free_surface])) ** cloud.gdim \
         if len(shape.free_surface) else 0.0
     if abs(target - volume) <= max(band, tolerance * abs(target)):
@@ -296,7 +297,7 @@ def recover_volume(cloud: ParticleCloud, shape, target: float, max_offset: float
         if s == 0.0:
             break
         x, used, moves = trial, used + abs(s), moves + 1
-        volume = float(simplex_measure(x, cells).sum())
+        volume = float(np.abs(signed_measure(x, cells)).sum())
     capped = used >= max_offset * (1 - 1e-12) and abs(target - volume) > tolerance * abs(target)
     return x, Recovery(moved=volume - before, before=before, after=volume, offset=used,
                        iterations=moves, capped=capped, frozen=int(frozen.sum()))
