@@ -172,6 +172,9 @@ def main(argv=None):
                         help="leave the free surface where the alpha shape puts it")
     parser.add_argument("--remesh-projection", action="store_true",
                         help="correct v^n onto each new mesh before the step (FluidSettings.remesh_projection)")
+    parser.add_argument("--wall-refinement", type=float, default=1.0,
+                        help="fluid spacing near walls as a fraction of theirs, e.g. 0.5 "
+                             "(RemeshSettings.wall_refinement; 1 is off)")
     args = parser.parse_args(argv)
     if args.ci:
         args.resolution, args.t_end = 10, 0.06
@@ -182,7 +185,8 @@ def main(argv=None):
                      FluidSettings(rho=1000.0, mu=1e-3, gravity=(0.0, -G),
                                    remesh_projection=args.remesh_projection),
                      RemeshSettings(alpha=1.4, backend="auto",
-                                    volume_recovery=not args.no_volume_recovery),
+                                    volume_recovery=not args.no_volume_recovery,
+                                    wall_refinement=args.wall_refinement),
                      TimeSettings(dt_max=args.dt_max, courant=1.0),
                      extractors=[front_and_column(a, h)])
     if args.checkpoint and args.checkpoint.exists():

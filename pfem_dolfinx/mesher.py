@@ -99,6 +99,17 @@ class RemeshSettings:
         volume_recovery_offset: the largest move of a particle per step in the
             recovery, as a fraction of its h, in (0, 1]. None: 1 in 2-D, 0.1 in 3-D
             (:meth:`recovery_offset`).
+        wall_refinement: the spacing of the fluid near walls and bodies, as a fraction
+            of theirs, in (0, 1]. Each step a fluid particle within
+            ``wall_refinement_band`` spacings of the nearest wall or body particle gets
+            ``h = wall_refinement * h_wall`` and one farther away ``h = h_wall`` (the
+            walls carry the spacing); the insertion then fills the band and the merging
+            thins the water that leaves it. 1 (the default) leaves every h as it is.
+            Why: the surge of a dam break runs on a foot along the floor one or two
+            spacings thick, which a/38 cannot hold; with 0.5 the a/38 front is that of
+            a/77 (see :meth:`refines_near_walls`).
+        wall_refinement_band: how far the finer spacing reaches, in spacings of the
+            nearest wall or body particle (> 0).
     """
 
     alpha: float = 1.4
@@ -112,6 +123,8 @@ class RemeshSettings:
     insert_at_walls: bool | None = None
     volume_recovery: bool = True
     volume_recovery_offset: float | None = None
+    wall_refinement: float = 1.0
+    wall_refinement_band: float = 3.0
 
     def flat_measure(self, gdim: int) -> float:
         """``min_measure`` for cells of dimension ``gdim`` (its default if None)."""
@@ -159,6 +172,18 @@ class RemeshSettings:
         defaults = (0.5, 0.5, 2.0) if gdim == 2 else (0.2, 0.2, 3.0)
         given = (self.remove_distance, self.wall_distance, self.insert_factor)
         return tuple(float(d if v is None else v) for v, d in zip(given, defaults))
+
+    def refines_near_walls(self) -> bool:
+        """Whether the fluid spacing is refined near walls and bodies (``wall_refinement < 1``).
+
+        Measured on the dam break (2 ranks, to t = 0.3 s): a/38 with ``wall_refinement``
+        0.5 and a band of 3 spacings has its front within 0.02 % of plain a/77's on
+        average (12.4 % against 12.2 % from the experiment), where plain a/38 is 2.3 %
+        behind (9.9 %). The price is the time step of Eq. (33), set by the finer
+        spacing at the surge tip: 566 steps instead of 274, and 4,969 fluid particles
+        at t = 0.3 s instead of 3,900.
+        """
+        return self.wall_refinement < 1.0
 
     def inserts_at_walls(self, gdim: int) -> bool:
         """``insert_at_walls`` for a cloud of dimension ``gdim`` (its default if None).
@@ -223,6 +248,13 @@ class RemeshSettings:
                 and 0 < self.volume_recovery_offset <= 1.0):
             raise ValueError(f"RemeshSettings.volume_recovery_offset must be in (0, 1] or None, got "
                              f"{self.volume_recovery_offset!r}")
+        if not (isinstance(self.wall_refinement, (int, float)) and 0.1 <= self.wall_refinement <= 1.0):
+            raise ValueError(f"RemeshSettings.wall_refinement must be in [0.1, 1] (1 is off), got "
+                             f"{self.wall_refinement!r}")
+        if not (isinstance(self.wall_refinement_band, (int, float))
+                and math.isfinite(self.wall_refinement_band) and self.wall_refinement_band > 0):
+            raise ValueError(f"RemeshSettings.wall_refinement_band must be a positive number of "
+                             f"spacings, got {self.wall_refinement_band!r}")
         if self.backend not in _BACKENDS:
             raise ValueError(f"RemeshSettings.backend must be one of {_BACKENDS}, got {self.backend!r}")
         if self.backend == "triangle" and _triangle_module() is None:

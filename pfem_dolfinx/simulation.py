@@ -317,6 +317,8 @@ class Simulation:
         self._fly(isolated, dt)
         self.t += dt
         self.step_count += 1
+        if self.remesh.refines_near_walls():
+            self.cloud.h = _wall_refined_spacing(self.cloud, self.remesh)
 
         # The cloud's health, decided from this step's cloud and mesh and applied last.
         # What needs only the cloud (behind a wall, pairs too close) the helper rank
@@ -673,6 +675,27 @@ def _new_particles(cloud: ParticleCloud, settings: RemeshSettings, shape):
         return None
     return _insertions(cloud, shape, insert_factor, settings.inserts_at_walls(cloud.gdim),
                        wall_distance)
+
+
+def _wall_refined_spacing(cloud: ParticleCloud, settings: RemeshSettings) -> np.ndarray:
+    """h of every particle with the fluid's taken from the nearest solid particle's:
+    ``wall_refinement`` times it within ``wall_refinement_band`` of its spacings, all of
+    it farther away (:attr:`RemeshSettings.wall_refinement`).
+
+    The cloud's health acts on the new h in the same step: cells in the band that are
+    large for it get particles, and pairs that leave it closer than the merge distance
+    of the coarse spacing are merged.
+    """
+    h = cloud.h.copy()
+    fluid = np.flatnonzero(cloud.kind == Kind.FLUID)
+    solid = np.flatnonzero(cloud.kind != Kind.FLUID)
+    if fluid.size == 0 or solid.size == 0:
+        return h
+    distance, nearest = scipy.spatial.cKDTree(cloud.x[solid]).query(cloud.x[fluid])
+    h_wall = cloud.h[solid[nearest]]
+    inside = distance < settings.wall_refinement_band * h_wall
+    h[fluid] = np.where(inside, settings.wall_refinement * h_wall, h_wall)
+    return h
 
 
 def _removals(cloud: ParticleCloud, settings: RemeshSettings, escaped) -> np.ndarray:

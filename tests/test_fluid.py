@@ -276,6 +276,11 @@ def test_bad_time_settings_name_the_problem(kwargs, message):
     (dict(insert_factor=1.0), "insert_factor"),
     (dict(wall_distance=-0.5), "wall_distance"),
     (dict(insert_at_walls=1), "insert_at_walls"),
+    (dict(wall_refinement=0.0), "wall_refinement"),
+    (dict(wall_refinement=1.5), "wall_refinement"),
+    (dict(wall_refinement=float("nan")), "wall_refinement"),
+    (dict(wall_refinement_band=0.0), "wall_refinement_band"),
+    (dict(wall_refinement_band=float("inf")), "wall_refinement_band"),
 ])
 def test_bad_cloud_health_settings_name_the_problem(kwargs, message):
     with pytest.raises(ValueError, match=message):
@@ -592,3 +597,50 @@ def test_water_flows_around_an_obstacle_and_never_into_it(comm):
     assert (fluid[:, 0] > 0.4).sum() >= 2                   # some ran under it
     assert fluid[:, 1].max() > 0.2                          # and some splashed up its front
     assert max(abs(r["total_volume"] / sim.volume0 - 1) for r in sim.history) < 0.03
+
+
+def test_the_spacing_near_walls_is_the_refined_fraction_of_theirs():
+    from pfem_dolfinx.simulation import _wall_refined_spacing
+
+    h = 0.05
+    cloud = _tank(h, width=0.4, depth=0.4)
+    cloud.h[cloud.kind == Kind.FLUID] = 0.123          # replaced: the walls carry h
+    spacing = _wall_refined_spacing(cloud, RemeshSettings(wall_refinement=0.5,
+                                                          wall_refinement_band=2.0))
+    fluid = cloud.kind == Kind.FLUID
+    walls = ~fluid
+    gap = np.min(np.linalg.norm(cloud.x[fluid][:, None] - cloud.x[walls][None], axis=2), axis=1)
+    assert np.array_equal(spacing[fluid], np.where(gap < 2 * h, 0.5 * h, h))
+    assert np.array_equal(spacing[walls], cloud.h[walls])
+    assert 0 < (spacing[fluid] < h).sum() < fluid.sum()
+
+
+def test_wall_refinement_fills_the_band_and_keeps_the_tank_nearly_at_rest(comm):
+    # Water at rest in a tank with the spacing halved within 2 spacings of the walls:
+    # the insertion fills the band with the finer particles and the pressure at the
+    # floor stays hydrostatic. Not exactly at rest: after the filling the free surface
+    # is no longer a straight row, and the particles where it meets the side walls keep
+    # moving at about 0.03 sqrt(g H), the interior at 0.006 (measured over 120 steps;
+    # 1e-3 without refinement). A limit of the option, asserted so that it cannot grow.
+    h, depth = 0.04, 0.32
+    sim = Simulation(comm, _tank(h, depth=depth), FluidSettings(),
+                     RemeshSettings(wall_refinement=0.5, wall_refinement_band=2.0),
+                     TimeSettings(dt_max=5e-3, courant=1.0))
+    before = int((sim.cloud.kind == Kind.FLUID).sum())
+    sim.run(np.inf, max_steps=40, progress_every=0)
+    c = sim.cloud
+    fluid = c.kind == Kind.FLUID
+    fine = fluid & np.isclose(c.h, 0.5 * h)
+    low = fluid & (c.x[:, 1] < 2 * h) & (c.x[:, 0] > 2 * h) & (c.x[:, 0] < 0.4 - 2 * h)
+    # The row of coarse particles at y = h became the finer band: at least 1.5 times
+    # as many particles there, none of them coarse.
+    assert low.sum() > 1.5 * (0.4 - 4 * h) / h
+    assert np.all(fine[low])
+    assert fluid.sum() > before
+    assert max(abs(r["volume_drift"]) for r in sim.history) < 0.015   # 1.2 h^2
+    speed = np.linalg.norm(c.v, axis=1) / np.sqrt(G * depth)
+    assert speed[fluid].max() < 0.05
+    assert speed[fluid & (c.x[:, 1] < 0.5 * depth)].max() < 0.015
+    floor = (c.kind == Kind.WALL) & np.isclose(c.x[:, 1], 0.0) & (c.x[:, 0] > 0.1) & (c.x[:, 0] < 0.3)
+    assert c.p[floor].mean() == pytest.approx(1000 * G * depth, rel=0.03)
+    assert all(r["retries"] == 0 for r in sim.history)

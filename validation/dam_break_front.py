@@ -103,6 +103,8 @@ def main(argv=None):
                         help="leave the free surface where the alpha shape puts it")
     parser.add_argument("--remesh-projection", action="store_true",
                         help="correct v^n onto each new mesh before the step (FluidSettings.remesh_projection)")
+    parser.add_argument("--wall-refinement", type=float, default=1.0,
+                        help="fluid spacing near walls as a fraction of theirs (RemeshSettings.wall_refinement)")
     parser.add_argument("--reference", type=Path, default=None,
                         help="the experiment's table (default: the demo's, in ../shared/validation)")
     args = parser.parse_args(argv)
@@ -113,7 +115,8 @@ def main(argv=None):
         raise SystemExit(f"dam_break_front: the reference data {args.reference} is not there; "
                          "give its path with --reference")
     extra = (["--no-volume-recovery"] if args.no_volume_recovery else []) + \
-        (["--remesh-projection"] if args.remesh_projection else [])
+        (["--remesh-projection"] if args.remesh_projection else []) + \
+        (["--wall-refinement", f"{args.wall_refinement:g}"] if args.wall_refinement != 1 else [])
 
     comm = MPI.COMM_WORLD
     resolutions = args.resolutions or ([38, 77] if args.fine else [38])
