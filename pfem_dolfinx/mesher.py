@@ -106,8 +106,8 @@ class RemeshSettings:
             walls carry the spacing); the insertion then fills the band and the merging
             thins the water that leaves it. 1 (the default) leaves every h as it is.
             Why: the surge of a dam break runs on a foot along the floor one or two
-            spacings thick, which a/38 cannot hold; with 0.5 the a/38 front is that of
-            a/77 (see :meth:`refines_near_walls`).
+            spacings thick, which a/38 cannot hold; with 0.5 the a/38 front is near
+            the converged one, at four times the cost (see :meth:`refines_near_walls`).
         wall_refinement_band: how far the finer spacing reaches, in spacings of the
             nearest wall or body particle (> 0).
     """
@@ -176,12 +176,15 @@ class RemeshSettings:
     def refines_near_walls(self) -> bool:
         """Whether the fluid spacing is refined near walls and bodies (``wall_refinement < 1``).
 
-        Measured on the dam break (2 ranks, to t = 0.3 s): a/38 with ``wall_refinement``
-        0.5 and a band of 3 spacings has its front within 0.02 % of plain a/77's on
-        average (12.4 % against 12.2 % from the experiment), where plain a/38 is 2.3 %
-        behind (9.9 %). The price is the time step of Eq. (33), set by the finer
-        spacing at the surge tip: 566 steps instead of 274, and 4,969 fluid particles
-        at t = 0.3 s instead of 3,900.
+        Measured on the dam break (2 ranks, to t = 0.3 s, ``wall_refinement=0.5``, band
+        3): a/38 and a/77 are 0.9 % apart on average at the data points, 2.6 % at most
+        (2.5 and 4.0 % without), and their front errors against the experiment are
+        13.0 and 13.5 % (9.9 and 12.2 % without; plain a/154 gives 12.9 %): the refined a/38 is
+        near the converged front. The price is the time step of Eq. (33), set by the
+        finer spacing at the surge tip, and the particles of the band: the benchmark
+        case took 635 steps in 59 s on 2 ranks (4,841 fluid particles at the end)
+        against 296 steps in 15 s (3,078). In a tank at rest the free surface where it
+        meets the walls keeps moving at about 0.03 sqrt(g H) (see the test).
         """
         return self.wall_refinement < 1.0
 
