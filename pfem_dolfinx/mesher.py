@@ -100,16 +100,18 @@ class RemeshSettings:
             recovery, as a fraction of its h, in (0, 1]. None: 1 in 2-D, 0.1 in 3-D
             (:meth:`recovery_offset`).
         wall_refinement: the spacing of the fluid near walls and bodies, as a fraction
-            of theirs, in (0, 1]. Each step a fluid particle within
+            of theirs, in [0.1, 1]. Each step a fluid particle within
             ``wall_refinement_band`` spacings of the nearest wall or body particle gets
-            ``h = wall_refinement * h_wall`` and one farther away ``h = h_wall`` (the
-            walls carry the spacing); the insertion then fills the band and the merging
-            thins the water that leaves it. 1 (the default) leaves every h as it is.
+            ``h = wall_refinement * h_wall``; farther away its h grows linearly back to
+            ``h_wall`` over as many spacings again (the walls carry the spacing; a step
+            in h instead kept water at rest moving where particles flipped between the
+            two spacings). The insertion then fills the band and the merging thins the
+            water that leaves it. 1 (the default) leaves every h as it is.
             Why: the surge of a dam break runs on a foot along the floor one or two
             spacings thick, which a/38 cannot hold; with 0.5 the a/38 front is near
-            the converged one, at four times the cost (see :meth:`refines_near_walls`).
+            the converged one, at about five times the cost (see :meth:`refines_near_walls`).
         wall_refinement_band: how far the finer spacing reaches, in spacings of the
-            nearest wall or body particle (> 0).
+            nearest wall or body particle (> 0); the grading back takes as far again.
     """
 
     alpha: float = 1.4
@@ -177,14 +179,13 @@ class RemeshSettings:
         """Whether the fluid spacing is refined near walls and bodies (``wall_refinement < 1``).
 
         Measured on the dam break (2 ranks, to t = 0.3 s, ``wall_refinement=0.5``, band
-        3): a/38 and a/77 are 0.9 % apart on average at the data points, 2.6 % at most
-        (2.5 and 4.0 % without), and their front errors against the experiment are
-        13.0 and 13.5 % (9.9 and 12.2 % without; plain a/154 gives 12.9 %): the refined a/38 is
-        near the converged front. The price is the time step of Eq. (33), set by the
-        finer spacing at the surge tip, and the particles of the band: the benchmark
-        case took 635 steps in 59 s on 2 ranks (4,841 fluid particles at the end)
-        against 296 steps in 15 s (3,078). In a tank at rest the free surface where it
-        meets the walls keeps moving at about 0.03 sqrt(g H) (see the test).
+        3): a/38 and a/77 are 0.6 % apart on average at the data points, 1.7 % at most
+        (2.0 and 3.8 % without), and their front errors against the experiment are
+        12.7 and 13.3 % (10.2 and 12.2 % without; plain a/154 gives 12.9 %): the
+        refined a/38 is near the converged front. The price is the time step of
+        Eq. (33), set by the finer spacing at the surge tip, and the particles of the
+        band: the benchmark case took 640 steps in 76 s on 2 ranks (5,578 fluid
+        particles at the end) against 302 steps in 16 s (3,080).
         """
         return self.wall_refinement < 1.0
 

@@ -679,8 +679,9 @@ def _new_particles(cloud: ParticleCloud, settings: RemeshSettings, shape):
 
 def _wall_refined_spacing(cloud: ParticleCloud, settings: RemeshSettings) -> np.ndarray:
     """h of every particle with the fluid's taken from the nearest solid particle's:
-    ``wall_refinement`` times it within ``wall_refinement_band`` of its spacings, all of
-    it farther away (:attr:`RemeshSettings.wall_refinement`).
+    ``wall_refinement`` times it within ``wall_refinement_band`` of its spacings, then
+    growing linearly back to all of it over as many spacings again
+    (:attr:`RemeshSettings.wall_refinement`).
 
     The cloud's health acts on the new h in the same step: cells in the band that are
     large for it get particles, and pairs that leave it closer than the merge distance
@@ -693,8 +694,14 @@ def _wall_refined_spacing(cloud: ParticleCloud, settings: RemeshSettings) -> np.
         return h
     distance, nearest = scipy.spatial.cKDTree(cloud.x[solid]).query(cloud.x[fluid])
     h_wall = cloud.h[solid[nearest]]
-    inside = distance < settings.wall_refinement_band * h_wall
-    h[fluid] = np.where(inside, settings.wall_refinement * h_wall, h_wall)
+    # The fine spacing up to the band's edge, then graded back to the walls' over as
+    # far again: with a step in h at the edge the particles there flipped between the
+    # two spacings, and the insertions and merges that set off kept water at rest
+    # moving (0.03 sqrt(g H) in the test's tank).
+    band = settings.wall_refinement_band
+    ramp = np.clip(distance / (band * h_wall) - 1.0, 0.0, 1.0)
+    fine = settings.wall_refinement
+    h[fluid] = h_wall * (fine + (1.0 - fine) * ramp)
     return h
 
 
@@ -757,6 +764,12 @@ def _insertions(cloud: ParticleCloud, shape, insert_factor: float, at_walls: boo
         big, centroid = big[keep], centroid[keep]
     if big.size == 0:
         return None
+    # In the order of the cells' sorted nodes, not the triangulator's: that order
+    # follows round-off (points of one lattice column tie in x), so 1 and 2 ranks
+    # numbered the same new particles differently, and later merges, which keep the
+    # lower number, took different ones.
+    order = np.lexsort(np.sort(cells[big], axis=1).T[::-1])
+    big, centroid = big[order], centroid[order]
     nodes = cells[big]
     # The velocity interpolated at the centroid, a no-slip wall node's zero included:
     # the cell split in three carries the same linear field, so the integral of

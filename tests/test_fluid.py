@@ -201,29 +201,44 @@ def test_kept_operator_converges_to_the_same_solution(comm):
                                                              rel=1e-7)
 
 
-def test_one_rank_and_all_ranks_agree(comm):
+@pytest.mark.parametrize("remesh", [RemeshSettings(), RemeshSettings(wall_refinement=0.5)],
+                         ids=["defaults", "wall_refinement"])
+def test_one_rank_and_all_ranks_agree(comm, remesh):
     cloud = _column_collapse()
-    here = _run(comm, cloud, 12, dt=4e-3)
-    alone = _run(MPI.COMM_SELF, cloud, 12, dt=4e-3)
+    runs = []
+    for where in (comm, MPI.COMM_SELF):
+        sim = Simulation(where, cloud, FluidSettings(), remesh, TimeSettings(dt_max=4e-3, courant=1.0))
+        sim.run(np.inf, max_steps=12, progress_every=0)
+        runs.append(sim)
+    here, alone = runs
+    assert here.cloud.n == alone.cloud.n
     for a, b in zip(here.history, alone.history):
         assert a["total_volume"] == pytest.approx(b["total_volume"], rel=1e-8)
         assert a["iterations"] == b["iterations"]
     assert np.abs(here.cloud.x - alone.cloud.x).max() < 1e-9
 
 
-def test_restart_continues_exactly(comm, shared_tmp):
+@pytest.mark.parametrize("remesh", [RemeshSettings(), RemeshSettings(wall_refinement=0.5)],
+                         ids=["defaults", "wall_refinement"])
+def test_restart_continues_exactly(comm, shared_tmp, remesh):
     cloud = _tank(0.04, width=0.16, depth=0.24, length=0.5)
-    whole = _run(comm, cloud, 10, dt=4e-3)
-    first = _run(comm, cloud, 5, dt=4e-3)
+
+    def simulation():
+        return Simulation(comm, cloud, FluidSettings(), remesh, TimeSettings(dt_max=4e-3, courant=1.0))
+
+    whole, first = simulation(), simulation()
+    whole.run(np.inf, max_steps=10, progress_every=0)
+    first.run(np.inf, max_steps=5, progress_every=0)
     path = shared_tmp / "state.npz"
     first.checkpoint(path)
-    second = Simulation(comm, cloud, FluidSettings(), RemeshSettings(),
-                        TimeSettings(dt_max=4e-3, courant=1.0))
+    second = simulation()
     second.restore(path)
     second.run(np.inf, max_steps=5, progress_every=0)
     assert second.step_count == whole.step_count and second.t == whole.t
     for name, array in whole.cloud.as_dict().items():
         assert np.array_equal(array, getattr(second.cloud, name)), name
+    if remesh.refines_near_walls():   # the band was filled, and the restart kept it
+        assert whole.cloud.n > cloud.n and (whole.cloud.h < 0.04).any()
 
 
 def test_checkpoint_is_complete_or_absent(comm, shared_tmp):
@@ -599,29 +614,32 @@ def test_water_flows_around_an_obstacle_and_never_into_it(comm):
     assert max(abs(r["total_volume"] / sim.volume0 - 1) for r in sim.history) < 0.03
 
 
-def test_the_spacing_near_walls_is_the_refined_fraction_of_theirs():
+def test_the_spacing_near_walls_is_graded_from_the_refined_fraction_to_theirs():
     from pfem_dolfinx.simulation import _wall_refined_spacing
 
     h = 0.05
     cloud = _tank(h, width=0.4, depth=0.4)
     cloud.h[cloud.kind == Kind.FLUID] = 0.123          # replaced: the walls carry h
     spacing = _wall_refined_spacing(cloud, RemeshSettings(wall_refinement=0.5,
-                                                          wall_refinement_band=2.0))
+                                                          wall_refinement_band=1.5))
     fluid = cloud.kind == Kind.FLUID
     walls = ~fluid
     gap = np.min(np.linalg.norm(cloud.x[fluid][:, None] - cloud.x[walls][None], axis=2), axis=1)
-    assert np.array_equal(spacing[fluid], np.where(gap < 2 * h, 0.5 * h, h))
+    # Half the walls' h up to 1.5 of their spacings off them, linear back to theirs
+    # at 3 spacings, theirs beyond.
+    expected = h * (0.5 + 0.5 * np.clip(gap / (1.5 * h) - 1, 0, 1))
+    assert np.allclose(spacing[fluid], expected, rtol=1e-12)
     assert np.array_equal(spacing[walls], cloud.h[walls])
-    assert 0 < (spacing[fluid] < h).sum() < fluid.sum()
+    assert np.isclose(spacing[fluid], 0.5 * h).any() and np.isclose(spacing[fluid], h).any()
+    assert ((spacing[fluid] > 0.5 * h + 1e-9) & (spacing[fluid] < h - 1e-9)).any()
 
 
-def test_wall_refinement_fills_the_band_and_keeps_the_tank_nearly_at_rest(comm):
-    # Water at rest in a tank with the spacing halved within 2 spacings of the walls:
-    # the insertion fills the band with the finer particles and the pressure at the
-    # floor stays hydrostatic. Not exactly at rest: after the filling the free surface
-    # is no longer a straight row, and the particles where it meets the side walls keep
-    # moving at about 0.03 sqrt(g H), the interior at 0.006 (measured over 120 steps;
-    # 1e-3 without refinement). A limit of the option, asserted so that it cannot grow.
+def test_wall_refinement_fills_the_band_and_keeps_the_tank_at_rest(comm):
+    # Water at rest in a tank with the spacing halved within 2 spacings of the walls and
+    # graded back to theirs over 2 more: the insertion fills the band with the finer
+    # particles and the water stays at rest, as without the band. (With a step in h at the band's
+    # edge instead of the grading, the particles there flipped between the two
+    # spacings and the water kept moving at 0.03 sqrt(g H).)
     h, depth = 0.04, 0.32
     sim = Simulation(comm, _tank(h, depth=depth), FluidSettings(),
                      RemeshSettings(wall_refinement=0.5, wall_refinement_band=2.0),
@@ -630,17 +648,16 @@ def test_wall_refinement_fills_the_band_and_keeps_the_tank_nearly_at_rest(comm):
     sim.run(np.inf, max_steps=40, progress_every=0)
     c = sim.cloud
     fluid = c.kind == Kind.FLUID
-    fine = fluid & np.isclose(c.h, 0.5 * h)
-    low = fluid & (c.x[:, 1] < 2 * h) & (c.x[:, 0] > 2 * h) & (c.x[:, 0] < 0.4 - 2 * h)
+    low = fluid & (c.x[:, 1] < 1.5 * h) & (c.x[:, 0] > 2 * h) & (c.x[:, 0] < 0.4 - 2 * h)
     # The row of coarse particles at y = h became the finer band: at least 1.5 times
-    # as many particles there, none of them coarse.
+    # as many particles there, all at the fine end of the grading.
     assert low.sum() > 1.5 * (0.4 - 4 * h) / h
-    assert np.all(fine[low])
+    assert np.all(c.h[low] < 0.75 * h)
     assert fluid.sum() > before
-    assert max(abs(r["volume_drift"]) for r in sim.history) < 0.015   # 1.2 h^2
-    speed = np.linalg.norm(c.v, axis=1) / np.sqrt(G * depth)
-    assert speed[fluid].max() < 0.05
-    assert speed[fluid & (c.x[:, 1] < 0.5 * depth)].max() < 0.015
+    assert np.linalg.norm(c.v[fluid], axis=1).max() < 1e-3 * np.sqrt(G * depth)
     floor = (c.kind == Kind.WALL) & np.isclose(c.x[:, 1], 0.0) & (c.x[:, 0] > 0.1) & (c.x[:, 0] < 0.3)
-    assert c.p[floor].mean() == pytest.approx(1000 * G * depth, rel=0.03)
+    assert c.p[floor].mean() == pytest.approx(1000 * G * depth, rel=0.02)
+    # The exact lattice loses h^2 / 2 at a tank corner after the first step (a
+    # Delaunay tie, as without the band: 0.57 % here); nothing more.
+    assert max(abs(r["volume_drift"]) for r in sim.history) < 0.007
     assert all(r["retries"] == 0 for r in sim.history)
