@@ -106,7 +106,9 @@ class RemeshSettings:
             ``h_wall`` over as many spacings again (the walls carry the spacing; a step
             in h instead kept water at rest moving where particles flipped between the
             two spacings). The insertion then fills the band and the merging thins the
-            water that leaves it. 1 (the default) leaves every h as it is.
+            water that leaves it. 1 (the default) leaves every h as it is. 2-D only
+            (``Simulation`` raises for a 3-D cloud: a 3-D tank at rest did not stay
+            at rest with it).
             Why: the surge of a dam break runs on a foot along the floor one or two
             spacings thick, which a/38 cannot hold; with 0.5 the a/38 front is near
             the converged one, at about five times the cost (see :meth:`refines_near_walls`).

@@ -661,3 +661,9 @@ def test_wall_refinement_fills_the_band_and_keeps_the_tank_at_rest(comm):
     # Delaunay tie, as without the band: 0.57 % here); nothing more.
     assert max(abs(r["volume_drift"]) for r in sim.history) < 0.007
     assert all(r["retries"] == 0 for r in sim.history)
+
+
+def test_wall_refinement_in_3d_is_a_clear_error(comm):
+    with pytest.raises(ValueError, match="wall_refinement.*2-D only"):
+        Simulation(comm, lattice_tank_3d(top=0.24), FluidSettings(gravity=(0.0, 0.0, -G)),
+                   RemeshSettings(wall_refinement=0.5))
