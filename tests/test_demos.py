@@ -34,6 +34,15 @@ def test_demo_runs_and_writes_its_output(path, shared_tmp, comm):
     assert list(out.glob("*.png")), "no PNG snapshot"
 
 
+def test_dam_break_demo_runs_with_wall_refinement(shared_tmp, comm):
+    demo = _load(DEMOS[[p.stem for p in DEMOS].index("dam_break")])
+    sim = demo.main(["--ci", "--wall-refinement", "0.5", "--out", str(shared_tmp / "db_refined")])
+    fluid = sim.history[-1]["fluid_particles"]
+    assert fluid > sim.history[0]["fluid_particles"]      # the band was filled
+    assert sim.remesh.wall_refinement == 0.5
+    assert max(abs(r["volume_drift"]) for r in sim.history) < 0.01
+
+
 def test_water_column_only_isolated_droplets_fly(shared_tmp, comm):
     demo = _load(DEMOS[[p.stem for p in DEMOS].index("water_column")])
     cloud = demo.main(["--ci", "--out", str(shared_tmp / "wc")])
