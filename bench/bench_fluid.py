@@ -24,12 +24,17 @@ is then 1. Usage::
     python bench/bench_fluid.py                    # 1 and 2 ranks, table + JSON
     python bench/bench_fluid.py --quick            # one small case, a few steps
     python bench/bench_fluid.py --cases 2d-3k --t-end 0.3   # time to solution
+    python bench/bench_fluid.py --cases 2d-3k --repeat 3    # median of 3 runs, and spread
+    mpirun -n 2 python bench/bench_fluid.py --worker out.json --case 2d-5k   # one case, by hand
 
 With ``--t-end`` each case runs from t = 0 to that time with dt from Eq. (33)
 (``dt_max`` = 5e-3 s, Courant factor 1, as in the demo) instead of a fixed number of
 steps at dt = 5e-4 s, no step is left out, and the table adds the wall time of the
 loop: the number a user compares with another code.
-    mpirun -n 2 python bench/bench_fluid.py --worker out.json --case 2d-5k
+
+With ``--repeat N`` every case and rank count runs N times, interleaved (all cases
+once, then again), and the table shows the run of median time with the spread of all
+N: one run on a machine whose speed varies by 10-20 % (a virtual one) proves little.
 
 The JSON (``bench/results/fluid.json``) holds every row of the table and, per case,
 the measured steps one by one.
@@ -182,7 +187,8 @@ def table(rows: list[dict]) -> str:
     head = (f"{'dim':>3} {'fluid':>6} {'ranks':>5} {'steps':>5} {'ms/step':>8} {'its/step':>8} "
             + " ".join(f"{p + ' %':>10}" for p in PHASES)
             + f" {'ms/1k':>6} {'peak MB':>8} {'growth MB':>9}"
-            + (f" {'to t [s]':>9}" if any("time_to_t_s" in r for r in rows) else ""))
+            + (f" {'to t [s]':>9}" if any("time_to_t_s" in r for r in rows) else "")
+            + (f" {'spread of repeats':>18}" if any(len(r.get("repeats", [])) > 1 for r in rows) else ""))
     lines = [head, "-" * len(head)]
     for r in rows:
         start = (f"{r['gdim']:>3} {r.get('fluid_particles', '?'):>6} {r['ranks']:>5} "
@@ -194,8 +200,32 @@ def table(rows: list[dict]) -> str:
                      + " ".join(f"{r['share'][p]:>10.1f}" for p in PHASES)
                      + f" {r['ms_per_1k_particles']:>6.1f} {r['peak_rss_mb']:>8.0f}"
                      f" {r['rss_growth_mb']:>9.1f}"
-                     + (f" {r['time_to_t_s']:>9.1f}" if "time_to_t_s" in r else ""))
+                     + (f" {r['time_to_t_s']:>9.1f}" if "time_to_t_s" in r else "")
+                     + (f" {_spread(r['repeats']):>18}" if len(r.get("repeats", [])) > 1 else ""))
     return "\n".join(lines)
+
+
+def _measure(row: dict) -> float:
+    """What a repeat is ranked by: the time to t_end if run to it, else the ms per step."""
+    return row["time_to_t_s"] if "time_to_t_s" in row else row["ms_per_step"]
+
+
+def _spread(values: list[float]) -> str:
+    return f"{min(values):.1f}-{max(values):.1f}"
+
+
+def median_of_repeats(runs: list[dict]) -> dict:
+    """The run of median time among repeats of one case (the lower middle one of an even
+    number; a failed run wins: it is news).
+
+    The row gets ``repeats``, the measure of every run in the order they ran (seconds
+    to ``t_end``, or ms per step).
+    """
+    failed = [r for r in runs if "error" in r]
+    if failed:
+        return failed[0]
+    ranked = sorted(runs, key=_measure)
+    return {**ranked[(len(ranked) - 1) // 2], "repeats": [_measure(r) for r in runs]}
 
 
 def _run_case(case: str, ranks: int, warmup: int, steps: int, timeout: float,
@@ -243,6 +273,9 @@ def main() -> None:
     parser.add_argument("--t-end", type=float, default=None,
                         help="run each case to this time with dt from Eq. (33) (time to solution)")
     parser.add_argument("--ranks", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="runs of every case and rank count, interleaved; the table gives "
+                             "the median run and the spread (this machine's speed varies)")
     parser.add_argument("--timeout", type=float, default=1800, help="seconds per case and rank count")
     parser.add_argument("--out", type=Path, default=None,
                         help="JSON file (default results/fluid.json, results/fluid_to_t.json with --t-end)")
@@ -256,14 +289,20 @@ def main() -> None:
                args.t_end)
         return
 
+    if args.repeat < 1:
+        parser.error(f"--repeat must be at least 1, got {args.repeat}")
     start = time.perf_counter()
-    rows, info = [], {}
-    for case in args.cases or (QUICK if args.quick else FULL):
-        for ranks in args.ranks:
-            steps = args.steps or (3 if args.quick else DEFAULT_STEPS.get(case, 100))
-            row, case_info = _run_case(case, ranks, warmup, steps, args.timeout, args.t_end)
-            rows.append(row)
-            info = case_info or info
+    runs, info = {}, {}
+    cases = args.cases or (QUICK if args.quick else FULL)
+    # Interleaved, so that a slow spell of the machine falls on every case alike.
+    for _ in range(args.repeat):
+        for case in cases:
+            for ranks in args.ranks:
+                steps = args.steps or (3 if args.quick else DEFAULT_STEPS.get(case, 100))
+                row, case_info = _run_case(case, ranks, warmup, steps, args.timeout, args.t_end)
+                runs.setdefault((case, ranks), []).append(row)
+                info = case_info or info
+    rows = [median_of_repeats(r) for r in runs.values()]
     wall = time.perf_counter() - start
     how = (f"{warmup} warm-up steps left out, dt_max = {DT}" if args.t_end is None else
            f"from t = 0 to {args.t_end:g} s, dt from Eq. (33)")
