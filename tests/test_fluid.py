@@ -25,9 +25,13 @@ def _column_collapse(h=0.025):
                                       geometry.tank([0.5, 0.4], h, layers=2)])
 
 
-def _run(comm, cloud, steps, fluid=None, dt=5e-3, **kwargs):
-    sim = Simulation(comm, cloud, fluid or FluidSettings(), RemeshSettings(),
-                     TimeSettings(dt_max=dt, courant=1.0), **kwargs)
+def _simulation(comm, cloud, fluid=None, dt=5e-3, remesh=None, **kwargs):
+    return Simulation(comm, cloud, fluid or FluidSettings(), remesh or RemeshSettings(),
+                      TimeSettings(dt_max=dt, courant=1.0), **kwargs)
+
+
+def _run(comm, cloud, steps, fluid=None, dt=5e-3, remesh=None, **kwargs):
+    sim = _simulation(comm, cloud, fluid, dt, remesh, **kwargs)
     sim.run(np.inf, max_steps=steps, progress_every=0)
     return sim
 
@@ -205,12 +209,8 @@ def test_kept_operator_converges_to_the_same_solution(comm):
                          ids=["defaults", "wall_refinement"])
 def test_one_rank_and_all_ranks_agree(comm, remesh):
     cloud = _column_collapse()
-    runs = []
-    for where in (comm, MPI.COMM_SELF):
-        sim = Simulation(where, cloud, FluidSettings(), remesh, TimeSettings(dt_max=4e-3, courant=1.0))
-        sim.run(np.inf, max_steps=12, progress_every=0)
-        runs.append(sim)
-    here, alone = runs
+    here = _run(comm, cloud, 12, dt=4e-3, remesh=remesh)
+    alone = _run(MPI.COMM_SELF, cloud, 12, dt=4e-3, remesh=remesh)
     assert here.cloud.n == alone.cloud.n
     for a, b in zip(here.history, alone.history):
         assert a["total_volume"] == pytest.approx(b["total_volume"], rel=1e-8)
@@ -222,16 +222,11 @@ def test_one_rank_and_all_ranks_agree(comm, remesh):
                          ids=["defaults", "wall_refinement"])
 def test_restart_continues_exactly(comm, shared_tmp, remesh):
     cloud = _tank(0.04, width=0.16, depth=0.24, length=0.5)
-
-    def simulation():
-        return Simulation(comm, cloud, FluidSettings(), remesh, TimeSettings(dt_max=4e-3, courant=1.0))
-
-    whole, first = simulation(), simulation()
-    whole.run(np.inf, max_steps=10, progress_every=0)
-    first.run(np.inf, max_steps=5, progress_every=0)
+    whole = _run(comm, cloud, 10, dt=4e-3, remesh=remesh)
+    first = _run(comm, cloud, 5, dt=4e-3, remesh=remesh)
     path = shared_tmp / "state.npz"
     first.checkpoint(path)
-    second = simulation()
+    second = _simulation(comm, cloud, dt=4e-3, remesh=remesh)
     second.restore(path)
     second.run(np.inf, max_steps=5, progress_every=0)
     assert second.step_count == whole.step_count and second.t == whole.t
