@@ -276,9 +276,9 @@ class _Forms:
     weighted product. The lumped M_d and M^ are one vector in the same way.
     """
 
-    __slots__ = ("v_j", "dt", "rho", "mu", "excess", "g", "residual", "gradients", "masses",
-                 "stabilised_laplacian", "plain_laplacian", "projected_weight",
-                 "stabilised_weight")
+    __slots__ = ("v_j", "dt", "rho", "mu", "excess", "g", "p_c", "pair_c", "residual",
+                 "gradients", "masses", "stabilised_laplacian", "plain_laplacian",
+                 "projected_weight", "stabilised_weight", "gradients_of", "continuity_of")
 
     def __init__(self, comm, settings: FluidSettings, jit_options=None):
         gdim = settings.gdim
@@ -293,6 +293,9 @@ class _Forms:
         # rho minus the densest fluid's, where the mesh holds fluids of different rho.
         self.excess = compat.coefficient(cellwise, 3)
         self.g = ufl.Constant(domain, shape=(gdim,))
+        # A pressure, and a pair [v; pi], whose products with [G; Q^T] and L are wanted.
+        self.p_c = compat.coefficient(Vs, 4)
+        self.pair_c = compat.coefficient(Ps, 5)
         w = ufl.TestFunction(Ws)
         q, dp = ufl.TestFunction(Vs), ufl.TrialFunction(Vs)
         pair = ufl.TestFunction(Ps)
@@ -331,6 +334,16 @@ class _Forms:
         self.stabilised_weight = compile_(tau * ufl.inner(weight, ufl.grad(q)) * dx_tau)
         # 1/rho per cell: the Laplacian that approximates G^T M_d^-1 G where rho varies.
         self.plain_laplacian = compile_(ufl.inner(ufl.grad(dp), ufl.grad(q)) / self.rho * dx)
+        # The products of the iterations as vectors: [G; Q^T] p and [G; Q^T]^T [v; pi] + L p,
+        # the same integrals as the matrices' rows (one quadrature point is exact for both).
+        # Assembling a vector costs a fraction of a matrix, so an iteration that keeps the
+        # operator assembles no matrix at all (_Step.assemble).
+        v_c = ufl.as_vector([self.pair_c[i] for i in range(gdim)])
+        pi_c = ufl.as_vector([self.pair_c[gdim + i] for i in range(gdim)])
+        self.gradients_of = compile_((self.p_c * ufl.div(w_v)
+                                      + tau * ufl.inner(w_pi, ufl.grad(self.p_c))) * dx_tau)
+        self.continuity_of = compile_((q * ufl.div(v_c) + tau * ufl.inner(pi_c, ufl.grad(q))
+                                       + tau * ufl.inner(ufl.grad(self.p_c), ufl.grad(q))) * dx_tau)
 
 
 def _zero(vec):
@@ -433,9 +446,12 @@ class FractionalStep:
         converged, dv_rel, dp_rel, it, failure, history = False, np.inf, np.inf, 0, "", []
         try:
             for it in range(1, s.max_iterations + 1):
-                minv = step.assemble(first=it == 1)            # on the configuration x^j
+                # The operator of the first iteration serves the next ones while they
+                # converge (reuse_operator); a new one needs the matrices where the nodes are.
+                rebuild = it == 1 or not (s.reuse_operator and _contracting(history))
+                minv = step.assemble(first=it == 1, matrices=rebuild)   # on the configuration x^j
                 step.predict_velocity(minv)                    # Step 1
-                dp = step.pressure_increment(minv, reuse=it > 1, keep=_contracting(history))  # Step 2
+                dp = step.pressure_increment(minv, rebuild, reuse_pc=it > 1)  # Step 2
                 p_new = step.p_j.x.array + dp
                 p_new[step.p_zero] = 0.0
                 v_new = step.correct_velocity(minv)            # Step 3
@@ -503,7 +519,7 @@ class _Step:
         # Decided from the whole mesh, so alike on every rank (the assembly is collective).
         self.layered = bool(rho_present.min() < self.rho_max)
         self.v_j, self.v_star, self.v_old, self.res = fn(W), fn(W), fn(W), fn(W)
-        self.p_j, self.dp, self.rhs = fn(V), fn(V), fn(V)
+        self.p_j, self.dp, self.rhs, self.p_c = fn(V), fn(V), fn(V), fn(V)
         self.pair, self.pair_mass, self.weights = fn(P), fn(P), fn(P)
         fem.to_function(v_n, self.v_j)
         fem.to_function(v_n, self.v_old)
@@ -511,9 +527,11 @@ class _Step:
         self.pi_j = np.zeros_like(self.v_j.x.array)
         self.mass = self.mhat = None
         self.excess = self.weight_pi = self.weight_q = None
-        coeffs = {F.v_j: self.v_j, F.rho: self.rho, F.mu: self.mu}
+        coeffs = {F.v_j: self.v_j, F.rho: self.rho, F.mu: self.mu, F.p_c: self.p_c,
+                  F.pair_c: self.pair}
         bound = [("residual", [W]), ("masses", [P]), ("gradients", [P, V]),
-                 ("stabilised_laplacian", [V, V]), ("plain_laplacian", [V, V])]
+                 ("stabilised_laplacian", [V, V]), ("plain_laplacian", [V, V]),
+                 ("gradients_of", [P]), ("continuity_of", [V])]
         if self.layered:
             self.excess, self.weight_pi, self.weight_q = fn(Q), fn(P), fn(V)
             self.excess.x.array[:] = self.rho.x.array - self.rho_max
@@ -559,29 +577,33 @@ class _Step:
         """The pair-space array as ``(nodes, 2, d)``: [:, 0] velocity, [:, 1] projection rows."""
         return function.x.array.reshape(-1, 2, self.bs)
 
+    def _assemble_vector(self, f, name: str) -> None:
+        """The vector of form ``name`` into Function ``f``, ghosts included."""
+        vec = compat.petsc_vec(f)
+        _zero(vec)
+        dolfinx.fem.petsc.assemble_vector(vec, self.forms[name])
+        _finish(vec)
+
     def _gradients(self, p) -> tuple[np.ndarray, np.ndarray]:
-        """``(G p, Q^T p)`` from one product with [G; Q^T], ghosts included."""
-        vec = compat.petsc_vec
-        self.B.mult(vec(p), vec(self.pair))
-        _forward(vec(self.pair))
+        """``(G p, Q^T p)`` where the nodes are, ghosts included, for a Function ``p``."""
+        self.p_c.x.array[:] = p.x.array
+        self._assemble_vector(self.pair, "gradients_of")
         halves = self._halves(self.pair)
         return halves[:, 0].ravel(), halves[:, 1].ravel()
 
-    def assemble(self, first: bool, residual: bool = True) -> np.ndarray:
-        """M_d, M^, K v - f (unless not ``residual``), [G; Q^T], L where the nodes are;
-        returns M_d^-1."""
+    def assemble(self, first: bool, residual: bool = True, matrices: bool = True) -> np.ndarray:
+        """M_d, M^, K v - f (unless not ``residual``) where the nodes are, and [G; Q^T] and
+        L if ``matrices`` (only the pressure operator needs them: the iterations' products
+        are assembled as vectors); returns M_d^-1."""
         tic = time.perf_counter()
         vectors = [(self.pair_mass, "masses")] + ([(self.res, "residual")] if residual else [])
         if self.layered:
             vectors += [(self.weight_pi, "projected_weight"), (self.weight_q, "stabilised_weight")]
         for f, name in vectors:
-            vec = compat.petsc_vec(f)
-            _zero(vec)
-            dolfinx.fem.petsc.assemble_vector(vec, self.forms[name])
-            _finish(vec)
+            self._assemble_vector(f, name)
         for M, name in ((self.B, "gradients"), (self.L, "stabilised_laplacian"),
                         (self.lap, "plain_laplacian")):
-            if M is not None:
+            if M is not None and matrices:
                 M.zeroEntries()
                 dolfinx.fem.petsc.assemble_matrix(M, self.forms[name])
                 M.assemble()
@@ -603,11 +625,12 @@ class _Step:
         if self.slip is not None:
             self.slip.prescribe_normal(self.v_star.x.array, self.v_fixed)
 
-    def pressure_increment(self, minv: np.ndarray, reuse: bool, keep: bool = True) -> np.ndarray:
-        """Step 2: (L + dt S) dp = -(G^T v* + Q pi^j + L p^j), dp = 0 where p = 0."""
+    def pressure_increment(self, minv: np.ndarray, rebuild: bool, reuse_pc: bool) -> np.ndarray:
+        """Step 2: (L + dt S) dp = -(G^T v* + Q pi^j + L p^j), dp = 0 where p = 0; the
+        operator is assembled afresh if ``rebuild`` (the matrices must then be too)."""
         tic = time.perf_counter()
         b = self._continuity(self.v_star)
-        self._prepare_operator(minv, reuse and keep and self.settings.reuse_operator, reuse)
+        self._prepare_operator(minv, keep=not rebuild, reuse_pc=reuse_pc)
         self.timings["assembly"] += time.perf_counter() - tic
         return self._solve(b)
 
@@ -644,12 +667,9 @@ class _Step:
         halves = self._halves(self.pair)
         halves[:, 0] = v.x.array.reshape(-1, self.bs)
         halves[:, 1] = self.pi_j.reshape(-1, self.bs)
+        self.p_c.x.array[:] = self.p_j.x.array
+        self._assemble_vector(self.rhs, "continuity_of")   # G^T v + Q pi^j + L p^j
         b = vec(self.rhs)
-        self.B.multTranspose(vec(self.pair), b)       # G^T v + Q pi^j
-        Lp = b.duplicate()
-        self.L.mult(vec(self.p_j), Lp)
-        b.axpy(1.0, Lp)
-        Lp.destroy()
         if self.layered:   # L carries grad p - rho g: its rho g part (see project)
             b.axpy(-1.0, vec(self.weight_q))
         b.scale(-1.0)
@@ -749,7 +769,7 @@ class _Step:
                 obj.destroy()
         # On 0.5 the PETSc vector of a Function outlives it unless destroyed: about
         # 1 MB a step at 20k particles otherwise.
-        for f in (self.v_j, self.v_star, self.v_old, self.res, self.p_j, self.dp, self.rhs,
+        for f in (self.v_j, self.v_star, self.v_old, self.res, self.p_j, self.dp, self.rhs, self.p_c,
                   self.pair, self.pair_mass, self.weights, self.rho, self.mu,
                   self.excess, self.weight_pi, self.weight_q):
             if f is not None:
