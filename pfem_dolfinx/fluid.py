@@ -455,7 +455,7 @@ class FractionalStep:
                 p_new = step.p_j.x.array + dp
                 p_new[step.p_zero] = 0.0
                 v_new = step.correct_velocity(minv)            # Step 3
-                step.p_j.x.array[:] = p_new
+                step.update_pressure(p_new)
                 step.project()                                 # Step 4
                 # Step 6, measured before the move: the change of v and p.
                 dv_rel = _relative_change(self.comm, v_new - step.v_j.x.array, v_new,
@@ -525,6 +525,9 @@ class _Step:
         fem.to_function(v_n, self.v_old)
         fem.to_function(p_n, self.p_j)
         self.pi_j = np.zeros_like(self.v_j.x.array)
+        # G p^j and Q^T p^j where the nodes are, from assemble; Q^T p^j follows p^j
+        # through the iteration (Q^T is linear: Q^T p^{j+1} = Q^T p^j + Q^T dp).
+        self.grad_p = self.q_p = None
         self.mass = self.mhat = None
         self.excess = self.weight_pi = self.weight_q = None
         coeffs = {F.v_j: self.v_j, F.rho: self.rho, F.mu: self.mu, F.p_c: self.p_c,
@@ -609,6 +612,7 @@ class _Step:
                 M.assemble()
         halves = self._halves(self.pair_mass)
         self.mass, self.mhat = halves[:, 0].ravel(), halves[:, 1].ravel()
+        self.grad_p, self.q_p = self._gradients(self.p_j)
         if first:   # pi^1 is the projection of p^n on this mesh (Step 4 at j = 0)
             self.project()
         self.timings["assembly"] += time.perf_counter() - tic
@@ -616,7 +620,7 @@ class _Step:
 
     def predict_velocity(self, minv: np.ndarray) -> None:
         """Step 1: v* = v^n - dt M_d^-1 (K v^j - G p^j - f)."""
-        grad_p = self._gradients(self.p_j)[0]
+        grad_p = self.grad_p
         self.v_star.x.array[:] = self.v_old.x.array - self.dt * minv * (self.res.x.array - grad_p)
         # Fixed dofs carry their prescribed value into G^T v*: that is what removing
         # their rows from M_d^-1 in S assumes. Left free, G^T v* and dt S p^j disagree
@@ -737,12 +741,18 @@ class _Step:
 
     def correct_velocity(self, minv: np.ndarray) -> np.ndarray:
         """Step 3: v^{j+1} = v* + dt M_d^-1 G dp, prescribed velocities on fixed dofs."""
-        grad_dp = self._gradients(self.dp)[0]
+        grad_dp, self.q_dp = self._gradients(self.dp)
         if self.slip is not None:
             self.slip.tangential(grad_dp)
         v_new = self.v_star.x.array + self.dt * minv * grad_dp
         v_new[self.fixed_rows] = self.v_fixed[self.fixed_rows]
         return v_new
+
+    def update_pressure(self, p_new: np.ndarray) -> None:
+        """p^{j+1} = ``p_new`` = p^j + dp (dp is 0 where p is held at 0), with
+        Q^T p^{j+1} = Q^T p^j + Q^T dp: no assembly, the nodes have not moved."""
+        self.p_j.x.array[:] = p_new
+        self.q_p = self.q_p + self.q_dp
 
     def project(self) -> None:
         """Step 4: pi^{j+1} = -M^_d^-1 Q^T p^{j+1}, or with fluids of different rho in
@@ -757,7 +767,7 @@ class _Step:
         back), so the forms of one fluid are left as they were; rho g enters as
         ``(rho - rho_max) g`` (the same for the same reason), nearer zero.
         """
-        self.pi_j = -self._gradients(self.p_j)[1] / self.mhat
+        self.pi_j = -self.q_p / self.mhat
         if self.layered:
             self.pi_j += self._halves(self.weight_pi)[:, 1].ravel() / self.mhat
 
