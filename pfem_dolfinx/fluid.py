@@ -139,10 +139,9 @@ class FluidSettings:
         tolerance: relative change of v that ends the iterations.
         pressure_tolerance: relative change of p that ends them. None: 1e-3 in 2-D,
             ``tolerance`` in 3-D (:meth:`pressure_stop`).
-        petsc_options: options of the pressure solve, under ``petsc_prefix``. The
-            default relative tolerance, 1e-6, is two orders below ``tolerance``: the
-            solve gives an increment that the next iteration corrects anyway (1e-8
-            gave the same dam-break front to three digits, with 25 % more KSP time).
+        petsc_options: options of the pressure solve, under ``petsc_prefix``. Without
+            a ``ksp_rtol`` (here or on the command line) the relative tolerance is
+            :meth:`pressure_ksp_rtol`.
         petsc_prefix: PETSc options prefix of the pressure KSP.
     """
 
@@ -162,7 +161,7 @@ class FluidSettings:
     pressure_tolerance: float | None = None
     petsc_options: dict = field(default_factory=lambda: {
         "ksp_type": "cg", "pc_type": "bjacobi", "sub_pc_type": "icc",
-        "ksp_rtol": 1e-6, "ksp_atol": 1e-14, "ksp_max_it": 1000})
+        "ksp_atol": 1e-14, "ksp_max_it": 1000})
     petsc_prefix: str = "pfem_pressure_"
 
     def __post_init__(self):
@@ -208,6 +207,18 @@ class FluidSettings:
         if self.pressure_tolerance is not None:
             return float(self.pressure_tolerance)
         return 1e-3 if self.gdim == 2 else self.tolerance
+
+    def pressure_ksp_rtol(self) -> float:
+        """The pressure KSP's default relative tolerance: two orders below
+        :meth:`pressure_stop` (1e-5 in 2-D, 1e-6 in 3-D).
+
+        Each solve gives an increment that the next iteration corrects, so it needs
+        no more digits than the iterations keep. The dam break gives the same front to
+        1e-8 with 1e-5 as with 1e-6, in the same iterations, for a fifth less KSP time;
+        the 3-D column at 1e-5 drifted to 8.8 % against 5.0 % (1e-8 gave the same 2-D
+        front to three digits, with 25 % more KSP time).
+        """
+        return self.pressure_stop() / 100.0
 
     @property
     def gdim(self) -> int:
@@ -387,6 +398,8 @@ class FractionalStep:
     def _pressure_ksp(self):
         ksp = PETSc.KSP().create(self.comm)
         ksp.setOptionsPrefix(self.settings.petsc_prefix)
+        # Before the options: a ksp_rtol given there wins.
+        ksp.setTolerances(rtol=self.settings.pressure_ksp_rtol())
         ksp.setFromOptions()
         return ksp
 

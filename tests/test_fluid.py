@@ -303,6 +303,22 @@ def test_pressure_tolerance_defaults_depend_on_the_dimension_and_a_given_one_win
     assert FluidSettings(pressure_tolerance=5e-5).pressure_stop() == 5e-5
 
 
+def test_the_pressure_ksp_tolerance_follows_the_pressure_tolerance_and_a_given_one_wins(comm):
+    from pfem_dolfinx.fluid import FractionalStep
+
+    assert FluidSettings().pressure_ksp_rtol() == pytest.approx(1e-5)
+    assert FluidSettings(gravity=(0.0, 0.0, -G)).pressure_ksp_rtol() == pytest.approx(1e-6)
+    ksp = FractionalStep(comm, FluidSettings())._pressure_ksp()
+    assert ksp.getTolerances()[0] == pytest.approx(1e-5)
+    ksp.destroy()
+    # Its own prefix: options given once stay in PETSc's database for the process.
+    given = FluidSettings(petsc_prefix="test_given_rtol_",
+                          petsc_options={**FluidSettings().petsc_options, "ksp_rtol": 1e-9})
+    ksp = FractionalStep(comm, given)._pressure_ksp()
+    assert ksp.getTolerances()[0] == pytest.approx(1e-9)
+    ksp.destroy()
+
+
 def test_cloud_health_defaults_depend_on_the_dimension_and_given_values_win():
     assert RemeshSettings().cloud_health(2) == (0.5, 0.5, 2.0)
     assert RemeshSettings().cloud_health(3) == (0.2, 0.2, 3.0)
