@@ -287,7 +287,7 @@ class _Forms:
     weighted product. The lumped M_d and M^ are one vector in the same way.
     """
 
-    __slots__ = ("v_j", "dt", "rho", "mu", "excess", "g", "p_c", "pair_c", "residual",
+    __slots__ = ("v_j", "dt", "rho", "mu", "excess", "g", "p_c", "pair_c", "momentum",
                  "gradients", "masses", "stabilised_laplacian", "plain_laplacian",
                  "projected_weight", "stabilised_weight", "gradients_of", "continuity_of")
 
@@ -330,9 +330,13 @@ class _Forms:
         deviatoric = 2 * self.mu * (eps(self.v_j) - ufl.div(self.v_j) * ufl.Identity(gdim) / 3)
         ones = ufl.as_vector([1.0] * gdim)
         compile_ = lambda form: compat.CompiledForm(comm, form, jit_options)
-        # K v^j - f: the explicit part of Eq. (27).
-        self.residual = compile_((ufl.inner(deviatoric, eps(w))
-                                  - self.rho * ufl.inner(self.g, w)) * dx)
+        # K v^j - f - G p^j, the explicit part of Eq. (27), in the velocity rows and
+        # Q^T p^j in the projection rows: Step 1 and Step 4 from one assembly. Its
+        # integrand is of degree 1 too (P1 v, cell-wise rho and mu).
+        self.momentum = compile_((ufl.inner(deviatoric, eps(w_v))
+                                  - self.rho * ufl.inner(self.g, w_v)
+                                  - self.p_c * ufl.div(w_v)
+                                  + tau * ufl.inner(w_pi, ufl.grad(self.p_c))) * dx_tau)
         self.masses = compile_((self.rho * ufl.inner(ones, w_v)                 # M_d
                                 + tau * ufl.inner(ones, w_pi)) * dx_tau)        # M^ lumped
         self.gradients = compile_((dp * ufl.div(w_v)                            # G
@@ -531,21 +535,21 @@ class _Step:
         self.rho_max = float(rho_present.max())
         # Decided from the whole mesh, so alike on every rank (the assembly is collective).
         self.layered = bool(rho_present.min() < self.rho_max)
-        self.v_j, self.v_star, self.v_old, self.res = fn(W), fn(W), fn(W), fn(W)
+        self.v_j, self.v_star, self.v_old = fn(W), fn(W), fn(W)
         self.p_j, self.dp, self.rhs, self.p_c = fn(V), fn(V), fn(V), fn(V)
-        self.pair, self.pair_mass, self.weights = fn(P), fn(P), fn(P)
+        self.pair, self.pair_mass, self.weights, self.momentum = fn(P), fn(P), fn(P), fn(P)
         fem.to_function(v_n, self.v_j)
         fem.to_function(v_n, self.v_old)
         fem.to_function(p_n, self.p_j)
         self.pi_j = np.zeros_like(self.v_j.x.array)
-        # G p^j and Q^T p^j where the nodes are, from assemble; Q^T p^j follows p^j
-        # through the iteration (Q^T is linear: Q^T p^{j+1} = Q^T p^j + Q^T dp).
-        self.grad_p = self.q_p = None
+        # K v^j - f - G p^j and Q^T p^j where the nodes are, from assemble; Q^T p^j
+        # follows p^j through the iteration (Q^T p^{j+1} = Q^T p^j + Q^T dp).
+        self.force = self.q_p = self.q_dp = None
         self.mass = self.mhat = None
         self.excess = self.weight_pi = self.weight_q = None
         coeffs = {F.v_j: self.v_j, F.rho: self.rho, F.mu: self.mu, F.p_c: self.p_c,
                   F.pair_c: self.pair}
-        bound = [("residual", [W]), ("masses", [P]), ("gradients", [P, V]),
+        bound = [("momentum", [P]), ("masses", [P]), ("gradients", [P, V]),
                  ("stabilised_laplacian", [V, V]), ("plain_laplacian", [V, V]),
                  ("gradients_of", [P]), ("continuity_of", [V])]
         if self.layered:
@@ -608,11 +612,11 @@ class _Step:
         return halves[:, 0].ravel(), halves[:, 1].ravel()
 
     def assemble(self, first: bool, residual: bool = True, matrices: bool = True) -> np.ndarray:
-        """M_d, M^, K v - f (unless not ``residual``) where the nodes are, and [G; Q^T] and
-        L if ``matrices`` (only the pressure operator needs them: the iterations' products
-        are assembled as vectors); returns M_d^-1."""
+        """M_d, M^, K v - f - G p^j (unless not ``residual``) and Q^T p^j where the nodes
+        are, and [G; Q^T] and L if ``matrices`` (only the pressure operator needs them:
+        the iterations' products are assembled as vectors); returns M_d^-1."""
         tic = time.perf_counter()
-        vectors = [(self.pair_mass, "masses")] + ([(self.res, "residual")] if residual else [])
+        vectors = [(self.pair_mass, "masses")]
         if self.layered:
             vectors += [(self.weight_pi, "projected_weight"), (self.weight_q, "stabilised_weight")]
         for f, name in vectors:
@@ -625,7 +629,13 @@ class _Step:
                 M.assemble()
         halves = self._halves(self.pair_mass)
         self.mass, self.mhat = halves[:, 0].ravel(), halves[:, 1].ravel()
-        self.grad_p, self.q_p = self._gradients(self.p_j)
+        if residual:
+            self.p_c.x.array[:] = self.p_j.x.array
+            self._assemble_vector(self.momentum, "momentum")
+            halves = self._halves(self.momentum)
+            self.force, self.q_p = halves[:, 0].ravel(), halves[:, 1].ravel()
+        else:
+            self.force, (_, self.q_p) = None, self._gradients(self.p_j)
         if first:   # pi^1 is the projection of p^n on this mesh (Step 4 at j = 0)
             self.project()
         self.timings["assembly"] += time.perf_counter() - tic
@@ -633,8 +643,7 @@ class _Step:
 
     def predict_velocity(self, minv: np.ndarray) -> None:
         """Step 1: v* = v^n - dt M_d^-1 (K v^j - G p^j - f)."""
-        grad_p = self.grad_p
-        self.v_star.x.array[:] = self.v_old.x.array - self.dt * minv * (self.res.x.array - grad_p)
+        self.v_star.x.array[:] = self.v_old.x.array - self.dt * minv * self.force
         # Fixed dofs carry their prescribed value into G^T v*: that is what removing
         # their rows from M_d^-1 in S assumes. Left free, G^T v* and dt S p^j disagree
         # at the walls and the iterations blow up.
@@ -792,8 +801,8 @@ class _Step:
                 obj.destroy()
         # On 0.5 the PETSc vector of a Function outlives it unless destroyed: about
         # 1 MB a step at 20k particles otherwise.
-        for f in (self.v_j, self.v_star, self.v_old, self.res, self.p_j, self.dp, self.rhs, self.p_c,
-                  self.pair, self.pair_mass, self.weights, self.rho, self.mu,
+        for f in (self.v_j, self.v_star, self.v_old, self.p_j, self.dp, self.rhs, self.p_c,
+                  self.pair, self.pair_mass, self.weights, self.momentum, self.rho, self.mu,
                   self.excess, self.weight_pi, self.weight_q):
             if f is not None:
                 compat.petsc_vec(f).destroy()
