@@ -7,6 +7,8 @@ new dolfinx release means reading and changing this one file.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import dolfinx
 import dolfinx.fem
@@ -181,11 +183,23 @@ def functionspace(mesh, degree: int = 1, shape: tuple[int, ...] | None = None):
         if shape is None:
             return dolfinx.fem.FunctionSpace(mesh, ("Lagrange", degree))
         return dolfinx.fem.VectorFunctionSpace(mesh, ("Lagrange", degree), dim=shape[0])
-    if shape is None:
-        return dolfinx.fem.functionspace(mesh, ("Lagrange", degree))
-    return dolfinx.fem.functionspace(mesh, ("Lagrange", degree, shape))
+    return dolfinx.fem.functionspace(
+        mesh, _lagrange_element(_SIMPLEX_NAME[mesh.topology.dim], degree,
+                                None if shape is None else tuple(shape)))
 
 
+@functools.lru_cache(maxsize=None)
+def _lagrange_element(cell: str, degree: int, shape):
+    """The basix element of a Lagrange space, made once: from a tuple, ``functionspace``
+    makes it anew every call (0.6 of the 1.0 ms of a vector P1 space on 0.9, four
+    spaces a step). Elements are independent of the mesh: a cache of them, like ffcx's
+    of compiled code, is not state of a simulation."""
+    import basix.ufl
+
+    return basix.ufl.element("Lagrange", cell, degree, shape=shape)
+
+
+@functools.lru_cache(maxsize=None)
 def _cellwise_element(cell: str):
     """The element of one value per cell (DG0), the same object for forms and meshes."""
     if DOLFINX_VERSION < (0, 6, 0):
@@ -324,15 +338,25 @@ class CompiledForm:
     """
 
     __slots__ = ("ufl_form", "_compiled", "_ufcx", "_module", "_code", "_coefficients",
-                 "_constants", "_formcls")
+                 "_constants", "_formcls", "_names")
 
     def __init__(self, comm, ufl_form, jit_options: dict | None = None):
         self.ufl_form = ufl_form
         jit_options = jit_options or {}
         self._coefficients = list(ufl_form.coefficients())
         self._constants = list(ufl_form.constants())
+        self._names = None
         if DOLFINX_VERSION >= (0, 8, 0):
             self._compiled = dolfinx.fem.compile_form(comm, ufl_form, jit_options=jit_options)
+            if (0, 9, 0) <= DOLFINX_VERSION < (0, 10, 0):
+                # create_form finds these names by traversing the UFL form on every call
+                # (0.4 ms a form, seven forms a step): once is enough.
+                import ufl.algorithms
+
+                ufl_coefficients = ufl.algorithms.extract_coefficients(ufl_form)
+                ufl_constants = ufl.algorithms.analysis.extract_constants(ufl_form)
+                self._names = ({c: f"w{ufl_coefficients.index(c)}" for c in self._coefficients},
+                               {c: f"c{ufl_constants.index(c)}" for c in self._constants})
             return
         from dolfinx.fem.forms import FormMetaClass
 
@@ -354,6 +378,8 @@ class CompiledForm:
             coefficients: abstract ``ufl.Coefficient`` -> dolfinx Function on ``mesh``.
             constants: abstract ``ufl.Constant`` -> dolfinx Constant on ``mesh``.
         """
+        if self._names is not None:
+            return self._bind_09(mesh, spaces, coefficients, constants)
         if self._compiled is not None:
             # create_form takes only what the form uses.
             used = {c: coefficients[c] for c in self._coefficients}
@@ -367,3 +393,19 @@ class CompiledForm:
             [coefficients[c]._cpp_object for c in self._coefficients],
             [constants[c]._cpp_object for c in self._constants],
             subdomains, mesh.ufl_domain().ufl_cargo(), self._module.ffi, self._code)
+
+    def _bind_09(self, mesh, spaces, coefficients, constants):
+        """dolfinx 0.9's ``create_form`` for a cell integral over all cells, with the
+        coefficient and constant names found once."""
+        import dolfinx.fem.forms
+
+        compiled = self._compiled
+        coefficient_names, constant_names = self._names
+        ffi = compiled.module.ffi
+        form = dolfinx.fem.forms.form_cpp_creator(compiled.dtype)(
+            ffi.cast("uintptr_t", ffi.addressof(compiled.ufcx_form)),
+            [V._cpp_object for V in spaces],
+            {name: coefficients[c]._cpp_object for c, name in coefficient_names.items()},
+            {name: constants[c]._cpp_object for c, name in constant_names.items()},
+            {}, {}, mesh._cpp_object)
+        return dolfinx.fem.Form(form, compiled.ufcx_form, compiled.code)

@@ -77,3 +77,39 @@ def test_abstract_spaces_with_further_vector_sizes(gdim):
     assert ufl.TestFunction(scalar).ufl_shape == ()
     assert ufl.TestFunction(vector).ufl_shape == (gdim,)
     assert ufl.TestFunction(pair).ufl_shape == (2 * gdim,)
+
+
+def test_a_compiled_form_bound_to_a_mesh_assembles_what_dolfinx_assembles(comm):
+    """CompiledForm.bind (0.9's names found once, 0.5's ufcx form) against a form of
+    dolfinx's own on the same spaces, with a coefficient and a constant."""
+    cloud = geometry.box([0, 0], [1, 1], 0.1, jitter=0.1, seed=3)
+    fm = create_fem_mesh(comm, cloud, rank0_shape(comm, cloud))
+    domain, Vs, Ws = compat.abstract_spaces(2)
+    f_abstract, c_abstract = compat.coefficient(Vs, 0), ufl.Constant(domain)
+    w = ufl.TestFunction(Ws)
+    compiled = compat.CompiledForm(comm, c_abstract * f_abstract * ufl.div(w) * ufl.dx)
+    W = compat.functionspace(fm.mesh, 1, (2,))
+    f = dolfinx.fem.Function(fm.V)
+    f.interpolate(lambda x: 1 + x[0] ** 2 + x[1])
+    c = dolfinx.fem.Constant(fm.mesh, 2.5)
+    bound = compiled.bind(fm.mesh, [W], {f_abstract: f}, {c_abstract: c})
+    own = compat.form(c * f * ufl.div(ufl.TestFunction(W)) * ufl.dx)
+    vectors = [dolfinx.fem.petsc.assemble_vector(form) for form in (bound, own)]
+    assert vectors[0].norm() > 0
+    assert np.allclose(vectors[0].array, vectors[1].array, rtol=1e-13, atol=1e-15)
+    for vec in vectors:
+        vec.destroy()
+
+
+def test_spaces_made_twice_are_alike(comm):
+    # The elements are made once and shared (compat's cache): the spaces of two calls
+    # must still number their dofs alike and have the shape asked for.
+    cloud = geometry.box([0, 0], [1, 1], 0.1, jitter=0.1, seed=4)
+    fm = create_fem_mesh(comm, cloud, rank0_shape(comm, cloud))
+    for shape in (None, (2,), (4,)):
+        a, b = (compat.functionspace(fm.mesh, 1, shape) for _ in range(2))
+        assert np.array_equal(compat.dofmap_list(a), compat.dofmap_list(b))
+        assert np.array_equal(compat.dofmap_list(a), compat.dofmap_list(fm.V))
+        f = dolfinx.fem.Function(a)
+        assert f.x.array.size == (1 if shape is None else shape[0]) * fm.V.dofmap.index_map.size_local \
+            + (1 if shape is None else shape[0]) * fm.V.dofmap.index_map.num_ghosts

@@ -317,6 +317,10 @@ def test_the_pressure_ksp_tolerance_follows_the_pressure_tolerance_and_a_given_o
     ksp = FractionalStep(comm, given)._pressure_ksp()
     assert ksp.getTolerances()[0] == pytest.approx(1e-9)
     ksp.destroy()
+    from petsc4py import PETSc
+
+    for key in given.petsc_options:   # PETSc would list the ones no solver read at exit
+        PETSc.Options().delValue(f"{given.petsc_prefix}{key}")
 
 
 def test_cloud_health_defaults_depend_on_the_dimension_and_given_values_win():
