@@ -682,3 +682,53 @@ def test_wall_refinement_in_3d_is_a_clear_error(comm):
     with pytest.raises(ValueError, match="wall_refinement.*2-D only"):
         Simulation(comm, lattice_tank_3d(top=0.24), FluidSettings(gravity=(0.0, 0.0, -G)),
                    RemeshSettings(wall_refinement=0.5))
+
+
+def test_the_iterations_vector_products_are_those_of_the_matrices(comm):
+    # An iteration that keeps the operator assembles [G; Q^T] p, Q^T p and
+    # G^T v + Q pi + L p as vectors; they must be the products of the matrices the
+    # operator is built from, or the kept and the rebuilt iterations solve different
+    # equations.
+    import dolfinx.fem.petsc
+    from pfem_dolfinx import compat, create_fem_mesh
+    from pfem_dolfinx.fluid import _Step
+
+    sim = _run(comm, _column_collapse(), 3)          # moving water: v and p are not 0
+    shape = sim._alpha_shape()
+    fem = create_fem_mesh(comm, sim.cloud, shape)
+    fixed = sim.cloud.kind != Kind.FLUID
+    step = _Step(sim.solver, fem, sim.cloud.x, sim.cloud.v, sim.cloud.p, fixed,
+                 np.zeros(sim.cloud.n, dtype=bool), 2e-3, "implicit")
+    vec = compat.petsc_vec
+    L = dolfinx.fem.petsc.create_matrix(step.forms["stabilised_laplacian"])
+    try:
+        step.assemble(first=True)                    # the matrices too
+        dolfinx.fem.petsc.assemble_matrix(L, step.forms["stabilised_laplacian"])
+        L.assemble()
+        owned_pair = fem.num_owned * 2 * step.bs
+        Bp = step.B.createVecLeft()
+        step.B.mult(vec(step.p_j), Bp)
+        step._gradients(step.p_j)
+        scale = comm.allreduce(float(np.abs(Bp.array).max(initial=0.0)), op=MPI.MAX)
+        assert scale > 0
+        assert np.abs(step.pair.x.array[:owned_pair] - Bp.array).max(initial=0.0) < 1e-12 * scale
+        # The projection half of the momentum vector is Q^T p^j too.
+        q_p = step.q_p.reshape(-1, step.bs)[: fem.num_owned]
+        assert np.abs(q_p - Bp.array.reshape(-1, 2, step.bs)[:, 1]).max(initial=0.0) < 1e-12 * scale
+        b = step._continuity(step.v_j).array.copy()  # -(G^T v + Q pi + L p)
+        halves = step.pair.x.array.reshape(-1, 2, step.bs)
+        halves[:, 0] = step.v_j.x.array.reshape(-1, step.bs)
+        halves[:, 1] = step.pi_j.reshape(-1, step.bs)
+        expected, Lp = step.B.createVecRight(), L.createVecLeft()
+        step.B.multTranspose(vec(step.pair), expected)
+        L.mult(vec(step.p_j), Lp)
+        expected.axpy(1.0, Lp)
+        scale = comm.allreduce(float(np.abs(expected.array).max(initial=0.0)), op=MPI.MAX)
+        assert scale > 0
+        assert np.abs(b + expected.array).max(initial=0.0) < 1e-12 * scale
+        for v in (Bp, expected, Lp):
+            v.destroy()
+    finally:
+        L.destroy()
+        step.destroy()
+
