@@ -618,8 +618,9 @@ class _Step:
 
     def assemble(self, first: bool, residual: bool = True, matrices: bool = True) -> np.ndarray:
         """M_d, M^, K v - f - G p^j (unless not ``residual``) and Q^T p^j where the nodes
-        are, and [G; Q^T] and L if ``matrices`` (only the pressure operator needs them:
-        the iterations' products are assembled as vectors); returns M_d^-1."""
+        are, and if ``matrices`` [G; Q^T] (with the Laplacian operator L and the plain
+        Laplacian too): only the pressure operator needs matrices, the iterations'
+        products are assembled as vectors. Returns M_d^-1."""
         tic = time.perf_counter()
         vectors = [(self.pair_mass, "masses")]
         if self.layered:
