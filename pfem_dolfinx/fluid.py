@@ -327,21 +327,28 @@ class _Forms:
         def eps(u):
             return ufl.sym(ufl.grad(u))
 
+        def pair_rows(p, v=w_v, pi=w_pi):
+            """The integrands of G and Q^T acting on p: the rows [G; Q^T] p with the
+            test function (v, pi) of the pair space, or with p = q and a pair
+            coefficient (v, pi), the rows of [G; Q^T]^T [v; pi]."""
+            return p * ufl.div(v), tau * ufl.inner(pi, ufl.grad(p))
+
+        def stabilised_laplacian(p):
+            return tau * ufl.inner(ufl.grad(p), ufl.grad(q))
+
         deviatoric = 2 * self.mu * (eps(self.v_j) - ufl.div(self.v_j) * ufl.Identity(gdim) / 3)
         ones = ufl.as_vector([1.0] * gdim)
         compile_ = lambda form: compat.CompiledForm(comm, form, jit_options)
+        g_p, qt_p = pair_rows(self.p_c)
         # K v^j - f - G p^j, the explicit part of Eq. (27), in the velocity rows and
         # Q^T p^j in the projection rows: Step 1 and Step 4 from one assembly. Its
         # integrand is of degree 1 too (P1 v, cell-wise rho and mu).
         self.momentum = compile_((ufl.inner(deviatoric, eps(w_v))
-                                  - self.rho * ufl.inner(self.g, w_v)
-                                  - self.p_c * ufl.div(w_v)
-                                  + tau * ufl.inner(w_pi, ufl.grad(self.p_c))) * dx_tau)
+                                  - self.rho * ufl.inner(self.g, w_v) - g_p + qt_p) * dx_tau)
         self.masses = compile_((self.rho * ufl.inner(ones, w_v)                 # M_d
                                 + tau * ufl.inner(ones, w_pi)) * dx_tau)        # M^ lumped
-        self.gradients = compile_((dp * ufl.div(w_v)                            # G
-                                   + tau * ufl.inner(w_pi, ufl.grad(dp))) * dx_tau)  # Q^T
-        self.stabilised_laplacian = compile_(tau * ufl.inner(ufl.grad(dp), ufl.grad(q)) * dx_tau)  # L
+        self.gradients = compile_(sum(pair_rows(dp)) * dx_tau)                  # [G; Q^T]
+        self.stabilised_laplacian = compile_(stabilised_laplacian(dp) * dx_tau)  # L
         # With fluids of different rho, pi projects grad p - rho g and L carries it too
         # (see _Step.project): these are the rho g parts, beyond the densest fluid's.
         weight = self.excess * self.g
@@ -355,10 +362,9 @@ class _Forms:
         # operator assembles no matrix at all (_Step.assemble).
         v_c = ufl.as_vector([self.pair_c[i] for i in range(gdim)])
         pi_c = ufl.as_vector([self.pair_c[gdim + i] for i in range(gdim)])
-        self.gradients_of = compile_((self.p_c * ufl.div(w_v)
-                                      + tau * ufl.inner(w_pi, ufl.grad(self.p_c))) * dx_tau)
-        self.continuity_of = compile_((q * ufl.div(v_c) + tau * ufl.inner(pi_c, ufl.grad(q))
-                                       + tau * ufl.inner(ufl.grad(self.p_c), ufl.grad(q))) * dx_tau)
+        self.gradients_of = compile_((g_p + qt_p) * dx_tau)
+        self.continuity_of = compile_((sum(pair_rows(q, v_c, pi_c))
+                                       + stabilised_laplacian(self.p_c)) * dx_tau)
 
 
 def _zero(vec):
