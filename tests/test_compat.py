@@ -110,6 +110,7 @@ def test_spaces_made_twice_are_alike(comm):
         a, b = (compat.functionspace(fm.mesh, 1, shape) for _ in range(2))
         assert np.array_equal(compat.dofmap_list(a), compat.dofmap_list(b))
         assert np.array_equal(compat.dofmap_list(a), compat.dofmap_list(fm.V))
-        f = dolfinx.fem.Function(a)
-        assert f.x.array.size == (1 if shape is None else shape[0]) * fm.V.dofmap.index_map.size_local \
-            + (1 if shape is None else shape[0]) * fm.V.dofmap.index_map.num_ghosts
+        width = 1 if shape is None else shape[0]
+        index_map = fm.V.dofmap.index_map
+        assert dolfinx.fem.Function(a).x.array.size == width * (index_map.size_local
+                                                                + index_map.num_ghosts)

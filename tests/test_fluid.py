@@ -656,9 +656,8 @@ def test_wall_refinement_fills_the_band_and_keeps_the_tank_at_rest(comm):
     # edge instead of the grading, the particles there flipped between the two
     # spacings and the water kept moving at 0.03 sqrt(g H).)
     h, depth = 0.04, 0.32
-    sim = Simulation(comm, _tank(h, depth=depth), FluidSettings(),
-                     RemeshSettings(wall_refinement=0.5, wall_refinement_band=2.0),
-                     TimeSettings(dt_max=5e-3, courant=1.0))
+    sim = _simulation(comm, _tank(h, depth=depth),
+                      remesh=RemeshSettings(wall_refinement=0.5, wall_refinement_band=2.0))
     before = int((sim.cloud.kind == Kind.FLUID).sum())
     sim.run(np.inf, max_steps=40, progress_every=0)
     c = sim.cloud
