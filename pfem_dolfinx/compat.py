@@ -133,7 +133,13 @@ def create_mesh(comm, cells: np.ndarray, x: np.ndarray, domain: ufl.Mesh, destin
     """
     cells = np.ascontiguousarray(cells, dtype=np.int64)
     x = np.ascontiguousarray(x, dtype=np.float64)
-    if destinations is None:
+    if comm.size == 1 and DOLFINX_VERSION >= (0, 9, 0):
+        # No partitioner on one rank: 0.9 then skips distributing the cells, which
+        # with one took half of create_mesh (0.9.0, 3k particles: 7 ms instead of
+        # 11-13). 0.5 needs one, and takes the slab's as fast as none; 0.6-0.8 are
+        # left as they were (not measured).
+        partitioner = None
+    elif destinations is None:
         partitioner = _none_ghost_partitioner()
     else:
         partitioner = _destination_partitioner(destinations, cells.shape[1])
@@ -141,6 +147,9 @@ def create_mesh(comm, cells: np.ndarray, x: np.ndarray, domain: ufl.Mesh, destin
         # With the graph partitioner, 0.5 on several ranks can give a vertex where cells
         # of two ranks touch only there (a pinch) to both; FemMesh warns and keeps one
         # value. The slab partitioner names those ranks and avoids it.
+        # As an adjacency list: 0.5 tries the array first and fails, formatting both
+        # arrays into its TypeError (about 1 ms a step at 3k particles).
+        cells = dolfinx.cpp.graph.AdjacencyList_int64(cells)
         return dolfinx.mesh.create_mesh(comm, cells, x, domain,
                                         ghost_mode=dolfinx.mesh.GhostMode.none,
                                         partitioner=partitioner)
