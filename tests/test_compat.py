@@ -71,6 +71,28 @@ def test_linear_poisson_is_exact_through_compat(comm):
         obj.destroy()
 
 
+@pytest.mark.parametrize("slab", [False, True])
+def test_create_mesh_keeps_every_cell_and_coordinate(comm, slab):
+    """The cells and coordinates come back as given (in input numbering), with the
+    graph partitioner, the slab one, and on one rank on 0.9 without any."""
+    cloud = geometry.box([0, 0], [1, 1], 0.1, jitter=0.2, seed=3)
+    cells = rank0_shape(comm, cloud).cells if comm.rank == 0 else np.empty((0, 3), np.int64)
+    chunk = np.array_split(np.arange(cloud.n), comm.size)[comm.rank]
+    halves = lambda c: (cloud.x[c, 0].mean(axis=1) > 0.5).astype(np.int32) % comm.size
+    destinations = halves if slab else None
+    mesh = compat.create_mesh(comm, cells, cloud.x[chunk], compat.coordinate_domain(2),
+                              destinations)
+    inputs = np.asarray(mesh.geometry.input_global_indices, dtype=np.int64)
+    assert np.allclose(mesh.geometry.x[:, :2], cloud.x[inputs], atol=0, rtol=0)
+    index_map = mesh.topology.index_map(2)
+    owned = np.sort(inputs[compat.geometry_dofmap(mesh)[: index_map.size_local]], axis=1)
+    gathered = comm.allgather(owned)
+    given = comm.bcast(np.sort(cells, axis=1) if comm.rank == 0 else None, root=0)
+    as_set = lambda a: {tuple(row) for row in np.vstack(a)}
+    assert sum(len(g) for g in gathered) == len(given)
+    assert as_set(gathered) == as_set([given])
+
+
 @pytest.mark.parametrize("gdim", [2, 3])
 def test_abstract_spaces_with_further_vector_sizes(gdim):
     domain, scalar, vector, pair = compat.abstract_spaces(gdim, 2 * gdim)
