@@ -144,12 +144,12 @@ def create_mesh(comm, cells: np.ndarray, x: np.ndarray, domain: ufl.Mesh, destin
     else:
         partitioner = _destination_partitioner(destinations, cells.shape[1])
     if DOLFINX_VERSION < (0, 6, 0):
-        # With the graph partitioner, 0.5 on several ranks can give a vertex where cells
-        # of two ranks touch only there (a pinch) to both; FemMesh warns and keeps one
-        # value. The slab partitioner names those ranks and avoids it.
         # As an adjacency list: 0.5 tries the array first and fails, formatting both
         # arrays into its TypeError (about 1 ms a step at 3k particles).
         cells = dolfinx.cpp.graph.AdjacencyList_int64(cells)
+        # With the graph partitioner, 0.5 on several ranks can give a vertex where cells
+        # of two ranks touch only there (a pinch) to both; FemMesh warns and keeps one
+        # value. The slab partitioner names those ranks and avoids it.
         return dolfinx.mesh.create_mesh(comm, cells, x, domain,
                                         ghost_mode=dolfinx.mesh.GhostMode.none,
                                         partitioner=partitioner)

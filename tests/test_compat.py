@@ -83,7 +83,7 @@ def test_create_mesh_keeps_every_cell_and_coordinate(comm, slab):
     mesh = compat.create_mesh(comm, cells, cloud.x[chunk], compat.coordinate_domain(2),
                               destinations)
     inputs = np.asarray(mesh.geometry.input_global_indices, dtype=np.int64)
-    assert np.allclose(mesh.geometry.x[:, :2], cloud.x[inputs], atol=0, rtol=0)
+    assert np.array_equal(mesh.geometry.x[:, :2], cloud.x[inputs])
     index_map = mesh.topology.index_map(2)
     owned = np.sort(inputs[compat.geometry_dofmap(mesh)[: index_map.size_local]], axis=1)
     gathered = comm.allgather(owned)
