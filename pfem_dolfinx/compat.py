@@ -129,7 +129,8 @@ def create_mesh(comm, cells: np.ndarray, x: np.ndarray, domain: ufl.Mesh, destin
         x: ``(num_nodes, gdim)`` float64 coordinates this rank contributes.
         domain: the UFL domain from :func:`coordinate_domain`.
         destinations: optional ``f(cells) -> ranks`` choosing the rank of every cell of
-            this rank; None uses dolfinx's graph partitioner.
+            this rank; None uses dolfinx's graph partitioner. On one rank on 0.9 neither
+            is called: every cell stays where it is.
     """
     cells = np.ascontiguousarray(cells, dtype=np.int64)
     x = np.ascontiguousarray(x, dtype=np.float64)
