@@ -44,7 +44,13 @@ stamp="$VENV/.pfem-dolfinx-installed"
 want=$(cat pyproject.toml | sha256sum | cut -c1-16)
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
     echo "setup: installing pfem-dolfinx into $VENV (editable, with the optional Triangle backend)"
-    "$VENV/bin/python" -m pip install -q --no-build-isolation -e ".[triangle]"
+    if ! "$VENV/bin/python" -m pip install -q --no-build-isolation -e ".[triangle]" 2>"$VENV/triangle-build.log"; then
+        # Triangle has no wheel for every Python (none for Debian sid's 3.14 in
+        # December 2026) and its sources do not build there; it is optional.
+        echo "setup: the optional Triangle backend did not install (log: $VENV/triangle-build.log);"
+        echo "       the 2-D Delaunay uses Qhull instead (RemeshSettings.backend='auto')"
+        "$VENV/bin/python" -m pip install -q --no-build-isolation -e .
+    fi
     echo "$want" > "$stamp"
 fi
 "$VENV/bin/python" -c "import pfem_dolfinx, dolfinx; print('setup: pfem-dolfinx', pfem_dolfinx.__version__, 'on dolfinx', dolfinx.__version__)"
