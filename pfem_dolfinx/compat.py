@@ -1,6 +1,7 @@
 """Every difference between the dolfinx versions pfem-dolfinx runs on, and nothing else.
 
-Debian 12 ships dolfinx 0.5.2, Debian 13 ships 0.9.0 and most users run 0.10 or newer.
+Debian 12 ships dolfinx 0.5.2, Debian 13 0.9.0 and Debian unstable 0.11.0 (all three
+tested); most users run 0.10 or newer.
 The rest of the package calls these functions and never tests a version itself, so a
 new dolfinx release means reading and changing this one file.
 """
@@ -64,8 +65,15 @@ def coordinate_domain(gdim: int) -> ufl.Mesh:
 def _none_ghost_partitioner():
     """The default graph partitioner without ghost cells (cell integrals need none)."""
     cpp_mesh = dolfinx.cpp.mesh
+    none = dolfinx.mesh.GhostMode.none
+    if DOLFINX_VERSION >= (0, 10, 0):
+        try:
+            # 0.11 also wants the most cells a facet joins: 2 in a simplex mesh.
+            return cpp_mesh.create_cell_partitioner(none, 2)
+        except TypeError:
+            pass
     try:
-        return cpp_mesh.create_cell_partitioner(dolfinx.mesh.GhostMode.none)
+        return cpp_mesh.create_cell_partitioner(none)
     except TypeError:
         return cpp_mesh.create_cell_partitioner()
 
@@ -248,8 +256,10 @@ def geometry_dofmap(mesh) -> np.ndarray:
     """Cell-to-geometry-node map as a ``(num_cells, num_nodes_per_cell)`` array."""
     geometry = mesh.geometry
     width = mesh.topology.dim + 1
-    if hasattr(geometry, "dofmaps") and not hasattr(geometry, "dofmap"):
-        return _as_2d(geometry.dofmaps(0), width)
+    if DOLFINX_VERSION >= (0, 10, 0):
+        # One dofmap per cell type from 0.10 (``dofmap`` is deprecated there).
+        dofmaps = geometry.dofmaps
+        return _as_2d(dofmaps(0) if callable(dofmaps) else dofmaps[0], width)
     return _as_2d(geometry.dofmap, width)
 
 
@@ -336,7 +346,13 @@ def abstract_cellwise_space(domain: ufl.Mesh):
     to Functions of :func:`cellwise_functionspace`. It takes the domain rather than
     making one: a form may only live on one UFL domain object.
     """
-    return ufl.FunctionSpace(domain, _cellwise_element(domain.ufl_cell().cellname()))
+    return ufl.FunctionSpace(domain, _cellwise_element(_cellname(domain.ufl_cell())))
+
+
+def _cellname(cell) -> str:
+    """A UFL cell's name: ``cellname`` is a method up to UFL 2025, a property after."""
+    name = cell.cellname
+    return name() if callable(name) else name
 
 
 class CompiledForm:

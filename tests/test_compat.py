@@ -29,7 +29,8 @@ def test_coordinate_domain_signature_is_stable(gdim):
     # A second call must give the same UFL signature, or every form compiles twice.
     a, b = compat.coordinate_domain(gdim), compat.coordinate_domain(gdim)
     assert a.ufl_coordinate_element() == b.ufl_coordinate_element()
-    assert a.geometric_dimension() == gdim
+    # (geometric_dimension is a method up to UFL 2025 and a property after it)
+    assert ufl.SpatialCoordinate(a).ufl_shape == (gdim,)
 
 
 def test_linear_poisson_is_exact_through_compat(comm):
