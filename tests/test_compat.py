@@ -103,20 +103,24 @@ def test_abstract_spaces_with_further_vector_sizes(gdim):
 
 
 def test_a_compiled_form_bound_to_a_mesh_assembles_what_dolfinx_assembles(comm):
-    """CompiledForm.bind (0.9's names found once, 0.5's ufcx form) against a form of
-    dolfinx's own on the same spaces, with a coefficient and a constant."""
+    """CompiledForm.bind (0.9's names found once, 0.5's ufcx form, create_form else) against
+    a form of dolfinx's own on the same spaces, with two coefficients (a mix-up of
+    their names would change the vector) and a constant."""
     cloud = geometry.box([0, 0], [1, 1], 0.1, jitter=0.1, seed=3)
     fm = create_fem_mesh(comm, cloud, rank0_shape(comm, cloud))
     domain, Vs, Ws = compat.abstract_spaces(2)
-    f_abstract, c_abstract = compat.coefficient(Vs, 0), ufl.Constant(domain)
+    f_abstract, g_abstract = compat.coefficient(Vs, 0), compat.coefficient(Vs, 1)
+    c_abstract = ufl.Constant(domain)
     w = ufl.TestFunction(Ws)
-    compiled = compat.CompiledForm(comm, c_abstract * f_abstract * ufl.div(w) * ufl.dx)
+    integrand = lambda f, g, c, w: (c * f * ufl.div(w) + g * w[0]) * ufl.dx
+    compiled = compat.CompiledForm(comm, integrand(f_abstract, g_abstract, c_abstract, w))
     W = compat.functionspace(fm.mesh, 1, (2,))
-    f = dolfinx.fem.Function(fm.V)
+    f, g = dolfinx.fem.Function(fm.V), dolfinx.fem.Function(fm.V)
     f.interpolate(lambda x: 1 + x[0] ** 2 + x[1])
+    g.interpolate(lambda x: 3 - x[1] ** 3)
     c = dolfinx.fem.Constant(fm.mesh, 2.5)
-    bound = compiled.bind(fm.mesh, [W], {f_abstract: f}, {c_abstract: c})
-    own = compat.form(c * f * ufl.div(ufl.TestFunction(W)) * ufl.dx)
+    bound = compiled.bind(fm.mesh, [W], {f_abstract: f, g_abstract: g}, {c_abstract: c})
+    own = compat.form(integrand(f, g, c, ufl.TestFunction(W)))
     vectors = [dolfinx.fem.petsc.assemble_vector(form) for form in (bound, own)]
     assert vectors[0].norm() > 0
     assert np.allclose(vectors[0].array, vectors[1].array, rtol=1e-13, atol=1e-15)
