@@ -1,8 +1,11 @@
 # pfem-dolfinx on Debian 13 (trixie): dolfinx, PETSc, MPI and gmsh from Debian.
 # Build from the project root:  docker build -f docker/Dockerfile -t pfem-dolfinx .
+# The newest Debian dolfinx (0.11 in December 2026):  --build-arg DEBIAN=sid
 # The package list is docker/debian-packages.txt, shared with scripts/setup.sh
-# and .ci/debian13.sh (the chroot stand-in used where there is no Docker).
-FROM debian:trixie
+# and .ci/debian-root.sh (the chroot stand-in used where there is no Docker, with
+# the same two suites: .ci/debian13.sh and .ci/debian-sid.sh).
+ARG DEBIAN=trixie
+FROM debian:${DEBIAN}
 
 ENV DEBIAN_FRONTEND=noninteractive \
     OMP_NUM_THREADS=1 \
