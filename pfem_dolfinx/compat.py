@@ -256,8 +256,9 @@ def geometry_dofmap(mesh) -> np.ndarray:
     """Cell-to-geometry-node map as a ``(num_cells, num_nodes_per_cell)`` array."""
     geometry = mesh.geometry
     width = mesh.topology.dim + 1
-    if DOLFINX_VERSION >= (0, 10, 0):
-        # One dofmap per cell type from 0.10 (``dofmap`` is deprecated there).
+    # One dofmap per cell type in 0.11 (``dofmap`` deprecated there; 0.10 not tested).
+    if hasattr(geometry, "dofmaps") and (DOLFINX_VERSION >= (0, 10, 0)
+                                         or not hasattr(geometry, "dofmap")):
         dofmaps = geometry.dofmaps
         return _as_2d(dofmaps(0) if callable(dofmaps) else dofmaps[0], width)
     return _as_2d(geometry.dofmap, width)
