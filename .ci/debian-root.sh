@@ -141,10 +141,11 @@ if [ -d "$DEST" ]; then safe_rm "$DEST"; fi
 mkdir -p "$DEST"
 tar -C "$PROJECT" --exclude=./.venv --exclude=./output --exclude=__pycache__ \
   --exclude=.pytest_cache --exclude='*.egg-info' -cf - . | tar -C "$DEST" -xf -
-# The read-only shared/ beside the clone (paper, validation data) goes beside it too.
-if [ -d "$PROJECT/../shared" ]; then
-  rm -rf "$ROOT/root/shared" && cp -a "$PROJECT/../shared" "$ROOT/root/shared"
-fi
+# The read-only shared/ beside the clone (paper, validation data) goes beside it too;
+# without one, none is left from an earlier run (the demo then plots no reference, as
+# on the host).
+rm -rf "$ROOT/root/shared"
+if [ -d "$PROJECT/../shared" ]; then cp -a "$PROJECT/../shared" "$ROOT/root/shared"; fi
 phase_done "copy project"
 
 # 5. The command, with a clean environment: Open MPI refuses root unless told.
