@@ -164,6 +164,7 @@ class Simulation:
         if not (cloud.kind == Kind.FLUID).any():
             raise ValueError("the cloud has no fluid particles: nothing to simulate")
         self.fluid.check_materials(cloud.kind, cloud.material)
+        _check_nothing_behind_walls(cloud)
         if self.remesh.refines_near_walls() and cloud.gdim == 3:
             # Measured: a 3-D tank at rest with wall_refinement=0.5 had its floor pressure
             # at 0.45 rho g H after 20 steps, moved at 0.39 sqrt(g H) and retried 5 steps.
@@ -632,6 +633,23 @@ def _slip_normals(cloud: ParticleCloud, shape):
             across = np.abs(np.einsum("ij,ij->i", unit, normals[nodes])) < 0.99
             normals[nodes[across & cloud.slip[nodes]]] = 0.0
     return normals if normals.any() else None
+
+
+def _check_nothing_behind_walls(cloud: ParticleCloud) -> None:
+    """Raise when the starting cloud has fluid inside or behind a wall.
+
+    During a run such particles are counted as escaped and removed (a splash through a
+    wall's gap); in the cloud a run starts from they are a set-up mistake, and removing
+    them would silently take water the user asked for.
+    """
+    escaped = np.flatnonzero(behind_wall(cloud))
+    if escaped.size:
+        first = escaped[0]
+        raise ValueError(
+            f"{escaped.size} fluid particle(s) start inside or behind a wall or below every "
+            f"wall (on the side its normals do not point to), e.g. particle {first} at "
+            f"{np.round(cloud.x[first], 6).tolist()}: move them to the fluid side of the "
+            "walls or leave them out")
 
 
 def _escaped(cloud: ParticleCloud) -> np.ndarray:

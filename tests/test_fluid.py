@@ -495,6 +495,20 @@ def test_no_fluid_is_a_clear_error(comm):
         Simulation(comm, geometry.tank([1.0, 1.0], 0.1))
 
 
+@pytest.mark.parametrize("where", ["between the layers", "beyond the wall", "below the floor"])
+def test_fluid_that_starts_behind_a_wall_is_a_clear_error(comm, where):
+    # During a run such particles escaped and are removed; at the start they are a
+    # set-up mistake, and removing them would silently take water away.
+    h = 0.04
+    corner = {"between the layers": [1.0 + 0.5 * h, 0.4], "beyond the wall": [1.0 + 1.6 * h, 0.4],
+              "below the floor": [0.5, -3 * h]}[where]
+    stray = geometry.box(corner, [corner[0] + 0.5 * h, corner[1] + 0.5 * h], h)
+    cloud = ParticleCloud.concatenate([geometry.box([h, h], [0.4, 0.4], h), stray,
+                                       geometry.tank([1.0, 1.0], h, layers=2)])
+    with pytest.raises(ValueError, match=r"start inside or behind a wall .* particle \d+ at"):
+        Simulation(comm, cloud, FluidSettings(gravity=(0.0, -G)))
+
+
 def test_gravity_of_the_wrong_dimension_is_a_clear_error(comm):
     with pytest.raises(ValueError, match="2-D but gravity has 3"):
         Simulation(comm, _tank(), FluidSettings(gravity=(0.0, 0.0, -G)))
