@@ -642,7 +642,7 @@ def _check_nothing_behind_walls(cloud: ParticleCloud) -> None:
     wall's gap); in the cloud a run starts from they are a set-up mistake, and removing
     them would silently take water the user asked for.
     """
-    escaped = np.flatnonzero(behind_wall(cloud))
+    escaped = np.flatnonzero(_escaped(cloud))
     if escaped.size:
         first = escaped[0]
         raise ValueError(
