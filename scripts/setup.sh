@@ -40,16 +40,41 @@ if ! "$VENV/bin/python" -c "import dolfinx" >/dev/null 2>&1; then
     "$python" -m venv --system-site-packages "$VENV"
 fi
 
+# Triangle's last source release (2020) ships C made by Cython 0.29, which Python 3.13
+# and newer cannot compile (longintrepr.h is gone); made again from its core.pyx by a
+# current Cython it builds. That Cython is fetched into a scratch folder, not the venv.
+triangle_from_source() {
+    local work status
+    work=$(mktemp -d) || return 1
+    (
+        set -e
+        "$VENV/bin/python" -m pip download -q --no-deps --no-binary :all: -d "$work" triangle
+        tar -C "$work" -xzf "$work"/triangle-*.tar.gz
+        src=$(ls -d "$work"/triangle-*/)
+        "$VENV/bin/python" -m pip install -q --target "$work/cython" cython
+        PYTHONPATH="$work/cython" "$VENV/bin/python" -m cython -3 "$src/triangle/core.pyx" \
+            -o "$src/triangle/core.c"
+        "$VENV/bin/python" -m pip install -q --no-build-isolation "$src"
+        "$VENV/bin/python" -c "import triangle"
+    ) >>"$VENV/triangle-build.log" 2>&1
+    status=$?
+    rm -rf "$work"
+    return $status
+}
+
 stamp="$VENV/.pfem-dolfinx-installed"
 want=$(cat pyproject.toml | sha256sum | cut -c1-16)
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
     echo "setup: installing pfem-dolfinx into $VENV (editable, with the optional Triangle backend)"
     if ! "$VENV/bin/python" -m pip install -q --no-build-isolation -e ".[triangle]" 2>"$VENV/triangle-build.log"; then
         # Triangle has no wheel for every Python (none for Debian sid's 3.14 in
-        # December 2026) and its sources do not build there; it is optional.
-        echo "setup: the optional Triangle backend did not install (log: $VENV/triangle-build.log);"
-        echo "       the 2-D Delaunay uses Qhull instead (RemeshSettings.backend='auto')"
+        # December 2026), and its 2020 sources need their C made again; it is optional.
         "$VENV/bin/python" -m pip install -q --no-build-isolation -e .
+        echo "setup: no Triangle wheel for this Python; building Triangle from its sources"
+        if ! triangle_from_source; then
+            echo "setup: the optional Triangle backend did not install (log: $VENV/triangle-build.log);"
+            echo "       the 2-D Delaunay uses Qhull instead (RemeshSettings.backend='auto')"
+        fi
     fi
     echo "$want" > "$stamp"
 fi
