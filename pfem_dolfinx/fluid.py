@@ -514,12 +514,6 @@ class FractionalStep:
                                    failure, history, timings, remesh_pressure)
 
 
-# The loosest relative tolerance of a later pressure increment (see _Step._solve):
-# 1e-2 took 6 more CG iterations off the third solve (dam break, a/38: 11 against 17)
-# but moved the volume at t = 0.3 s by 2e-6, against 2e-8 with 1e-3.
-_LATER_RTOL_CAP = 1e-3
-
-
 class _Step:
     """The functions, forms, matrices and solver of one fractional-step solve.
 
@@ -609,9 +603,6 @@ class _Step:
         # its coarse solvers' sizes across KSPReset.
         self.ksp = solver._pressure_ksp()
         self.ksp_iterations = 0
-        # Step 2's first right-hand side sets the accuracy of the step's later solves.
-        self.rtol = self.ksp.getTolerances()[0]
-        self.first_rhs_norm = None
 
     def _halves(self, function) -> np.ndarray:
         """The pair-space array as ``(nodes, 2, d)``: [:, 0] velocity, [:, 1] projection rows."""
@@ -679,7 +670,7 @@ class _Step:
         b = self._continuity(self.v_star)
         self._prepare_operator(minv, keep=not rebuild, reuse_pc=reuse_pc)
         self.timings["assembly"] += time.perf_counter() - tic
-        return self._solve(b, increment=True)
+        return self._solve(b)
 
     def remesh_projection(self) -> float:
         """Correct v^n by dt M_d^-1 G psi, (L + dt S) psi = -(G^T v^n + Q pi + L p^n), all
@@ -737,31 +728,11 @@ class _Step:
         # The operator changes little within a step: keep the first preconditioner.
         ksp.getPC().setReusePreconditioner(reuse_pc and self.settings.reuse_preconditioner)
 
-    def _solve(self, b, increment: bool = False) -> np.ndarray:
-        """dp from (L + dt S) dp = b, with dp = 0 where p = 0; ghosts updated.
-
-        An ``increment`` of Step 2 after the step's first is solved to the absolute
-        accuracy of that first one, relative tolerance rtol |b_1| / |b|, rather than
-        to rtol of its own right-hand side, but never looser than ``_LATER_RTOL_CAP``.
-        Each iteration's b is about 30 times smaller than the last (dam break, a/38),
-        and a plain relative rtol spent the same 26 CG iterations on every increment,
-        the third one resolved to 1e-5 of a change itself 1e-3 of p. The cap keeps a
-        small increment that still matters solved to three digits: in the first step
-        of a run the first increment makes the whole hydrostatic p, and with no cap
-        the second, 1e-6 of it but needed, was skipped (the 3-D tank's floor pressure
-        2.5 % low).
-        """
+    def _solve(self, b) -> np.ndarray:
+        """dp from (L + dt S) dp = b, with dp = 0 where p = 0; ghosts updated."""
         ksp, dp = self.ksp, compat.petsc_vec(self.dp)
         b.array[self.owned_p] = 0.0
         tic = time.perf_counter()
-        rtol = self.rtol
-        if increment:
-            size = b.norm()
-            if self.first_rhs_norm is None:
-                self.first_rhs_norm = size
-            elif size > 0.0:
-                rtol = max(rtol, min(_LATER_RTOL_CAP, rtol * self.first_rhs_norm / size))
-        ksp.setTolerances(rtol=rtol)
         _zero(dp)
         ksp.solve(b, dp)
         if ksp.getConvergedReason() < 0 and ksp.getType() == "cg":

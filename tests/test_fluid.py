@@ -215,9 +215,7 @@ def test_one_rank_and_all_ranks_agree(comm, remesh):
     for a, b in zip(here.history, alone.history):
         assert a["total_volume"] == pytest.approx(b["total_volume"], rel=1e-8)
         assert a["iterations"] == b["iterations"]
-    # The solves stop at their tolerance, reached along paths that differ with the rank
-    # count (block Jacobi): 4e-7 h is a millionth of a step's displacement.
-    assert np.abs(here.cloud.x - alone.cloud.x).max() < 1e-8
+    assert np.abs(here.cloud.x - alone.cloud.x).max() < 1e-9
 
 
 @pytest.mark.parametrize("remesh", [RemeshSettings(), RemeshSettings(wall_refinement=0.5)],
@@ -323,40 +321,6 @@ def test_the_pressure_ksp_tolerance_follows_the_pressure_tolerance_and_a_given_o
 
     for key in given.petsc_options:   # PETSc would list the ones no solver read at exit
         PETSc.Options().delValue(f"{given.petsc_prefix}{key}")
-
-
-def test_later_pressure_increments_are_solved_to_the_first_ones_accuracy(comm, monkeypatch):
-    # Each iteration's right-hand side is a fraction of the last: solved to the first
-    # increment's absolute accuracy they take fewer KSP iterations, and the state is
-    # that of a solve a hundred thousand times tighter, to the solver's tolerance.
-    from petsc4py import PETSc
-
-    from pfem_dolfinx.fluid import _Step
-
-    counts = []
-    solve = _Step._solve
-
-    def spy(step, b, increment=False):
-        first = step.first_rhs_norm is None
-        dp = solve(step, b, increment=increment)
-        if increment:
-            counts.append((first, step.ksp.getIterationNumber()))
-        return dp
-
-    monkeypatch.setattr(_Step, "_solve", spy)
-    cloud = _column_collapse()
-    default = _run(comm, cloud, 8, dt=4e-3)
-    first = [n for is_first, n in counts if is_first]
-    later = [n for is_first, n in counts if not is_first]
-    assert len(later) >= len(first) and np.mean(later) < 0.9 * np.mean(first)
-    tight = FluidSettings(petsc_prefix="test_tight_rtol_",
-                          petsc_options={**FluidSettings().petsc_options, "ksp_rtol": 1e-10})
-    reference = _run(comm, cloud, 8, tight, dt=4e-3)
-    for key in tight.petsc_options:
-        PETSc.Options().delValue(f"{tight.petsc_prefix}{key}")
-    assert [r["iterations"] for r in default.history] == [r["iterations"] for r in reference.history]
-    assert np.abs(default.cloud.x - reference.cloud.x).max() < 1e-7       # 4e-6 h
-    assert np.abs(default.cloud.p - reference.cloud.p).max() < 1e-4 * 1000 * G * 0.3
 
 
 def test_cloud_health_defaults_depend_on_the_dimension_and_given_values_win():
