@@ -51,9 +51,11 @@ triangle_from_source() {
         "$VENV/bin/python" -m pip download -q --no-deps --no-binary :all: -d "$work" triangle
         tar -C "$work" -xzf "$work"/triangle-*.tar.gz
         src=$(ls -d "$work"/triangle-*/)
-        "$VENV/bin/python" -m pip install -q --target "$work/cython" cython
-        PYTHONPATH="$work/cython" "$VENV/bin/python" -m cython -3 "$src/triangle/core.pyx" \
-            -o "$src/triangle/core.c"
+        if [ -f "$src/triangle/core.pyx" ]; then   # a later release may not need it
+            "$VENV/bin/python" -m pip install -q --target "$work/cython" cython
+            PYTHONPATH="$work/cython" "$VENV/bin/python" -m cython -3 "$src/triangle/core.pyx" \
+                -o "$src/triangle/core.c"
+        fi
         "$VENV/bin/python" -m pip install -q --no-build-isolation "$src"
         "$VENV/bin/python" -c "import triangle"
     ) >>"$VENV/triangle-build.log" 2>&1
