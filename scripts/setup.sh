@@ -72,7 +72,7 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
         # Triangle has no wheel for every Python (none for Debian sid's 3.14 in
         # December 2026), and its 2020 sources need their C made again; it is optional.
         "$VENV/bin/python" -m pip install -q --no-build-isolation -e .
-        echo "setup: no Triangle wheel for this Python; building Triangle from its sources"
+        echo "setup: the Triangle extra did not install (no wheel for this Python?); building Triangle from its sources"
         if ! triangle_from_source; then
             echo "setup: the optional Triangle backend did not install (log: $VENV/triangle-build.log);"
             echo "       the 2-D Delaunay uses Qhull instead (RemeshSettings.backend='auto')"
