@@ -163,7 +163,7 @@ def plot_alpha_shape(path, cloud: ParticleCloud, shape, title: str = "") -> None
 
     if cloud.gdim != 2:
         raise ValueError("plot_alpha_shape draws 2-D clouds only")
-    fig, ax = plt.subplots(figsize=(8, 6), dpi=120)
+    fig, ax = plt.subplots(figsize=_fitted_size(cloud.x, extra_width=0.6), dpi=120)
     x = cloud.x
     ax.triplot(x[:, 0], x[:, 1], shape.cells, lw=0.3, color="0.6")
     walls = cloud.kind != Kind.FLUID
@@ -178,7 +178,7 @@ def plot_alpha_shape(path, cloud: ParticleCloud, shape, title: str = "") -> None
     ax.set_title(title or f"alpha shape: {len(shape.cells)} cells, {len(fs)} free-surface "
                           f"nodes, {len(iso)} isolated")
     ax.legend(loc="upper right", fontsize=7)
-    _save(fig, path)
+    _save(fig, path, tight=True)
 
 
 def plot_flow(path, cloud: ParticleCloud, cells, title: str = "") -> None:
@@ -190,8 +190,8 @@ def plot_flow(path, cloud: ParticleCloud, cells, title: str = "") -> None:
 
     from .particles import Kind
 
-    fig, ax = plt.subplots(figsize=(9, 5), dpi=110)
     x = cloud.x
+    fig, ax = plt.subplots(figsize=_fitted_size(x, extra_width=1.8), dpi=110)
     if cells is not None and len(cells):
         ax.triplot(x[:, 0], x[:, 1], cells, lw=0.2, color="0.7")
     fluid = cloud.kind == Kind.FLUID
@@ -200,7 +200,18 @@ def plot_flow(path, cloud: ParticleCloud, cells, title: str = "") -> None:
     ax.plot(x[~fluid, 0], x[~fluid, 1], "s", ms=1.2, color="k")
     ax.set_aspect("equal")
     ax.set_title(title)
-    _save(fig, path)
+    _save(fig, path, tight=True)
+
+
+def _fitted_size(x, extra_width: float, box=(9.0, 5.0)) -> tuple[float, float]:
+    """A figure size [in] whose axes take the particles' extent at equal aspect within
+    ``box``, plus ``extra_width`` for a colour bar or legend: a fixed size left a tall
+    recipient a strip in the middle of a wide, empty figure."""
+    extent = np.ptp(x[:, :2], axis=0) if len(x) else np.ones(2)
+    extent = np.maximum(extent, 1e-3 * max(float(extent.max()), 1e-300))
+    scale = min(box[0] / extent[0], box[1] / extent[1])
+    width, height = extent * scale
+    return (max(width, 2.5) + extra_width, max(height, 2.5) + 0.8)
 
 
 def finish_axes(ax, xlabel: str, ylabel: str, title: str = "", legend: str = "best") -> None:
@@ -220,12 +231,12 @@ def save_figure(fig, path) -> None:
     _save(fig, path)
 
 
-def _save(fig, path) -> None:
+def _save(fig, path, tight: bool = False) -> None:
     import matplotlib.pyplot as plt
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.png")
-    fig.savefig(tmp)
+    fig.savefig(tmp, bbox_inches="tight" if tight else None)
     plt.close(fig)
     os.replace(tmp, path)

@@ -58,3 +58,23 @@ def test_save_figure_writes_the_png_and_no_temporary(tmp_path):
     io.save_figure(fig, tmp_path / "plots" / "f.png")
     assert (tmp_path / "plots" / "f.png").stat().st_size > 0
     assert [p.name for p in (tmp_path / "plots").iterdir()] == ["f.png"]
+
+
+def _png_size(path):
+    """(width, height) in pixels, from the PNG's IHDR chunk."""
+    header = path.read_bytes()[16:24]
+    return int.from_bytes(header[:4], "big"), int.from_bytes(header[4:], "big")
+
+
+def test_flow_snapshots_take_the_shape_of_the_domain(tmp_path):
+    # A fixed landscape figure left a tall recipient a strip between empty margins.
+    from pfem_dolfinx import ParticleCloud
+    from pfem_dolfinx.io import plot_flow
+
+    h = 0.05
+    for name, size in (("tall", [0.5, 2.0]), ("wide", [2.0, 0.5])):
+        cloud = ParticleCloud.concatenate([geometry.box([h, h], [size[0] - h, size[1] - h], h),
+                                           geometry.tank(size, h, layers=1)])
+        plot_flow(tmp_path / f"{name}.png", cloud, alpha_shape(cloud).cells, name)
+    tall, wide = _png_size(tmp_path / "tall.png"), _png_size(tmp_path / "wide.png")
+    assert tall[1] > 1.3 * tall[0] and wide[0] > 2.0 * wide[1]
