@@ -56,6 +56,8 @@ from pathlib import Path
 
 import numpy as np
 
+from argument_types import cli   # bench/, the script's folder
+
 A = 0.146                     # column width of the dam break [m]
 DT = 5e-4
 DT_EQ33 = 5e-3                # dt_max of a --t-end run: Eq. (33) sets dt, as in the demo
@@ -268,15 +270,15 @@ def main() -> None:
     parser.add_argument("--cases", nargs="+", choices=list(CASES), help="cases to run (default: all)")
     parser.add_argument("--quick", action="store_true", help="the smallest case, a few steps")
     parser.add_argument("--warmup", type=int, default=None, help="steps left out (default 5, quick 2)")
-    parser.add_argument("--steps", type=int, default=None,
+    parser.add_argument("--steps", type=cli.positive_int, default=None,
                         help="measured steps (default 100, 20 in 3-D; quick 3)")
-    parser.add_argument("--t-end", type=float, default=None,
+    parser.add_argument("--t-end", type=cli.positive, default=None,
                         help="run each case to this time with dt from Eq. (33) (time to solution)")
-    parser.add_argument("--ranks", type=int, nargs="+", default=[1, 2])
-    parser.add_argument("--repeat", type=int, default=1,
+    parser.add_argument("--ranks", type=cli.positive_int, nargs="+", default=[1, 2])
+    parser.add_argument("--repeat", type=cli.positive_int, default=1,
                         help="runs of every case and rank count, interleaved; the table gives "
                              "the median run and the spread (this machine's speed varies)")
-    parser.add_argument("--timeout", type=float, default=1800, help="seconds per case and rank count")
+    parser.add_argument("--timeout", type=cli.positive, default=1800, help="seconds per case and rank count")
     parser.add_argument("--out", type=Path, default=None,
                         help="JSON file (default results/fluid.json, results/fluid_to_t.json with --t-end)")
     args = parser.parse_args()

@@ -33,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from argument_types import cli   # bench/, the script's folder
+
 SIZES = {2: [1_000, 5_000, 20_000, 50_000], 3: [1_000, 5_000, 20_000]}
 QUICK = {2: [1_000, 5_000], 3: [1_000]}
 PHASES = ["delaunay", "alpha", "create_mesh", "spaces", "maps"]
@@ -114,8 +116,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--worker", type=Path, help="run under the current MPI world, write JSON here")
     parser.add_argument("--quick", action="store_true", help="small sizes only")
-    parser.add_argument("--repeat", type=int, default=5)
-    parser.add_argument("--ranks", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--repeat", type=cli.positive_int, default=5)
+    parser.add_argument("--ranks", type=cli.positive_int, nargs="+", default=[1, 2])
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "remesh.json")
     args = parser.parse_args()
     sizes = QUICK if args.quick else SIZES

@@ -40,6 +40,7 @@ import numpy as np
 from mpi4py import MPI
 
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry
+from pfem_dolfinx.cli import positive
 from pfem_dolfinx.fluid import FluidSettings
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
@@ -126,8 +127,8 @@ def plot_diagnostics(path, sim: Simulation) -> None:
 # +
 def main(argv=None):
     parser = argparse.ArgumentParser(description="PFEM 3-D water column collapse")
-    parser.add_argument("--h", type=float, default=0.02, help="particle spacing [m]")
-    parser.add_argument("--t-end", type=float, default=0.4, help="end time [s]")
+    parser.add_argument("--h", type=positive, default=0.02, help="particle spacing [m]")
+    parser.add_argument("--t-end", type=positive, default=0.4, help="end time [s]")
     parser.add_argument("--out", type=Path, default=Path("output/column_3d"))
     parser.add_argument("--ci", action="store_true", help="a few steps, for CI")
     parser.add_argument("--remesh-projection", action="store_true",

@@ -50,6 +50,7 @@ import scipy.spatial
 from mpi4py import MPI
 
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry, io
+from pfem_dolfinx.cli import positive
 from pfem_dolfinx.fluid import FluidSettings
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
@@ -115,11 +116,13 @@ def front_and_column(a: float, h: float, alpha: float = 1.4):
 
 
 def front_error(history, a: float, reference=REFERENCE, key: str = "front"):
-    """RMS relative error of Z (column ``key``) at the data points the run reached (T <= 3.3)."""
+    """RMS relative error of Z (column ``key``) at the data points within the history (T <= 3.3)."""
     data = np.loadtxt(reference, delimiter=",", comments="#", skiprows=6)
     T = np.array([r["t"] for r in history]) * np.sqrt(2 * G / a)
     Z = np.array([r[key] for r in history]) / a
-    reached = (data[:, 0] <= T.max()) & (data[:, 0] <= 3.3)
+    # A run restarted from a checkpoint holds only its own steps: the points before them
+    # are not this history's to judge.
+    reached = (data[:, 0] >= T.min()) & (data[:, 0] <= T.max()) & (data[:, 0] <= 3.3)
     if not reached.any():
         return float("nan"), data, T, Z
     z = np.interp(data[reached, 0], T, Z)
@@ -165,11 +168,11 @@ def plot_front(path, history, a: float) -> float:
 # +
 def main(argv=None):
     parser = argparse.ArgumentParser(description="PFEM dam break (Martin & Moyce 1952)")
-    parser.add_argument("--a", type=float, default=0.146, help="column width [m]")
-    parser.add_argument("--resolution", type=float, default=38, help="h = a / resolution")
-    parser.add_argument("--t-end", type=float, default=0.4, help="end time [s]")
-    parser.add_argument("--dt-max", type=float, default=5e-3)
-    parser.add_argument("--length", type=float, default=5.0, help="tank length / a")
+    parser.add_argument("--a", type=positive, default=0.146, help="column width [m]")
+    parser.add_argument("--resolution", type=positive, default=38, help="h = a / resolution")
+    parser.add_argument("--t-end", type=positive, default=0.4, help="end time [s]")
+    parser.add_argument("--dt-max", type=positive, default=5e-3)
+    parser.add_argument("--length", type=positive, default=5.0, help="tank length / a")
     parser.add_argument("--out", type=Path, default=Path("output/dam_break"))
     parser.add_argument("--checkpoint", type=Path, default=None,
                         help="write a checkpoint here every 100 steps; restart from it if it exists")
@@ -206,6 +209,10 @@ def main(argv=None):
     sim.run(args.t_end, progress_every=20, checkpoint_every=100 if args.checkpoint else 0,
             checkpoint_path=args.checkpoint)
     wall = time.perf_counter() - start
+    if not sim.history:   # restarted from a checkpoint at or past t_end
+        if comm.rank == 0:
+            print(f"nothing to run: t = {sim.t:.4f} s is already at --t-end {args.t_end:g}", flush=True)
+        return sim
     if comm.rank == 0:
         error = plot_front(args.out / "front.png", sim.history, a)
         error_any = front_error(sim.history, a, key="front_any")[0] if REFERENCE.exists() else math.nan

@@ -59,6 +59,7 @@ import numpy as np
 from mpi4py import MPI
 
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry, io
+from pfem_dolfinx.cli import positive
 from pfem_dolfinx.fluid import FluidSettings
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
@@ -205,9 +206,9 @@ def plot_volume(path, runs: dict) -> None:
 def main(argv=None):
     parser = argparse.ArgumentParser(
         description="PFEM falling water square (Onate et al. 2008, Figs. 8-10)")
-    parser.add_argument("--sizes", type=float, nargs="+", default=list(SIZES),
+    parser.add_argument("--sizes", type=positive, nargs="+", default=list(SIZES),
                         help="element sizes h [m]")
-    parser.add_argument("--t-end", type=float, default=1.5, help="end time [s]")
+    parser.add_argument("--t-end", type=positive, default=1.5, help="end time [s]")
     parser.add_argument("--out", type=Path, default=Path("output/falling_square"))
     parser.add_argument("--ci", action="store_true", help="coarse and short, for CI")
     parser.add_argument("--no-volume-recovery", action="store_true",

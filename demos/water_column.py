@@ -42,6 +42,7 @@ from mpi4py import MPI
 
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, alpha_shape, compat
 from pfem_dolfinx import create_fem_mesh, geometry
+from pfem_dolfinx.cli import positive, positive_int
 from pfem_dolfinx.io import ParaViewSeries, plot_alpha_shape
 
 # -
@@ -95,11 +96,11 @@ def fly(cloud, isolated, dt, g=9.81):
 # +
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--a", type=float, default=0.146, help="column width [m]")
-    parser.add_argument("--h", type=float, default=0.146 / 38, help="particle spacing [m]")
-    parser.add_argument("--alpha", type=float, default=1.4)
-    parser.add_argument("--steps", type=int, default=60)
-    parser.add_argument("--dt", type=float, default=5e-3)
+    parser.add_argument("--a", type=positive, default=0.146, help="column width [m]")
+    parser.add_argument("--h", type=positive, default=0.146 / 38, help="particle spacing [m]")
+    parser.add_argument("--alpha", type=positive, default=1.4)
+    parser.add_argument("--steps", type=positive_int, default=60)
+    parser.add_argument("--dt", type=positive, default=5e-3)
     parser.add_argument("--out", type=Path, default=Path("output/water_column"))
     parser.add_argument("--ci", action="store_true", help="coarse and short, for CI")
     args = parser.parse_args(argv)

@@ -1,12 +1,16 @@
 """The benchmark's own logic (its runs are measured by hand and smoke-run in CI)."""
 
 import importlib.util
+import sys
 from pathlib import Path
 
 SCRIPT = Path(__file__).parents[1] / "bench" / "bench_fluid.py"
 
 
 def _load():
+    # As when it runs as a script: its folder first on the path (its argument_types).
+    if str(SCRIPT.parent) not in sys.path:
+        sys.path.insert(0, str(SCRIPT.parent))
     spec = importlib.util.spec_from_file_location("bench_fluid", SCRIPT)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)

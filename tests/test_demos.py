@@ -34,6 +34,20 @@ def test_demo_runs_and_writes_its_output(path, shared_tmp, comm):
     assert list(out.glob("*.png")), "no PNG snapshot"
 
 
+BAD_ARGUMENTS = {"dam_break": ["--resolution", "0"], "falling_square": ["--sizes", "0.05", "-1"],
+                 "column_3d": ["--t-end", "nan"], "water_column": ["--steps", "0"]}
+
+
+@pytest.mark.parametrize("path", DEMOS, ids=[p.stem for p in DEMOS])
+def test_a_demo_refuses_a_bad_argument_by_its_name(path, shared_tmp, capsys):
+    bad = BAD_ARGUMENTS[path.stem]
+    with pytest.raises(SystemExit) as stop:
+        _load(path).main(bad + ["--out", str(shared_tmp / "never")])
+    assert stop.value.code == 2   # argparse's usage error, before any work
+    assert f"argument {bad[0]}: must be" in capsys.readouterr().err
+    assert not (shared_tmp / "never").exists()
+
+
 def test_dam_break_demo_runs_with_wall_refinement(shared_tmp, comm):
     demo = _load(DEMOS[[p.stem for p in DEMOS].index("dam_break")])
     sim = demo.main(["--ci", "--wall-refinement", "0.5", "--out", str(shared_tmp / "db_refined")])

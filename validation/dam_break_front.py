@@ -24,6 +24,7 @@ import numpy as np
 from mpi4py import MPI
 
 from pfem_dolfinx import io
+from pfem_dolfinx.cli import positive
 
 DEMO = Path(__file__).resolve().parents[1] / "demos" / "dam_break.py"
 A = 0.146   # the demo's column width [m]
@@ -95,9 +96,9 @@ def plot(path, demo, results: dict, reference) -> None:
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--fine", action="store_true", help="also run h = a/77 (long)")
-    parser.add_argument("--resolutions", type=float, nargs="+", default=None,
+    parser.add_argument("--resolutions", type=positive, nargs="+", default=None,
                         help="the resolutions a/h to run (instead of 38, or 38 77 with --fine)")
-    parser.add_argument("--t-end", type=float, default=0.4, help="end time [s]")
+    parser.add_argument("--t-end", type=positive, default=0.4, help="end time [s]")
     parser.add_argument("--out", type=Path, default=Path("output/validation/dam_break"))
     parser.add_argument("--no-volume-recovery", action="store_true",
                         help="leave the free surface where the alpha shape puts it")

@@ -21,6 +21,7 @@ import numpy as np
 from mpi4py import MPI
 
 from pfem_dolfinx import Kind
+from pfem_dolfinx.cli import positive
 
 DEMO = Path(__file__).resolve().parents[1] / "demos" / "falling_square.py"
 
@@ -106,8 +107,8 @@ def plot(path, runs: dict, demo) -> None:
 def main(argv=None):
     demo = load_demo()
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", type=float, nargs="+", default=list(demo.SIZES))
-    parser.add_argument("--t-end", type=float, default=1.5, help="end time [s]")
+    parser.add_argument("--sizes", type=positive, nargs="+", default=list(demo.SIZES))
+    parser.add_argument("--t-end", type=positive, default=1.5, help="end time [s]")
     parser.add_argument("--out", type=Path, default=Path("output/validation/falling_square"))
     parser.add_argument("--no-volume-recovery", action="store_true",
                         help="leave the free surface where the alpha shape puts it")
