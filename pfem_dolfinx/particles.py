@@ -120,6 +120,25 @@ class ParticleCloud:
             raise ValueError(f"{name} has shape {value.shape}, expected ({n},) like x")
         return value.astype(dtype, copy=True)
 
+    def check(self) -> None:
+        """Raise a ``ValueError`` naming the first bad entry (as the constructor does).
+
+        For a cloud whose arrays were changed in place after it was made, e.g.
+        ``cloud.v[:] = ...``: :class:`~pfem_dolfinx.simulation.Simulation` checks its
+        cloud with it, so that a NaN velocity stops the set-up, not a pressure solve.
+        """
+        if self.x.ndim != 2 or self.x.shape[1] not in (2, 3):
+            raise ValueError(f"x must have shape (n, 2) or (n, 3), got {self.x.shape}")
+        n, gdim = self.x.shape
+        _finite("x", self.x)
+        for name in ("v", "normal"):
+            if getattr(self, name).shape != (n, gdim):
+                raise ValueError(f"{name} has shape {getattr(self, name).shape}, expected {(n, gdim)} like x")
+        for name in ("p", "h", "mass", "work", "kind", "body", "slip", "material"):
+            if getattr(self, name).shape != (n,):
+                raise ValueError(f"{name} has shape {getattr(self, name).shape}, expected ({n},) like x")
+        self._check()
+
     def _check(self) -> None:
         for name in ("v", "p", "h", "mass", "work"):
             _finite(name, getattr(self, name))

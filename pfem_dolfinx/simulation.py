@@ -52,7 +52,7 @@ from .fluid import INVERTED, FluidSettings, FractionalStep
 from .mesher import RemeshSettings, _mask, alpha_shape
 from .particles import Kind, ParticleCloud
 from .volume import facet_normals, recover_volume, signed_measure, time_to_inversion
-from .walls import behind_wall, slip_normals
+from .walls import behind_wall, beside_every_wall, slip_normals
 
 __all__ = ["TimeSettings", "Simulation", "StepInfo"]
 
@@ -161,10 +161,12 @@ class Simulation:
         self.time_settings = time_settings or TimeSettings()
         if cloud.gdim != self.fluid.gdim:
             raise ValueError(f"the cloud is {cloud.gdim}-D but gravity has {self.fluid.gdim} entries")
+        cloud.check()
         if not (cloud.kind == Kind.FLUID).any():
             raise ValueError("the cloud has no fluid particles: nothing to simulate")
         self.fluid.check_materials(cloud.kind, cloud.material)
         _check_nothing_behind_walls(cloud)
+        _check_fluid_over_the_walls(cloud, self.fluid.gravity)
         if self.remesh.refines_near_walls() and cloud.gdim == 3:
             # Measured: a 3-D tank at rest with wall_refinement=0.5 had its floor pressure
             # at 0.45 rho g H after 20 steps, moved at 0.39 sqrt(g H) and retried 5 steps.
@@ -239,7 +241,13 @@ class Simulation:
     # -- the loop -----------------------------------------------------------------------
     def run(self, t_end: float, max_steps: int | None = None, progress_every: int = 10,
             checkpoint_every: int = 0, checkpoint_path=None, log=print) -> None:
-        """Advance to ``t_end`` (or ``max_steps`` steps), printing progress on rank 0."""
+        """Advance to ``t_end`` (or ``max_steps`` steps), printing progress on rank 0.
+
+        Progress every ``progress_every`` steps (0: none); a checkpoint to
+        ``checkpoint_path`` every ``checkpoint_every`` steps (0: none) and at the end of
+        the run. A ``t_end`` at or before the present time does nothing.
+        """
+        _check_run_arguments(t_end, max_steps, progress_every, checkpoint_every, checkpoint_path)
         steps = 0
         while self.t < t_end - 1e-12 and (max_steps is None or steps < max_steps):
             info = self.step(t_end)
@@ -250,8 +258,11 @@ class Simulation:
                     f"iterations={info.iterations}  volume drift="
                     f"{100 * info.volume_drift:+.3f} %  "
                     f"p_max={info.p_max:.0f} Pa  {info.ms:.1f} ms/step", flush=True)
-            if checkpoint_every and checkpoint_path and self.step_count % checkpoint_every == 0:
+            if checkpoint_every and self.step_count % checkpoint_every == 0:
                 self.checkpoint(checkpoint_path)
+        if checkpoint_every and steps and self.step_count % checkpoint_every:
+            # The end of the run too, so that it can be continued from where it stopped.
+            self.checkpoint(checkpoint_path)
 
     def step(self, t_end: float = math.inf) -> StepInfo:
         """One PFEM step; returns its :class:`StepInfo`."""
@@ -600,6 +611,26 @@ def _peak_over_neighbours(cloud: ParticleCloud, shape) -> float:
     return float(cloud.p[top] / highest) if highest > 0 else math.inf
 
 
+def _check_run_arguments(t_end, max_steps, progress_every, checkpoint_every,
+                         checkpoint_path) -> None:
+    """Raise a ``ValueError`` naming the argument of :meth:`Simulation.run` that is wrong."""
+    def count(value) -> bool:
+        return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 0
+
+    if not (isinstance(t_end, (int, float, np.floating)) and not math.isnan(t_end)):
+        raise ValueError(f"Simulation.run: t_end must be a number, got {t_end!r}")
+    if max_steps is not None and not count(max_steps):
+        raise ValueError(f"Simulation.run: max_steps must be None or an integer >= 0, got {max_steps!r}")
+    if math.isinf(t_end) and t_end > 0 and max_steps is None:
+        raise ValueError("Simulation.run: t_end = inf needs max_steps (the run would never end)")
+    for name, value in (("progress_every", progress_every), ("checkpoint_every", checkpoint_every)):
+        if not count(value):
+            raise ValueError(f"Simulation.run: {name} must be an integer >= 0, got {value!r}")
+    if checkpoint_every and checkpoint_path is None:
+        # Otherwise the checkpoints the user asked for would silently not be written.
+        raise ValueError(f"Simulation.run: checkpoint_every={checkpoint_every} needs a checkpoint_path")
+
+
 def _nearest_distance(cloud: ParticleCloud, nodes: np.ndarray) -> np.ndarray:
     """h_i^min of Eq. (33): distance to the closest other node of the mesh (h elsewhere).
 
@@ -650,6 +681,28 @@ def _check_nothing_behind_walls(cloud: ParticleCloud) -> None:
             f"wall (on the side its normals do not point to), e.g. particle {first} at "
             f"{np.round(cloud.x[first], 6).tolist()}: move them to the fluid side of the "
             "walls or leave them out")
+
+
+def _check_fluid_over_the_walls(cloud: ParticleCloud, gravity) -> None:
+    """Raise when fluid starts beside every wall, where it would fall past them all.
+
+    The walls' extent across gravity (every direction without gravity), widened by
+    two of their spacings, holds the fluid of any container; above it is open, so
+    water may start over the tank and fall in. Fluid outside it is a set-up mistake
+    (a wrong unit or offset), which the run would only find once that water had
+    fallen below the lowest wall and was removed as escaped.
+    """
+    solid = cloud.kind != Kind.FLUID
+    fluid = np.flatnonzero(~solid)
+    if not solid.any():
+        return
+    outside = np.flatnonzero(beside_every_wall(cloud, gravity)[fluid])
+    if outside.size:
+        first = fluid[outside[0]]
+        raise ValueError(
+            f"{outside.size} fluid particle(s) start beside every wall, e.g. particle {first} "
+            f"at {np.round(cloud.x[first], 6).tolist()}: across gravity they lie beyond the "
+            "walls' extent, so they would fall past them all; check their units and offset")
 
 
 def _escaped(cloud: ParticleCloud) -> np.ndarray:

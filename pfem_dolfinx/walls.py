@@ -41,7 +41,7 @@ import scipy.spatial
 
 from .particles import Kind, ParticleCloud
 
-__all__ = ["behind_wall", "slip_normals", "surface_particles"]
+__all__ = ["behind_wall", "beside_every_wall", "slip_normals", "surface_particles"]
 
 # A fluid particle "lies over" a wall particle when its offset along the wall is below
 # this fraction of h: half the spacing covers the gap between two wall particles,
@@ -101,6 +101,41 @@ def behind_wall(cloud: ParticleCloud, tolerance: float = 0.25, reach: float = 2.
     below = cloud.x[fluid, -1] < lowest - tolerance * cloud.h[walls].max()
     escaped[fluid] = below | _behind(cloud, fluid, surface, tolerance, reach)
     return escaped
+
+
+def beside_every_wall(cloud: ParticleCloud, gravity, margin: float = 2.0) -> np.ndarray:
+    """Fluid particles outside the extent of the walls (and bodies) across gravity.
+
+    The extent is the box the non-fluid particles span in an orthonormal frame of the
+    directions normal to gravity, widened by ``margin`` times their largest h; along
+    gravity it is open (fluid may start above a container and fall into it). Without
+    gravity every direction counts, and the box is closed.
+
+    Returns:
+        ``(n,)`` bool mask, False where the cloud has no walls or bodies.
+    """
+    if not (np.isfinite(margin) and margin >= 0):
+        raise ValueError(f"margin must be non-negative, got {margin!r}")
+    solid = cloud.kind != Kind.FLUID
+    outside = np.zeros(cloud.n, dtype=bool)
+    fluid = ~solid
+    if not solid.any() or not fluid.any():
+        return outside
+    g = np.asarray(gravity, dtype=float)
+    across = _across(g / np.linalg.norm(g)) if np.linalg.norm(g) > 0 else np.eye(cloud.gdim)
+    wall_x, fluid_x = cloud.x[solid] @ across.T, cloud.x[fluid] @ across.T
+    widen = margin * cloud.h[solid].max()
+    lower, upper = wall_x.min(axis=0) - widen, wall_x.max(axis=0) + widen
+    outside[fluid] = ((fluid_x < lower) | (fluid_x > upper)).any(axis=1)
+    return outside
+
+
+def _across(down: np.ndarray) -> np.ndarray:
+    """``(d - 1, d)`` orthonormal rows normal to the unit vector ``down``."""
+    # The right singular vectors of a rank-one matrix: the first is +-down, the others
+    # span its normal space; for an axis-aligned gravity they are the other axes.
+    _, _, rows = np.linalg.svd(down[None, :])
+    return rows[1:]
 
 
 def _outside_box(x: np.ndarray, wall_x: np.ndarray) -> np.ndarray:

@@ -245,6 +245,17 @@ def test_checkpoint_is_complete_or_absent(comm, shared_tmp):
         assert int(data["step"]) == 2 and len(data["x"]) == sim.cloud.n
 
 
+def test_a_run_that_asks_for_checkpoints_ends_with_one(comm, shared_tmp):
+    # Fewer steps than checkpoint_every: the end of the run is still written, so the
+    # run can be continued from where it stopped.
+    path = shared_tmp / "end.npz"
+    sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2))
+    sim.run(np.inf, max_steps=3, progress_every=0, checkpoint_every=100, checkpoint_path=path)
+    comm.barrier()
+    with np.load(path) as data:
+        assert int(data["step"]) == 3 and float(data["t"]) == sim.t
+
+
 @pytest.mark.parametrize("kwargs, message", [
     (dict(rho=0.0), "rho must be a positive"),
     (dict(mu=-1e-3), "mu must be a positive"),
@@ -495,6 +506,33 @@ def test_no_fluid_is_a_clear_error(comm):
         Simulation(comm, geometry.tank([1.0, 1.0], 0.1))
 
 
+@pytest.mark.parametrize("change, message", [
+    (lambda c: c.v.__setitem__((3, 0), np.inf), r"v has 1 non-finite .* particle\(s\) \[3\]"),
+    (lambda c: c.p.__setitem__(2, np.nan), r"p has 1 non-finite .* particle\(s\) \[2\]"),
+    (lambda c: c.h.__setitem__(4, 0.0), "h must be positive, got 0.0 at particle 4"),
+    (lambda c: c.x.__setitem__((1, 1), np.nan), r"x has 1 non-finite .* particle\(s\) \[1\]"),
+], ids=["inf v", "nan p", "zero h", "nan x"])
+def test_a_cloud_changed_in_place_is_checked_by_the_simulation(comm, change, message):
+    # Before, a NaN velocity set after the cloud was made ended in "pressure KSP
+    # failed (reason -9) even with dt = 0" after six retries.
+    cloud = _tank(0.05, width=0.2, depth=0.2)
+    change(cloud)
+    with pytest.raises(ValueError, match=message):
+        Simulation(comm, cloud)
+
+
+def test_fluid_beside_every_wall_is_a_clear_error_and_fluid_above_the_tank_is_not(comm):
+    # The tank spans x in [-0.1, 0.36] (two layers of 0.05 m): a particle at x = 5 m
+    # would fall past every wall, one high above the tank falls into it.
+    cloud = _tank(0.05, width=0.2, depth=0.2)
+    high = cloud.copy()
+    high.x[5] = [0.1, 5.0]
+    Simulation(comm, high)
+    cloud.x[5] = [5.0, 5.0]
+    with pytest.raises(ValueError, match=r"1 fluid particle\(s\) start beside every wall, e.g. particle 5"):
+        Simulation(comm, cloud)
+
+
 @pytest.mark.parametrize("where", ["between the layers", "beyond the wall", "below the floor"])
 def test_fluid_that_starts_behind_a_wall_is_a_clear_error(comm, where):
     # During a run such particles escaped and are removed; at the start they are a
@@ -507,6 +545,22 @@ def test_fluid_that_starts_behind_a_wall_is_a_clear_error(comm, where):
                                        geometry.tank([1.0, 1.0], h, layers=2)])
     with pytest.raises(ValueError, match=r"start inside or behind a wall .* particle \d+ at"):
         Simulation(comm, cloud, FluidSettings(gravity=(0.0, -G)))
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(t_end=float("nan")), "t_end must be a number"),
+    (dict(t_end="1"), "t_end must be a number"),
+    (dict(t_end=np.inf), "t_end = inf needs max_steps"),
+    (dict(t_end=1.0, max_steps=-1), "max_steps must be None or an integer"),
+    (dict(t_end=1.0, max_steps=2.5), "max_steps must be None or an integer"),
+    (dict(t_end=1.0, progress_every=-5), "progress_every must be an integer"),
+    (dict(t_end=1.0, checkpoint_every=10), "checkpoint_every=10 needs a checkpoint_path"),
+])
+def test_bad_run_arguments_name_the_problem_before_any_step(comm, kwargs, message):
+    sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2))
+    with pytest.raises(ValueError, match=message):
+        sim.run(**kwargs)
+    assert sim.step_count == 0
 
 
 def test_gravity_of_the_wrong_dimension_is_a_clear_error(comm):

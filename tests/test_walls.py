@@ -5,7 +5,7 @@ import pytest
 
 from pfem_dolfinx import Kind, ParticleCloud, geometry
 from pfem_dolfinx.simulation import _escaped
-from pfem_dolfinx.walls import behind_wall, slip_normals
+from pfem_dolfinx.walls import behind_wall, beside_every_wall, slip_normals
 
 H = 0.1
 
@@ -71,6 +71,25 @@ def test_walls_without_normals_keep_the_bounding_box_test():
     # Between the layers is inside the box: undecidable without normals.
     assert _escaped_points(bare, [[0.5, 0.4], [-0.05, 0.4], [-0.15, 0.4], [0.5, 2.0],
                                   [0.5, -0.2]]) == [False, False, True, False, True]
+
+
+def test_beside_every_wall_is_judged_across_gravity_and_open_above():
+    # The case behind_wall cannot decide (far from every wall, above the floor): the
+    # walls' extent across gravity (+-2 h) holds the container, above it is open.
+    tank = geometry.tank([1.0, 0.8], H, layers=2)     # walls x in [-0.1, 1.1]
+    points = [[0.5, 0.4], [0.5, 30.0], [1.25, 0.5], [1.35, 0.5], [-1.0, 0.5], [-0.35, 3.0]]
+    cloud = ParticleCloud.concatenate([ParticleCloud(np.array(points), H), tank])
+    beside = beside_every_wall(cloud, (0.0, -9.81))
+    assert beside[:len(points)].tolist() == [False, False, False, True, True, True]
+    assert not beside[len(points):].any()
+    # Gravity along x: the extent is in y, and the far-above point is now beside.
+    assert beside_every_wall(cloud, (-9.81, 0.0))[:2].tolist() == [False, True]
+    # Without gravity the box is closed on every side.
+    assert beside_every_wall(cloud, (0.0, 0.0))[:2].tolist() == [False, True]
+    # No walls: nothing to judge by.
+    assert not beside_every_wall(ParticleCloud(np.array(points), H), (0.0, -9.81)).any()
+    with pytest.raises(ValueError, match="margin"):
+        beside_every_wall(cloud, (0.0, -9.81), margin=-1.0)
 
 
 def test_no_walls_no_escape_and_simulation_uses_the_check():
