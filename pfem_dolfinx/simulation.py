@@ -228,7 +228,12 @@ class Simulation:
 
     def output(self, folder, every: int = 10, png_every: int = 0, name: str = "pfem") -> None:
         """Write ParaView files every ``every`` steps (and PNGs in 2-D every
-        ``png_every``), and the diagnostics CSV every step, to ``folder``."""
+        ``png_every``; 0 for either: never), and the diagnostics CSV every step, to
+        ``folder``."""
+        for label, value in (("every", every), ("png_every", png_every)):
+            if not _is_count(value):
+                raise ValueError(f"Simulation.output: {label} must be an integer >= 0 (0: never), "
+                                 f"got {value!r}")
         self._out = Path(folder)
         self._vtk_every, self._png_every = int(every), int(png_every)
         self._series = io.ParaViewSeries(self._out, name, self.comm)
@@ -611,20 +616,22 @@ def _peak_over_neighbours(cloud: ParticleCloud, shape) -> float:
     return float(cloud.p[top] / highest) if highest > 0 else math.inf
 
 
+def _is_count(value) -> bool:
+    """An integer >= 0 (a number of steps; not a bool, not a float)."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 0
+
+
 def _check_run_arguments(t_end, max_steps, progress_every, checkpoint_every,
                          checkpoint_path) -> None:
     """Raise a ``ValueError`` naming the argument of :meth:`Simulation.run` that is wrong."""
-    def count(value) -> bool:
-        return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 0
-
     if not (isinstance(t_end, (int, float, np.floating)) and not math.isnan(t_end)):
         raise ValueError(f"Simulation.run: t_end must be a number, got {t_end!r}")
-    if max_steps is not None and not count(max_steps):
+    if max_steps is not None and not _is_count(max_steps):
         raise ValueError(f"Simulation.run: max_steps must be None or an integer >= 0, got {max_steps!r}")
     if math.isinf(t_end) and t_end > 0 and max_steps is None:
         raise ValueError("Simulation.run: t_end = inf needs max_steps (the run would never end)")
     for name, value in (("progress_every", progress_every), ("checkpoint_every", checkpoint_every)):
-        if not count(value):
+        if not _is_count(value):
             raise ValueError(f"Simulation.run: {name} must be an integer >= 0, got {value!r}")
     if checkpoint_every and checkpoint_path is None:
         # Otherwise the checkpoints the user asked for would silently not be written.

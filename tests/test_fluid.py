@@ -563,6 +563,18 @@ def test_bad_run_arguments_name_the_problem_before_any_step(comm, kwargs, messag
     assert sim.step_count == 0
 
 
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(every=-1), "every must be an integer >= 0"),
+    (dict(every=2.5), "every must be an integer >= 0"),
+    (dict(png_every=-4), "png_every must be an integer >= 0"),
+])
+def test_bad_output_arguments_name_the_problem(comm, shared_tmp, kwargs, message):
+    sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2))
+    with pytest.raises(ValueError, match=message):
+        sim.output(shared_tmp / "never", **kwargs)
+    assert not (shared_tmp / "never").exists()
+
+
 def test_gravity_of_the_wrong_dimension_is_a_clear_error(comm):
     with pytest.raises(ValueError, match="2-D but gravity has 3"):
         Simulation(comm, _tank(), FluidSettings(gravity=(0.0, 0.0, -G)))
