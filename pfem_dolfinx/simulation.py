@@ -166,7 +166,7 @@ class Simulation:
             raise ValueError("the cloud has no fluid particles: nothing to simulate")
         self.fluid.check_materials(cloud.kind, cloud.material)
         _check_nothing_behind_walls(cloud)
-        _check_fluid_over_the_walls(cloud, self.fluid.gravity)
+        _check_nothing_beside_every_wall(cloud, self.fluid.gravity)
         if self.remesh.refines_near_walls() and cloud.gdim == 3:
             # Measured: a 3-D tank at rest with wall_refinement=0.5 had its floor pressure
             # at 0.45 rho g H after 20 steps, moved at 0.39 sqrt(g H) and retried 5 steps.
@@ -624,7 +624,7 @@ def _is_count(value) -> bool:
 def _check_run_arguments(t_end, max_steps, progress_every, checkpoint_every,
                          checkpoint_path) -> None:
     """Raise a ``ValueError`` naming the argument of :meth:`Simulation.run` that is wrong."""
-    if not (isinstance(t_end, (int, float, np.floating)) and not math.isnan(t_end)):
+    if not (isinstance(t_end, (int, float, np.integer, np.floating)) and not math.isnan(t_end)):
         raise ValueError(f"Simulation.run: t_end must be a number, got {t_end!r}")
     if max_steps is not None and not _is_count(max_steps):
         raise ValueError(f"Simulation.run: max_steps must be None or an integer >= 0, got {max_steps!r}")
@@ -690,7 +690,7 @@ def _check_nothing_behind_walls(cloud: ParticleCloud) -> None:
             "walls or leave them out")
 
 
-def _check_fluid_over_the_walls(cloud: ParticleCloud, gravity) -> None:
+def _check_nothing_beside_every_wall(cloud: ParticleCloud, gravity) -> None:
     """Raise when fluid starts beside every wall, where it would fall past them all.
 
     The walls' extent across gravity (every direction without gravity), widened by
