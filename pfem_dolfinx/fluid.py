@@ -400,17 +400,25 @@ class FractionalStep:
         self.comm = comm
         self.settings = settings or FluidSettings()
         self.forms = _Forms(comm, self.settings, jit_options)
-        options = PETSc.Options()
-        for key, value in self.settings.petsc_options.items():
-            if not options.hasName(f"{self.settings.petsc_prefix}{key}"):  # command line wins
-                options.setValue(f"{self.settings.petsc_prefix}{key}", value)
+        # Once here, so that a misspelt type or value stops the set-up, not the first step.
+        try:
+            self._pressure_ksp().destroy()
+        except PETSc.Error as err:
+            raise ValueError(
+                f"FluidSettings.petsc_options {self.settings.petsc_options} (prefix "
+                f"{self.settings.petsc_prefix!r}) were refused by PETSc: {err}") from None
+
+    def _options(self) -> "_ScopedOptions":
+        """The settings' PETSc options, in PETSc's database while a step's KSP reads them."""
+        return _ScopedOptions(self.settings.petsc_prefix, self.settings.petsc_options)
 
     def _pressure_ksp(self):
         ksp = PETSc.KSP().create(self.comm)
         ksp.setOptionsPrefix(self.settings.petsc_prefix)
         # Before the options: a ksp_rtol given there wins.
         ksp.setTolerances(rtol=self.settings.pressure_ksp_rtol())
-        ksp.setFromOptions()
+        with self._options():
+            ksp.setFromOptions()
         return ksp
 
     # -----------------------------------------------------------------------------------
@@ -449,6 +457,14 @@ class FractionalStep:
             ``(x, v, p, result)``: per-particle arrays at t_n + dt for the mesh particles
             (other rows copied from the input) and a :class:`StepResult`.
         """
+        # The options stay for the whole step: block Jacobi reads its blocks' options
+        # when the first solve sets the preconditioner up.
+        with self._options():
+            return self._solve_step(fem, x_n, v_n, p_n, fixed, free_surface, dt, projection,
+                                    slip_normals, material, balanced)
+
+    def _solve_step(self, fem, x_n, v_n, p_n, fixed, free_surface, dt, projection,
+                    slip_normals, material, balanced):
         s = self.settings
         start = time.perf_counter()
         slipping = (np.zeros(len(fixed), bool) if slip_normals is None
@@ -895,6 +911,36 @@ class _SlipWalls:
         target = prescribed.reshape(-1, bs)[self.nodes]
         values.reshape(-1, bs)[self.nodes] += (
             self.normals * np.einsum("ij,ij->i", target, self.normals)[:, None])
+
+
+class _ScopedOptions:
+    """Options put into PETSc's database for a ``with`` block and taken out after it.
+
+    PETSc's database is one per process. Left there, a first solver's options would
+    stay for every later one with the same prefix: a second simulation in the same
+    script would run with the first one's KSP. A name already in the database (the
+    command line, ``PETSC_OPTIONS``, or an enclosing block) is left as it is: it wins.
+    """
+
+    __slots__ = ("prefix", "options", "names")
+
+    def __init__(self, prefix: str, options: dict):
+        self.prefix, self.options, self.names = prefix, options, []
+
+    def __enter__(self):
+        database = PETSc.Options()
+        for key, value in self.options.items():
+            name = f"{self.prefix}{key}"
+            if not database.hasName(name):
+                database.setValue(name, value)
+                self.names.append(name)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        database = PETSc.Options()
+        for name in self.names:
+            database.delValue(name)
+        self.names = []
 
 
 class _Diverged(RuntimeError):

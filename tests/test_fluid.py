@@ -322,16 +322,48 @@ def test_the_pressure_ksp_tolerance_follows_the_pressure_tolerance_and_a_given_o
     ksp = FractionalStep(comm, FluidSettings())._pressure_ksp()
     assert ksp.getTolerances()[0] == pytest.approx(1e-5)
     ksp.destroy()
-    # Its own prefix: options given once stay in PETSc's database for the process.
-    given = FluidSettings(petsc_prefix="test_given_rtol_",
-                          petsc_options={**FluidSettings().petsc_options, "ksp_rtol": 1e-9})
+    given = FluidSettings(petsc_options={**FluidSettings().petsc_options, "ksp_rtol": 1e-9})
     ksp = FractionalStep(comm, given)._pressure_ksp()
     assert ksp.getTolerances()[0] == pytest.approx(1e-9)
     ksp.destroy()
+
+
+def test_each_solver_gets_its_own_petsc_options_and_the_command_line_wins(comm):
     from petsc4py import PETSc
 
-    for key in given.petsc_options:   # PETSc would list the ones no solver read at exit
-        PETSc.Options().delValue(f"{given.petsc_prefix}{key}")
+    from pfem_dolfinx.fluid import FractionalStep
+
+    # Before, the first solver's options stayed in PETSc's database and every later
+    # solver with the same prefix ran with them.
+    gmres = FractionalStep(comm, FluidSettings(petsc_options={"ksp_type": "gmres", "pc_type": "jacobi"}))
+    plain = FractionalStep(comm, FluidSettings())
+    for solver, (ksp_type, pc_type) in ((gmres, ("gmres", "jacobi")), (plain, ("cg", "bjacobi")),
+                                        (gmres, ("gmres", "jacobi"))):
+        ksp = solver._pressure_ksp()
+        assert (ksp.getType(), ksp.getPC().getType()) == (ksp_type, pc_type)
+        ksp.destroy()
+    assert not any(name.startswith("pfem_pressure_") for name in PETSc.Options().getAll())
+    # A name already in the database (the command line, PETSC_OPTIONS) wins, and stays.
+    PETSc.Options().setValue("pfem_pressure_ksp_type", "minres")
+    try:
+        ksp = gmres._pressure_ksp()
+        assert ksp.getType() == "minres" and ksp.getPC().getType() == "jacobi"
+        ksp.destroy()
+        assert PETSc.Options().getString("pfem_pressure_ksp_type") == "minres"
+    finally:
+        PETSc.Options().delValue("pfem_pressure_ksp_type")
+
+
+@pytest.mark.parametrize("options, message", [
+    ({"ksp_type": "nonexistent"}, "Unable to find requested KSP type nonexistent"),
+    ({"pc_type": "nonexistent"}, "Unknown type"),
+    ({"ksp_rtol": "abc"}, "were refused by PETSc"),
+])
+def test_petsc_options_that_petsc_refuses_stop_the_set_up(comm, options, message):
+    from pfem_dolfinx.fluid import FractionalStep
+
+    with pytest.raises(ValueError, match=message):
+        FractionalStep(comm, FluidSettings(petsc_options=options))
 
 
 def test_cloud_health_defaults_depend_on_the_dimension_and_given_values_win():
