@@ -220,12 +220,18 @@ def tank(size, h, layers=1, body=0, slip=False) -> ParticleCloud:
     """
     h = _spacing_check(h)
     size = np.asarray(size, dtype=float)
+    if size.ndim != 1 or size.size not in (2, 3):
+        raise ValueError(f"tank size must be (L, H) or (L, W, H), got {size}")
+    if not (np.isfinite(size).all() and (size > 0).all()):
+        # A negative length would turn the walls inside out: their normals would point
+        # out of the tank and every fluid particle would start behind them.
+        raise ValueError(f"tank size must be finite and positive, got {size.tolist()}")
+    if int(layers) != layers or int(layers) < 1:
+        raise ValueError(f"tank needs a whole number of layers >= 1, got {layers!r}")
     if size.size == 2:
         length, height = size
         return wall([[0, height], [0, 0], [length, 0], [length, height]], h, layers, body,
                     slip=slip)
-    if size.size != 3:
-        raise ValueError(f"tank size must be (L, H) or (L, W, H), got {size}")
     points, normals, faces = [], [], []
     for k in range(int(layers)):
         lower = -k * h * np.ones(3)

@@ -179,6 +179,8 @@ class Simulation:
         self.dt_limit = self.time_settings.dt_max   # lowered after a step needed a smaller dt
         self.flying = np.zeros(self.cloud.n, dtype=bool)   # in no cell in the last step
         self.extractors = list(extractors)
+        if not all(callable(f) for f in self.extractors):
+            raise TypeError("extractors must be callables f(sim) -> dict")
         self.history: list[dict] = []
         self._series = self._csv = self._out = None
         self._png_every = self._vtk_every = 0
@@ -467,8 +469,13 @@ class Simulation:
         info.extra = {}
         self.flying = np.zeros(cloud.n, dtype=bool)
         self.flying[isolated] = True
-        for extractor in self.extractors:
-            info.extra.update(extractor(self))
+        for k, extractor in enumerate(self.extractors):
+            columns = extractor(self)
+            if not isinstance(columns, dict):
+                raise TypeError(f"extractor {k} ({getattr(extractor, '__name__', extractor)!s}) "
+                                f"returned {type(columns).__name__}; an extractor returns a dict "
+                                "of diagnostics columns, e.g. {'front': x_max}")
+            info.extra.update(columns)
         return info
 
     def _write_row(self, info: StepInfo) -> None:
@@ -516,8 +523,13 @@ class Simulation:
 
     def restore(self, path) -> None:
         """Continue from a checkpoint written by :meth:`checkpoint`."""
-        with np.load(path) as data:
+        with _checkpoint(path) as data:
             cloud = ParticleCloud.from_dict(data)
+            if cloud.gdim != self.fluid.gdim:
+                raise ValueError(f"{path}: the checkpoint's cloud is {cloud.gdim}-D, this "
+                                 f"simulation is {self.fluid.gdim}-D (its gravity)")
+            if not (cloud.kind == Kind.FLUID).any():
+                raise ValueError(f"{path}: the checkpoint's cloud has no fluid particles")
             # Before any state changes: a checkpoint of other fluids leaves this one as it was.
             self.fluid.check_materials(cloud.kind, cloud.material)
             self.cloud = cloud
@@ -531,6 +543,27 @@ class Simulation:
 
 
 # -- helpers -------------------------------------------------------------------------------
+_CHECKPOINT_KEYS = ("x", "t", "step", "volume0")
+
+
+def _checkpoint(path):
+    """The arrays of a checkpoint file, or a ``ValueError`` that says it is not one."""
+    try:
+        data = np.load(path)
+    except FileNotFoundError:
+        raise
+    except (OSError, ValueError, EOFError) as err:
+        raise ValueError(f"{path} is not a pfem-dolfinx checkpoint (numpy could not read "
+                         f"it: {err})") from None
+    files = getattr(data, "files", None)      # None: a .npy array, not an archive
+    missing = [key for key in _CHECKPOINT_KEYS if files is None or key not in files]
+    if missing:
+        if files is not None:
+            data.close()
+        raise ValueError(f"{path} is not a pfem-dolfinx checkpoint: it has no {missing}")
+    return data
+
+
 def _attempt(compute):
     """``(compute(), None)``, or ``(None, the error it raised)``."""
     try:

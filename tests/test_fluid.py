@@ -256,6 +256,36 @@ def test_a_run_that_asks_for_checkpoints_ends_with_one(comm, shared_tmp):
         assert int(data["step"]) == 3 and float(data["t"]) == sim.t
 
 
+def test_an_extractor_that_returns_no_dict_is_named(comm):
+    def front(sim):
+        return sim.cloud.x[:, 0].max()      # a number, not {"front": ...}
+
+    with pytest.raises(TypeError, match=r"extractor 0 \(front\) returned float"):
+        _run(comm, _tank(0.05, width=0.2, depth=0.2), 1, extractors=[front])
+    with pytest.raises(TypeError, match="extractors must be callables"):
+        _simulation(comm, _tank(0.05, width=0.2, depth=0.2), extractors=[{"front": 1.0}])
+
+
+def test_a_file_that_is_not_a_fitting_checkpoint_is_a_clear_error(comm, shared_tmp):
+    sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2))
+    junk, other, deep = shared_tmp / "junk.npz", shared_tmp / "other.npz", shared_tmp / "3d.npz"
+    if comm.rank == 0:
+        junk.write_text("not numpy")
+        np.savez(other, a=np.zeros(3))
+    comm.barrier()
+    for path, message in ((junk, "is not a pfem-dolfinx checkpoint .numpy could not read"),
+                          (other, r"is not a pfem-dolfinx checkpoint: it has no \['x', 't'")):
+        with pytest.raises(ValueError, match=message):
+            sim.restore(path)
+    column = _simulation(comm, lattice_tank_3d(), FluidSettings(gravity=(0.0, 0.0, -G)))
+    column.checkpoint(deep)
+    with pytest.raises(ValueError, match="checkpoint's cloud is 3-D, this simulation is 2-D"):
+        sim.restore(deep)
+    with pytest.raises(FileNotFoundError):
+        sim.restore(shared_tmp / "missing.npz")
+    assert sim.step_count == 0 and sim.t == 0.0     # nothing changed
+
+
 @pytest.mark.parametrize("kwargs, message", [
     (dict(rho=0.0), "rho must be a positive"),
     (dict(mu=-1e-3), "mu must be a positive"),

@@ -89,6 +89,21 @@ def test_wall_normals_lie_on_the_left_of_travel_in_every_layer():
     assert np.allclose(straight.normal, [0, 1]) and straight.slip.all()
 
 
+@pytest.mark.parametrize("size, layers, message", [
+    ([-1.0, 0.5], 1, "tank size must be finite and positive"),
+    ([1.0, 0.5, 0.0], 1, "tank size must be finite and positive"),
+    ([1.0, float("nan")], 1, "tank size must be finite and positive"),
+    ([1.0], 1, "tank size must be"),
+    ([1.0, 0.5], 0, "whole number of layers >= 1"),
+    ([1.0, 0.5, 0.5], 1.5, "whole number of layers >= 1"),
+])
+def test_bad_tank_names_the_problem(size, layers, message):
+    # Before, a negative length made a tank turned inside out (41 particles, normals
+    # pointing out), and 0 layers an empty 3-D tank.
+    with pytest.raises(ValueError, match=message):
+        geometry.tank(size, 0.05, layers=layers)
+
+
 @pytest.mark.parametrize("points, message", [
     ([[0, 0], [0, 0], [1, 0]], "segment 0 has zero length"),
     ([[0, 0], [1, 0], [0.5, 0]], "turns back on itself at point 1"),
