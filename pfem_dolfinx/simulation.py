@@ -33,6 +33,7 @@ exactly as the uninterrupted run on the same number of ranks.
 from __future__ import annotations
 
 import csv
+import hashlib
 import io as _io
 import math
 import pickle
@@ -162,6 +163,7 @@ class Simulation:
         if cloud.gdim != self.fluid.gdim:
             raise ValueError(f"the cloud is {cloud.gdim}-D but gravity has {self.fluid.gdim} entries")
         cloud.check()
+        _check_same_on_every_rank(comm, cloud)
         if not (cloud.kind == Kind.FLUID).any():
             raise ValueError("the cloud has no fluid particles: nothing to simulate")
         self.fluid.check_materials(cloud.kind, cloud.material)
@@ -704,6 +706,28 @@ def _slip_normals(cloud: ParticleCloud, shape):
             across = np.abs(np.einsum("ij,ij->i", unit, normals[nodes])) < 0.99
             normals[nodes[across & cloud.slip[nodes]]] = 0.0
     return normals if normals.any() else None
+
+
+def _check_same_on_every_rank(comm, cloud: ParticleCloud) -> None:
+    """Raise on every rank when the replicated cloud differs between ranks.
+
+    Rank 0 triangulates its copy and every rank hands its share of the coordinates
+    to dolfinx, so clouds that differ (a jitter drawn without a fixed seed) would give
+    a mesh of mixed coordinates, not an error.
+    """
+    if comm.size == 1:
+        return
+    digest = hashlib.sha1()
+    for name, array in cloud.as_dict().items():
+        digest.update(name.encode())
+        digest.update(np.ascontiguousarray(array).tobytes())
+    digests = comm.allgather(digest.hexdigest())
+    differ = [rank for rank, d in enumerate(digests) if d != digests[0]]
+    if differ:
+        raise ValueError(
+            f"the particle cloud on rank(s) {differ} differs from rank 0's: every rank must "
+            "build the same cloud (e.g. give the jitter a fixed seed), or build it on rank 0 "
+            "and broadcast it")
 
 
 def _check_nothing_behind_walls(cloud: ParticleCloud) -> None:

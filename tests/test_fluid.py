@@ -256,6 +256,17 @@ def test_a_run_that_asks_for_checkpoints_ends_with_one(comm, shared_tmp):
         assert int(data["step"]) == 3 and float(data["t"]) == sim.t
 
 
+def test_a_cloud_that_differs_between_ranks_is_a_clear_error(comm):
+    cloud = _tank(0.05, width=0.2, depth=0.2)
+    _simulation(comm, cloud)                 # the same everywhere: accepted
+    cloud.x[0, 0] += 1e-3 * comm.rank        # as a jitter drawn without a seed would
+    if comm.size == 1:
+        _simulation(comm, cloud)
+        return
+    with pytest.raises(ValueError, match=r"cloud on rank\(s\) \[1\] differs from rank 0's"):
+        _simulation(comm, cloud)
+
+
 def test_an_extractor_that_returns_no_dict_is_named(comm):
     def front(sim):
         return sim.cloud.x[:, 0].max()      # a number, not {"front": ...}
