@@ -1,5 +1,6 @@
 """Shared fixtures. Every test runs on 1 rank and under `mpirun -n 2`."""
 
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -8,6 +9,20 @@ import pytest
 from mpi4py import MPI
 
 from pfem_dolfinx import Kind, ParticleCloud, geometry
+
+
+def pytest_configure(config):
+    """Under mpirun, a pytest base folder per rank: in the shared default one the two
+    ranks' clean-ups of old runs race ("Directory not empty" warnings)."""
+    if MPI.COMM_WORLD.size > 1 and not config.option.basetemp:
+        config.option.basetemp = tempfile.mkdtemp(prefix=f"pfem_pytest_rank{MPI.COMM_WORLD.rank}_")
+        config._pfem_basetemp = config.option.basetemp
+
+
+def pytest_unconfigure(config):
+    made = getattr(config, "_pfem_basetemp", None)
+    if made:
+        shutil.rmtree(made, ignore_errors=True)
 
 
 @pytest.fixture
