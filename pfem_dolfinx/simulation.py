@@ -268,10 +268,15 @@ class Simulation:
                     f"{100 * info.volume_drift:+.3f} %  "
                     f"p_max={info.p_max:.0f} Pa  {info.ms:.1f} ms/step", flush=True)
             if checkpoint_every and self.step_count % checkpoint_every == 0:
-                self.checkpoint(checkpoint_path)
+                self._checkpoint_and_say(checkpoint_path, progress_every, log)
         if checkpoint_every and steps and self.step_count % checkpoint_every:
             # The end of the run too, so that it can be continued from where it stopped.
-            self.checkpoint(checkpoint_path)
+            self._checkpoint_and_say(checkpoint_path, progress_every, log)
+
+    def _checkpoint_and_say(self, path, progress_every: int, log) -> None:
+        self.checkpoint(path)
+        if progress_every and self.comm.rank == 0:
+            log(f"step {self.step_count:5d}  t={self.t:.4f}  checkpoint written to {path}", flush=True)
 
     def step(self, t_end: float = math.inf) -> StepInfo:
         """One PFEM step; returns its :class:`StepInfo`."""

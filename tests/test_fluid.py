@@ -254,6 +254,12 @@ def test_a_run_that_asks_for_checkpoints_ends_with_one(comm, shared_tmp):
     comm.barrier()
     with np.load(path) as data:
         assert int(data["step"]) == 3 and float(data["t"]) == sim.t
+    # With progress on, the log says where each checkpoint went.
+    lines = []
+    sim.run(np.inf, max_steps=2, progress_every=1, checkpoint_every=100, checkpoint_path=path,
+            log=lambda line, flush=False: lines.append(line))
+    if comm.rank == 0:
+        assert lines[-1].endswith(f"checkpoint written to {path}") and "step     5" in lines[-1]
 
 
 def test_a_cloud_that_differs_between_ranks_is_a_clear_error(comm):
