@@ -86,7 +86,6 @@ class ParticleCloud:
         if x.ndim != 2 or x.shape[1] not in (2, 3):
             raise ValueError(f"x must have shape (n, 2) or (n, 3), got {x.shape}")
         n, gdim = x.shape
-        _finite("x", x)
         self.x = x
         self.v = self._vector("v", v, n, gdim)
         self.p = self._scalar("p", p, n, 0.0, np.float64)
@@ -98,7 +97,7 @@ class ParticleCloud:
         self.normal = self._vector("normal", normal, n, gdim)
         self.slip = self._scalar("slip", slip, n, None, np.bool_)
         self.material = self._scalar("material", _integers("material", material), n, None, np.int32)
-        self._check()
+        self.check()
 
     @staticmethod
     def _vector(name, value, n, gdim):
@@ -121,9 +120,9 @@ class ParticleCloud:
         return value.astype(dtype, copy=True)
 
     def check(self) -> None:
-        """Raise a ``ValueError`` naming the first bad entry (as the constructor does).
+        """Raise a ``ValueError`` naming the first bad entry; the constructor ends with it.
 
-        For a cloud whose arrays were changed in place after it was made, e.g.
+        Also for a cloud whose arrays were changed in place after it was made, e.g.
         ``cloud.v[:] = ...``: :class:`~pfem_dolfinx.simulation.Simulation` checks its
         cloud with it, so that a NaN velocity stops the set-up, not a pressure solve.
         """
@@ -137,9 +136,6 @@ class ParticleCloud:
         for name in ("p", "h", "mass", "work", "kind", "body", "slip", "material"):
             if getattr(self, name).shape != (n,):
                 raise ValueError(f"{name} has shape {getattr(self, name).shape}, expected ({n},) like x")
-        self._check()
-
-    def _check(self) -> None:
         for name in ("v", "p", "h", "mass", "work"):
             _finite(name, getattr(self, name))
         if self.h.size and not (self.h > 0).all():

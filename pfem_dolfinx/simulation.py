@@ -742,14 +742,9 @@ def _check_nothing_behind_walls(cloud: ParticleCloud) -> None:
     wall's gap); in the cloud a run starts from they are a set-up mistake, and removing
     them would silently take water the user asked for.
     """
-    escaped = np.flatnonzero(_escaped(cloud))
-    if escaped.size:
-        first = escaped[0]
-        raise ValueError(
-            f"{escaped.size} fluid particle(s) start inside or behind a wall or below every "
-            f"wall (on the side its normals do not point to), e.g. particle {first} at "
-            f"{np.round(cloud.x[first], 6).tolist()}: move them to the fluid side of the "
-            "walls or leave them out")
+    _refuse_fluid(cloud, _escaped(cloud),
+                  "inside or behind a wall or below every wall (on the side its normals do "
+                  "not point to)", "move them to the fluid side of the walls or leave them out")
 
 
 def _check_nothing_beside_every_wall(cloud: ParticleCloud, gravity) -> None:
@@ -761,17 +756,19 @@ def _check_nothing_beside_every_wall(cloud: ParticleCloud, gravity) -> None:
     (a wrong unit or offset), which the run would only find once that water had
     fallen below the lowest wall and was removed as escaped.
     """
-    solid = cloud.kind != Kind.FLUID
-    fluid = np.flatnonzero(~solid)
-    if not solid.any():
-        return
-    outside = np.flatnonzero(beside_every_wall(cloud, gravity)[fluid])
-    if outside.size:
-        first = fluid[outside[0]]
+    _refuse_fluid(cloud, beside_every_wall(cloud, gravity), "beside every wall",
+                  "across gravity they lie beyond the walls' extent, so they would fall past "
+                  "them all; check their units and offset")
+
+
+def _refuse_fluid(cloud: ParticleCloud, mask: np.ndarray, where: str, remedy: str) -> None:
+    """A ``ValueError`` with the count of the particles ``mask`` flags and the first one."""
+    flagged = np.flatnonzero(mask)
+    if flagged.size:
+        first = flagged[0]
         raise ValueError(
-            f"{outside.size} fluid particle(s) start beside every wall, e.g. particle {first} "
-            f"at {np.round(cloud.x[first], 6).tolist()}: across gravity they lie beyond the "
-            "walls' extent, so they would fall past them all; check their units and offset")
+            f"{flagged.size} fluid particle(s) start {where}, e.g. particle {first} at "
+            f"{np.round(cloud.x[first], 6).tolist()}: {remedy}")
 
 
 def _escaped(cloud: ParticleCloud) -> np.ndarray:

@@ -122,7 +122,8 @@ def beside_every_wall(cloud: ParticleCloud, gravity, margin: float = 2.0) -> np.
     if not solid.any() or not fluid.any():
         return outside
     g = np.asarray(gravity, dtype=float)
-    across = _across(g / np.linalg.norm(g)) if np.linalg.norm(g) > 0 else np.eye(cloud.gdim)
+    g_norm = np.linalg.norm(g)
+    across = _across(g / g_norm) if g_norm > 0 else np.eye(cloud.gdim)
     wall_x, fluid_x = cloud.x[solid] @ across.T, cloud.x[fluid] @ across.T
     widen = margin * cloud.h[solid].max()
     lower, upper = wall_x.min(axis=0) - widen, wall_x.max(axis=0) + widen
