@@ -175,7 +175,7 @@ def main(argv=None):
     parser.add_argument("--length", type=positive, default=5.0, help="tank length / a")
     parser.add_argument("--out", type=Path, default=Path("output/dam_break"))
     parser.add_argument("--checkpoint", type=Path, default=None,
-                        help="write a checkpoint here every 100 steps; restart from it if it exists")
+                        help="write a checkpoint here every 100 steps and at the end; restart from it if it exists")
     parser.add_argument("--ci", action="store_true", help="coarse and short, for CI")
     parser.add_argument("--no-volume-recovery", action="store_true",
                         help="leave the free surface where the alpha shape puts it")
