@@ -26,6 +26,64 @@ def _spacing_check(h: float) -> float:
     return h
 
 
+def _vertices_check(what: str, vertices, closed: bool, least: int) -> np.ndarray:
+    """An ``(m, 2)`` array of finite vertices, no two consecutive ones the same; a closed
+    outline also encloses an area and does not cross itself."""
+    vertices = np.asarray(vertices, dtype=float)
+    if vertices.ndim != 2 or vertices.shape[1] != 2 or len(vertices) < least:
+        raise ValueError(f"{what} needs at least {least} points as an (n, 2) array")
+    if not np.isfinite(vertices).all():
+        i = int(np.flatnonzero(~np.isfinite(vertices).all(axis=1))[0])
+        raise ValueError(f"{what} point {i} is not finite: {vertices[i].tolist()}")
+    ends = np.vstack([vertices, vertices[:1]]) if closed else vertices
+    length = np.linalg.norm(np.diff(ends, axis=0), axis=1)
+    if (length == 0).any():
+        i = int(np.flatnonzero(length == 0)[0])
+        raise ValueError(f"{what} points {i} and {(i + 1) % len(vertices)} coincide: "
+                         "give each vertex once")
+    if closed:
+        crossing = _self_crossing(vertices)
+        if crossing is not None:
+            # A crossing outline (a bow tie) has no inside and outside: filled even-odd
+            # it would be two pieces, and a wall along it has normals on both sides.
+            raise ValueError(f"{what} crosses itself: edges {crossing[0]} and {crossing[1]} "
+                             "meet; give the outline of a simple polygon")
+        x, y = vertices.T
+        area = 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+        if abs(area) <= 1e-12 * float(length.max()) ** 2:
+            raise ValueError(f"{what} encloses no area: its points are collinear")
+    return vertices
+
+
+def _self_crossing(vertices: np.ndarray):
+    """The first pair of non-adjacent edges (i, j) of a closed outline that touch, or None."""
+    a = vertices
+    b = np.roll(vertices, -1, axis=0)
+    m = len(a)
+
+    def side(p, q, r):      # orientation of r against the line p -> q, for all pairs
+        return np.sign((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1])
+                       - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
+
+    def within(p, q, r):    # r, collinear with p q, lies on the segment
+        return ((np.minimum(p, q) <= r) & (r <= np.maximum(p, q))).all(axis=-1)
+
+    A, B = a[:, None], b[:, None]
+    C, D = a[None, :], b[None, :]
+    d1, d2 = side(A, B, C), side(A, B, D)
+    d3, d4 = side(C, D, A), side(C, D, B)
+    touch = (d1 * d2 < 0) & (d3 * d4 < 0)
+    touch |= (d1 == 0) & within(A, B, C)
+    touch |= (d2 == 0) & within(A, B, D)
+    touch |= (d3 == 0) & within(C, D, A)
+    touch |= (d4 == 0) & within(C, D, B)
+    i, j = np.meshgrid(np.arange(m), np.arange(m), indexing="ij")
+    gap = (j - i) % m
+    touch &= (i < j) & (gap != 1) & (gap != m - 1)     # adjacent edges share a vertex
+    pairs = np.argwhere(touch)
+    return tuple(int(k) for k in pairs[0]) if len(pairs) else None
+
+
 def _lattice(lower, upper, h) -> np.ndarray:
     """Points of a lattice that fits the box exactly, spacing as close to h as it can."""
     axes = []
@@ -85,9 +143,7 @@ def polygon(vertices, h, kind=Kind.FLUID, body=-1, material=0) -> ParticleCloud:
     from matplotlib.path import Path
 
     h = _spacing_check(h)
-    vertices = np.asarray(vertices, dtype=float)
-    if vertices.ndim != 2 or vertices.shape[1] != 2 or len(vertices) < 3:
-        raise ValueError("polygon needs at least 3 vertices as an (n, 2) array")
+    vertices = _vertices_check("polygon", vertices, closed=True, least=3)
     edge = _polyline_points(vertices, h, closed=True)
     inner = _lattice(vertices.min(axis=0), vertices.max(axis=0), h)
     inner = inner[Path(vertices).contains_points(inner)]
@@ -159,11 +215,10 @@ def wall(points, h, layers=1, body=0, kind=Kind.WALL, slip=False,
     """
     h = _spacing_check(h)
     points = np.asarray(points, dtype=float)
-    if points.ndim != 2 or points.shape[1] != 2 or len(points) < (3 if closed else 2):
-        raise ValueError(f"a {'closed ' if closed else ''}wall needs at least "
-                         f"{3 if closed else 2} points as an (n, 2) array")
-    if closed and np.allclose(points[0], points[-1]):
+    if closed and points.ndim == 2 and len(points) > 1 and np.allclose(points[0], points[-1]):
         raise ValueError("a closed wall gives each vertex once: its last point repeats the first")
+    points = _vertices_check("closed wall" if closed else "wall", points, closed,
+                             3 if closed else 2)
     if int(layers) < 1:
         raise ValueError(f"wall needs at least one layer, got {layers}")
     if closed:

@@ -30,6 +30,30 @@ def test_polygon_fills_without_near_coincident_particles():
     assert abs(area - 0.5) < 3.5 * h
 
 
+@pytest.mark.parametrize("vertices, message", [
+    # A bow tie was filled even-odd, as two triangles joined at a point.
+    ([[0, 0], [1, 1], [1, 0], [0, 1]], "crosses itself: edges 0 and 2 meet"),
+    ([[0, 0], [2, 0], [2, 2], [1, 0], [0, 2]], "crosses itself: edges 0 and 2 meet"),
+    # Both were accepted: a repeated vertex and a flat line of particles.
+    ([[0, 0], [1, 0], [1, 0], [0, 1]], "points 1 and 2 coincide"),
+    ([[0, 0], [1, 0], [2, 0]], "encloses no area"),
+    ([[0, 0], [1, 0], [1, float("nan")]], "polygon point 2 is not finite"),
+    ([[0, 0], [1, 0]], "at least 3 vertices|at least 3 points"),
+])
+def test_bad_polygon_names_the_problem(vertices, message):
+    with pytest.raises(ValueError, match=message):
+        geometry.polygon(vertices, 0.1)
+
+
+def test_a_polygon_walked_either_way_gives_the_same_particles():
+    outline = np.array([[0, 0], [2, 0], [2, 1], [1, 1], [1, 2], [0, 2]], dtype=float)
+    forward = geometry.polygon(outline, 0.1).x
+    backward = geometry.polygon(outline[::-1], 0.1).x
+    assert len(forward) == len(backward)
+    distance, _ = scipy.spatial.cKDTree(backward).query(forward)
+    assert distance.max() < 1e-12
+
+
 def test_wall_layers_lie_outside():
     h = 0.1
     walls = geometry.wall([[0, 1], [0, 0], [1, 0]], h, layers=3, body=2)
@@ -105,8 +129,10 @@ def test_bad_tank_names_the_problem(size, layers, message):
 
 
 @pytest.mark.parametrize("points, message", [
-    ([[0, 0], [0, 0], [1, 0]], "segment 0 has zero length"),
+    ([[0, 0], [0, 0], [1, 0]], "wall points 0 and 1 coincide"),
     ([[0, 0], [1, 0], [0.5, 0]], "turns back on itself at point 1"),
+    ([[0, 0], [1, float("nan")]], "wall point 1 is not finite"),
+    ([[0, 0]], "at least 2 points"),
 ])
 def test_bad_wall_names_the_problem(points, message):
     with pytest.raises(ValueError, match=message):
@@ -176,6 +202,7 @@ def test_closed_wall_is_an_obstacle_with_outward_normals(layers):
     (_BLOCK + [_BLOCK[0]], 1, "each vertex once"),
     (_BLOCK[:2], 1, "at least 3 points"),
     ([[0.4, 0.1], [0.4, 0.14], [0.6, 0.14], [0.6, 0.1]], 3, "too thin"),
+    ([[0.4, 0.1], [0.6, 0.3], [0.6, 0.1], [0.4, 0.3]], 1, "crosses itself: edges 0 and 2"),
 ])
 def test_bad_closed_walls_name_the_problem(points, layers, message):
     with pytest.raises(ValueError, match=message):
