@@ -545,12 +545,13 @@ def alpha_shape(cloud: ParticleCloud, settings: RemeshSettings | None = None,
     else:
         try:
             simplices, neighbors = delaunay(cloud.x[used], settings.backend)
+            simplices = used[simplices]
         except ValueError:
-            # Its message would number the particles of the subset: the whole cloud's
-            # triangulation raises it again with the cloud's numbers.
-            delaunay(cloud.x, settings.backend)
-            raise
-        simplices = used[simplices]
+            # The subset can be degenerate where the cloud is not (three flying
+            # particles in a row near a wall); where the cloud is too, its message
+            # numbers the particles of the subset. The whole cloud's triangulation
+            # serves in the first case and raises with the cloud's numbers in the second.
+            simplices, neighbors = delaunay(cloud.x, settings.backend)
     return filter_simplices(cloud, simplices, neighbors, settings, up)
 
 

@@ -49,7 +49,7 @@ from mpi4py import MPI
 
 from . import io
 from .fem_mesh import create_fem_mesh
-from .fluid import INVERTED, FluidSettings, FractionalStep
+from .fluid import INVERTED, FluidSettings, FractionalStep, StepResult
 from .mesher import RemeshSettings, _mask, alpha_shape
 from .particles import Kind, ParticleCloud
 from .volume import facet_normals, recover_volume, signed_measure, time_to_inversion
@@ -238,14 +238,26 @@ class Simulation:
             if not _is_count(value):
                 raise ValueError(f"Simulation.output: {label} must be an integer >= 0 (0: never), "
                                  f"got {value!r}")
-        self._out = Path(folder)
+        out = Path(folder)
+        csv_path = out / f"{name}_diagnostics.csv"
+
+        def prepare():
+            if out.exists() and not out.is_dir():
+                raise ValueError(f"Simulation.output: {str(out)!r} is a file, not a folder; "
+                                 "give the folder the files go into")
+            out.mkdir(parents=True, exist_ok=True)
+            if csv_path.exists() and self.step_count == 0:
+                csv_path.unlink()
+            return io.ParaViewSeries(out, name, self.comm)    # removes an older series
+
+        # Rank 0 makes the folder; its error (a file in the way, no permission) is
+        # every rank's, or the others would wait for it in the first step.
+        made = _attempt(prepare) if self.comm.rank == 0 else _attempt(
+            lambda: io.ParaViewSeries(out, name, self.comm))
+        _publish(self.comm, 0, made, share_value=False)
+        self._series = made[0]
+        self._out, self._csv = out, csv_path
         self._vtk_every, self._png_every = int(every), int(png_every)
-        self._series = io.ParaViewSeries(self._out, name, self.comm)
-        self._csv = self._out / f"{name}_diagnostics.csv"
-        if self.comm.rank == 0:
-            self._out.mkdir(parents=True, exist_ok=True)
-            if self._csv.exists() and self.step_count == 0:
-                self._csv.unlink()
 
     # -- the loop -----------------------------------------------------------------------
     def run(self, t_end: float, max_steps: int | None = None, progress_every: int = 10,
@@ -281,9 +293,14 @@ class Simulation:
     def step(self, t_end: float = math.inf) -> StepInfo:
         """One PFEM step; returns its :class:`StepInfo`."""
         start = time.perf_counter()
+        if not (self.cloud.kind == Kind.FLUID).any():
+            # The cloud is the same on every rank, so every rank stops here.
+            raise RuntimeError(f"step {self.step_count + 1} at t={self.t:.6g}: no fluid "
+                               "particle is left (the last ones escaped or were removed at "
+                               "a wall): nothing to simulate")
         shape = self._alpha_shape()
         recovered, volume_start = self._recover_volume(shape)
-        fem = create_fem_mesh(self.comm, self.cloud, shape)
+        fem = self._fluid_mesh(shape)
         remesh_time = time.perf_counter() - start
         # What rank 0 derives from its alpha shape, in one broadcast. Slip walls: only
         # their normal velocity is prescribed.
@@ -292,7 +309,8 @@ class Simulation:
         # which every rank knows from its FemMesh: the helper rank finds them while
         # rank 0 works on its alpha shape.
         helper = self._helper_rank()
-        h_min = (_attempt(lambda: _nearest_distance(self.cloud, fem.particles))
+        nodes = fem.particles if fem is not None else np.empty(0, np.int64)
+        h_min = (_attempt(lambda: _nearest_distance(self.cloud, nodes))
                  if self.comm.rank == helper else None)
         prepared = _run_on(self.comm, 0, lambda: (
             _pressure_references(self.cloud, shape, self._up()),
@@ -315,7 +333,10 @@ class Simulation:
         surface[atmospheric] = True
         retries, projection, cut = 0, None, False
         solver_time = {"assembly": 0.0, "solve": 0.0, "total": 0.0}
-        while True:
+        if fem is None:     # every fluid particle flies: nothing to solve
+            x, v, p = self.cloud.x.copy(), self.cloud.v.copy(), self.cloud.p.copy()
+            result = StepResult(True, 0, 0.0, 0.0, 0)
+        while fem is not None:
             x, v, p, result = self.solver.solve(fem, self.cloud.x, self.cloud.v, self.cloud.p,
                                                 fixed, surface, dt, projection, slip_normals,
                                                 self._materials(), balanced=self.step_count > 0)
@@ -381,6 +402,14 @@ class Simulation:
         info.ms, info.ms_remesh, info.ms_assembly, info.ms_solve = (float(v) for v in phases)
         self._write_row(info)
         return info
+
+    def _fluid_mesh(self, shape):
+        """The dolfinx mesh of this step's alpha shape, or None when no cell has a fluid
+        node: every fluid particle is isolated and flies this step (a spray between
+        leaving the pool and landing), which is not an error."""
+        flies = _run_on(self.comm, 0, lambda: not bool(
+            (self.cloud.kind[shape.cells] == Kind.FLUID).any()))
+        return None if flies else create_fem_mesh(self.comm, self.cloud, shape)
 
     def _helper_rank(self) -> int:
         """The rank that does the cloud-only work while rank 0 does the alpha shape's."""

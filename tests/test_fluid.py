@@ -130,6 +130,28 @@ def test_flying_droplet_follows_a_parabola_and_rejoins(comm):
     assert index not in _isolated(sim), "the droplet should have rejoined the pool"
 
 
+def test_a_spray_with_no_mesh_flies_and_a_cloud_with_no_fluid_left_stops(comm):
+    # Six droplets 4 h apart: no cell of the alpha shape has a fluid node. Before, the
+    # first step stopped with "the fluid mesh is empty"; a spray between leaving the
+    # pool and landing is a state of the flow, so each step is a ballistic one.
+    h, dt = 0.02, 5e-3
+    start = np.array([[0.1 + 4 * h * i, 0.2 + 4 * h * j] for i in range(3) for j in range(2)])
+    spray = ParticleCloud(start, h, v=np.tile([0.3, 0.0], (6, 1)))
+    sim = _simulation(comm, ParticleCloud.concatenate([spray, geometry.tank([0.6, 0.4], h,
+                                                                          layers=2)]), dt=dt)
+    sim.run(np.inf, max_steps=20, progress_every=0)
+    n = sim.step_count
+    assert n == 20 and all(row["iterations"] == 0 for row in sim.history)
+    expected = start + [0.3 * n * dt, -G * dt**2 * n * (n + 1) / 2]
+    assert sim.cloud.x[:6] == pytest.approx(expected, abs=1e-12)
+    assert abs(sim.history[-1]["volume_drift"]) < 1e-12
+    # The lone droplets land on the floor, whose alpha-shape cells hold them at p = 0,
+    # nearer than wall_distance: they go, and with nothing left the run stops by name.
+    with pytest.raises(RuntimeError, match="no fluid particle is left"):
+        sim.run(1.0, progress_every=0)
+    assert 0.18 < sim.t < 0.4
+
+
 def test_water_thrown_out_of_the_tank_is_accounted_for_and_not_made_again(comm, shared_tmp):
     # Two droplets thrown high over the rims of a tank of water at rest fly (they
     # touch nothing) until they are below every wall, escape and are removed. The
@@ -652,6 +674,19 @@ def test_bad_output_arguments_name_the_problem(comm, shared_tmp, kwargs, message
     with pytest.raises(ValueError, match=message):
         sim.output(shared_tmp / "never", **kwargs)
     assert not (shared_tmp / "never").exists()
+
+
+def test_output_into_a_file_is_a_clear_error_on_every_rank(comm, shared_tmp):
+    # Before, rank 0 alone raised FileExistsError from mkdir; on 2 ranks the other
+    # rank went on into the first step and waited there for ever.
+    in_the_way = shared_tmp / "results"
+    if comm.rank == 0:
+        in_the_way.write_text("not a folder")
+    comm.barrier()
+    sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2))
+    with pytest.raises((ValueError, RuntimeError), match="is a file, not a folder"):
+        sim.output(in_the_way)
+    assert in_the_way.read_text() == "not a folder"
 
 
 def test_gravity_of_the_wrong_dimension_is_a_clear_error(comm):
