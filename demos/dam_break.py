@@ -214,9 +214,12 @@ def main(argv=None):
             print(f"nothing to run: t = {sim.t:.4f} s is already at --t-end {args.t_end:g}", flush=True)
         return sim
     if comm.rank == 0:
-        error = plot_front(args.out / "front.png", sim.history, a)
-        error_any = front_error(sim.history, a, key="front_any")[0] if REFERENCE.exists() else math.nan
-        drift = max(abs(r["volume_drift"]) for r in sim.history)
+        # The whole run's rows, also those before a restart (sim.history has only the
+        # steps since).
+        history = io.read_diagnostics(args.out / "dam_break_diagnostics.csv")
+        error = plot_front(args.out / "front.png", history, a)
+        error_any = front_error(history, a, key="front_any")[0] if REFERENCE.exists() else math.nan
+        drift = max(abs(r["volume_drift"]) for r in history)
         print(f"{sim.step_count} steps in {wall:.1f} s ({1e3 * wall / max(len(sim.history), 1):.1f} "
               f"ms/step); front RMS error {100 * error:.1f} % (any mesh particle: "
               f"{100 * error_any:.1f} %); largest volume drift {100 * drift:.2f} %; wrote {args.out}",

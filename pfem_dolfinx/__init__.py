@@ -11,6 +11,7 @@ The pieces, in the order of one PFEM step:
 * :mod:`pfem_dolfinx.walls` -- wall normals in use: escaped particles, slip walls;
 * :mod:`pfem_dolfinx.simulation` -- the time loop, cloud health, diagnostics, checkpoints;
 * :mod:`pfem_dolfinx.io` -- ParaView files and PNG pictures;
+* :mod:`pfem_dolfinx.interrupt` -- Ctrl-C and SIGTERM stop a run at the end of a step;
 * :mod:`pfem_dolfinx.compat` -- every dolfinx version difference.
 """
 

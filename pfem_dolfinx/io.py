@@ -17,7 +17,8 @@ import numpy as np
 
 from .particles import ParticleCloud
 
-__all__ = ["write_vtu", "ParaViewSeries", "plot_alpha_shape", "plot_flow", "atomic_write"]
+__all__ = ["write_vtu", "ParaViewSeries", "plot_alpha_shape", "plot_flow", "atomic_write",
+           "read_diagnostics"]
 
 _VTK_CELL = {2: 5, 3: 10}  # triangle, tetrahedron
 _VTK_VERTEX = 1
@@ -31,11 +32,17 @@ def atomic_write(path, data: bytes) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        # A full disk or a Ctrl-C: the file is complete or absent, and no temporary
+        # file is left beside it.
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def _data_array(name: str, array: np.ndarray) -> str:
@@ -90,23 +97,32 @@ class ParaViewSeries:
     Writes ``<folder>/<name>.pvd`` with two parts per step (0: mesh, 1: particles) and
     one ``.vtu`` per part and step. Only rank 0 of ``comm`` writes; cells held by other
     ranks are gathered to it. Step files of an earlier series of the same name in the
-    same folder are removed when the series starts, so the folder holds one run.
+    same folder are removed when the series starts, so the folder holds one run; a
+    series resumed at time ``resume`` (a run continued from a checkpoint) keeps the
+    earlier series' steps up to that time and goes on after them.
 
     Args:
         folder: output directory (made if needed).
         name: stem of the files.
         comm: MPI communicator (None for serial use).
+        resume: the time a continued run starts from, or None for a new series.
     """
 
     __slots__ = ("folder", "name", "comm", "_entries")
 
-    def __init__(self, folder, name="pfem", comm=None):
+    def __init__(self, folder, name="pfem", comm=None, resume: float | None = None):
         self.folder = Path(folder)
         self.name = name
         self.comm = comm
         self._entries: list[tuple[float, int, str]] = []
-        if comm is None or comm.rank == 0:
-            for old in self.folder.glob(f"{name}_*_[0-9]*.vtu"):
+        if comm is not None and comm.rank != 0:
+            return
+        if resume is not None:
+            # Steps written after the checkpoint, by the run that was stopped, are redone.
+            self._entries = [e for e in _pvd_entries(self.pvd_path) if e[0] <= resume * (1 + 1e-12)]
+        kept = {entry[2] for entry in self._entries}
+        for old in self.folder.glob(f"{name}_*_[0-9]*.vtu"):
+            if old.name not in kept:
                 old.unlink()
 
     @property
@@ -149,6 +165,33 @@ class ParaViewSeries:
         text = ('<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n'
                 f"<Collection>\n{rows}</Collection>\n</VTKFile>\n")
         atomic_write(self.pvd_path, text.encode("ascii"))
+
+
+def read_diagnostics(path) -> list[dict[str, float]]:
+    """The rows of a diagnostics CSV (``Simulation.output``) as dicts of floats: the
+    whole run's, also when it was continued from a checkpoint, whose
+    ``Simulation.history`` holds only the steps since."""
+    import csv
+
+    with open(path, newline="") as f:
+        return [{key: float(value) for key, value in row.items()} for row in csv.DictReader(f)]
+
+
+def _pvd_entries(path: Path) -> list[tuple[float, int, str]]:
+    """``(time, part, file)`` of the data sets of a ``.pvd`` this module wrote, up to
+    the first whose file is missing (none if there is no such file)."""
+    import re
+
+    if not path.exists():
+        return []
+    pattern = re.compile(r'<DataSet timestep="([^"]+)" part="(\d+)" file="([^"]+)"/>')
+    entries = []
+    for t, part, name in pattern.findall(path.read_text()):
+        if not (path.parent / name).exists():
+            break
+        entries.append((float(t), int(part), name))
+    # Whole steps only (mesh and particles): the numbering goes on after them.
+    return entries[: 2 * (len(entries) // 2)]
 
 
 def plot_alpha_shape(path, cloud: ParticleCloud, shape, title: str = "") -> None:

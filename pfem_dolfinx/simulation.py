@@ -37,6 +37,7 @@ import hashlib
 import io as _io
 import math
 import pickle
+import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,6 +49,7 @@ import scipy.spatial
 from mpi4py import MPI
 
 from . import io
+from .interrupt import StopAtStepEnd, raise_for
 from .fem_mesh import create_fem_mesh
 from .fluid import INVERTED, FluidSettings, FractionalStep, StepResult
 from .mesher import RemeshSettings, _mask, alpha_shape
@@ -233,7 +235,13 @@ class Simulation:
     def output(self, folder, every: int = 10, png_every: int = 0, name: str = "pfem") -> None:
         """Write ParaView files every ``every`` steps (and PNGs in 2-D every
         ``png_every``; 0 for either: never), and the diagnostics CSV every step, to
-        ``folder``."""
+        ``folder``.
+
+        Called after :meth:`restore`, the output goes on from the checkpoint: the CSV
+        rows and ParaView steps up to it are kept, those a stopped run wrote after it
+        are dropped (they are computed again). On a new simulation, the files of an
+        earlier run of the same ``name`` in ``folder`` are replaced.
+        """
         for label, value in (("every", every), ("png_every", png_every)):
             if not _is_count(value):
                 raise ValueError(f"Simulation.output: {label} must be an integer >= 0 (0: never), "
@@ -246,14 +254,18 @@ class Simulation:
                 raise ValueError(f"Simulation.output: {str(out)!r} is a file, not a folder; "
                                  "give the folder the files go into")
             out.mkdir(parents=True, exist_ok=True)
-            if csv_path.exists() and self.step_count == 0:
-                csv_path.unlink()
-            return io.ParaViewSeries(out, name, self.comm)    # removes an older series
+            if csv_path.exists():
+                if self.step_count == 0:
+                    csv_path.unlink()
+                else:
+                    _keep_rows_up_to(csv_path, self.step_count)
+            return io.ParaViewSeries(out, name, self.comm, resume)
 
+        resume = self.t if self.step_count else None
         # Rank 0 makes the folder; its error (a file in the way, no permission) is
         # every rank's, or the others would wait for it in the first step.
         made = _attempt(prepare) if self.comm.rank == 0 else _attempt(
-            lambda: io.ParaViewSeries(out, name, self.comm))
+            lambda: io.ParaViewSeries(out, name, self.comm, resume))
         _publish(self.comm, 0, made, share_value=False)
         self._series = made[0]
         self._out, self._csv = out, csv_path
@@ -267,23 +279,40 @@ class Simulation:
         Progress every ``progress_every`` steps (0: none); a checkpoint to
         ``checkpoint_path`` every ``checkpoint_every`` steps (0: none) and at the end of
         the run. A ``t_end`` at or before the present time does nothing.
+
+        Ctrl-C (SIGINT) or SIGTERM stops the run at the end of the step it is in, on
+        every rank; the checkpoint is written (when ``checkpoint_path`` is given), then
+        ``KeyboardInterrupt`` or ``SystemExit`` is raised. A second one stops at once
+        (:mod:`pfem_dolfinx.interrupt`).
         """
         _check_run_arguments(t_end, max_steps, progress_every, checkpoint_every, checkpoint_path)
-        steps = 0
-        while self.t < t_end - 1e-12 and (max_steps is None or steps < max_steps):
-            info = self.step(t_end)
-            steps += 1
-            if progress_every and self.step_count % progress_every == 0 and self.comm.rank == 0:
-                log(f"step {info.step:5d}  t={info.t:.4f}  dt={info.dt:.2e}  "
-                    f"particles={info.particles} (isolated {info.isolated})  "
-                    f"iterations={info.iterations}  volume drift="
-                    f"{100 * info.volume_drift:+.3f} %  "
-                    f"p_max={info.p_max:.0f} Pa  {info.ms:.1f} ms/step", flush=True)
-            if checkpoint_every and self.step_count % checkpoint_every == 0:
+        steps, stopped, written = 0, 0, False
+        with StopAtStepEnd(self.comm) as stop:
+            while self.t < t_end - 1e-12 and (max_steps is None or steps < max_steps):
+                info = self.step(t_end)
+                steps += 1
+                if progress_every and self.step_count % progress_every == 0 and self.comm.rank == 0:
+                    log(f"step {info.step:5d}  t={info.t:.4f}  dt={info.dt:.2e}  "
+                        f"particles={info.particles} (isolated {info.isolated})  "
+                        f"iterations={info.iterations}  volume drift="
+                        f"{100 * info.volume_drift:+.3f} %  "
+                        f"p_max={info.p_max:.0f} Pa  {info.ms:.1f} ms/step", flush=True)
+                written = checkpoint_every and self.step_count % checkpoint_every == 0
+                if written:
+                    self._checkpoint_and_say(checkpoint_path, progress_every, log)
+                stopped = stop.requested()
+                if stopped:
+                    break
+            if checkpoint_path is not None and steps and not written and (checkpoint_every or stopped):
+                # The end of the run too, so that it can be continued from where it stopped.
                 self._checkpoint_and_say(checkpoint_path, progress_every, log)
-        if checkpoint_every and steps and self.step_count % checkpoint_every:
-            # The end of the run too, so that it can be continued from where it stopped.
-            self._checkpoint_and_say(checkpoint_path, progress_every, log)
+        if stopped:
+            if self.comm.rank == 0:
+                where = (f"; continue from {checkpoint_path}" if checkpoint_path is not None
+                         else " (no checkpoint_path: nothing to continue from)")
+                log(f"stopped by {signal.Signals(stopped).name} after step {self.step_count} "
+                    f"at t={self.t:.4f}{where}", flush=True)
+            raise_for(stopped)
 
     def _checkpoint_and_say(self, path, progress_every: int, log) -> None:
         self.checkpoint(path)
@@ -550,7 +579,7 @@ class Simulation:
         def write():
             buffer = _io.BytesIO()
             np.savez(buffer, t=self.t, step=self.step_count, volume0=self.volume0,
-                     volume_escaped=self.volume_escaped,
+                     volume_escaped=self.volume_escaped, volume_previous=self._previous_volume,
                      dt_limit=self.dt_limit, **self.cloud.as_dict())
             io.atomic_write(path, buffer.getvalue())
 
@@ -574,7 +603,10 @@ class Simulation:
             self.volume0 = float(data["volume0"])
             self.volume_escaped = float(data["volume_escaped"]) if "volume_escaped" in data else 0.0
             self.dt_limit = float(data["dt_limit"]) if "dt_limit" in data else self.time_settings.dt_max
-        self._previous_volume = math.nan   # a diagnostic only: unknown after a restart
+            # A diagnostic only (the remesh's share of the volume change in the next
+            # row): unknown in checkpoints written before it was kept.
+            self._previous_volume = (float(data["volume_previous"]) if "volume_previous" in data
+                                     else math.nan)
         self.flying = np.zeros(self.cloud.n, dtype=bool)
 
 
@@ -688,6 +720,21 @@ def _peak_over_neighbours(cloud: ParticleCloud, shape) -> float:
 def _is_count(value) -> bool:
     """An integer >= 0 (a number of steps; not a bool, not a float)."""
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 0
+
+
+def _keep_rows_up_to(path: Path, step: int) -> None:
+    """Drop the rows of a diagnostics CSV after ``step`` (rewritten atomically): a run
+    continued from a checkpoint computes them again."""
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return
+    column = rows[0].index("step") if "step" in rows[0] else 0
+    kept = [rows[0]] + [r for r in rows[1:] if r and int(float(r[column])) <= step]
+    if len(kept) < len(rows):
+        buffer = _io.StringIO()
+        csv.writer(buffer, lineterminator="\r\n").writerows(kept)
+        io.atomic_write(path, buffer.getvalue().encode())
 
 
 def _check_run_arguments(t_end, max_steps, progress_every, checkpoint_every,

@@ -118,3 +118,17 @@ def test_falling_square_validation_counts_single_node_peaks():
     rows = [{"p_max_over_neighbours": r, "p_max": p}
             for r, p in [(0.9, 100.0), (1.6, 900.0), (1.5, 300.0), (3.0, 2500.0)]]
     assert validation.pressure_peaks(SimpleNamespace(history=rows)) == (2, 2500.0)
+
+
+def test_dam_break_demo_continued_from_its_checkpoint_keeps_the_whole_run(shared_tmp, comm):
+    demo = _load(DEMOS[[p.stem for p in DEMOS].index("dam_break")])
+    out, checkpoint = shared_tmp / "db_continued", shared_tmp / "db_continued.npz"
+    common = ["--resolution", "10", "--out", str(out), "--checkpoint", str(checkpoint)]
+    first = demo.main(common + ["--t-end", "0.03"])
+    second = demo.main(common + ["--t-end", "0.06"])
+    comm.barrier()
+    rows = demo.io.read_diagnostics(out / "dam_break_diagnostics.csv")
+    # One row for every step of both parts, in order, none twice.
+    assert [int(r["step"]) for r in rows] == list(range(1, second.step_count + 1))
+    assert len(second.history) == second.step_count - first.step_count
+    assert rows[-1]["t"] == pytest.approx(0.06)

@@ -1,0 +1,79 @@
+"""Stopping a run at the end of a step: Ctrl-C and SIGTERM, on every rank alike.
+
+A step that is stopped half-way leaves the cloud half-updated, and under MPI a rank
+that leaves a step while the others are in a collective call makes them wait for
+ever. So while :meth:`Simulation.run <pfem_dolfinx.simulation.Simulation.run>` runs,
+the first SIGINT or SIGTERM is only noted; at the end of each step the ranks agree on
+whether any of them got one (one small all-reduce), and if so they stop together, the
+run writes its checkpoint and then raises ``KeyboardInterrupt`` (SIGINT) or
+``SystemExit`` (SIGTERM). A second signal stops at once, as without this.
+
+Under ``mpirun``, Ctrl-C reaches the ranks as SIGTERM and Open MPI kills them about a
+second later (its ``odls_base_sigkill_timeout``): a step shorter than that ends with
+its checkpoint; a longer one leaves the last periodic checkpoint.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+
+from mpi4py import MPI
+
+__all__ = ["StopAtStepEnd"]
+
+
+class StopAtStepEnd:
+    """A context in which SIGINT and SIGTERM ask for a stop at the next step's end.
+
+    Args:
+        comm: the communicator whose ranks stop together.
+        signals: the signals to catch.
+
+    Outside the main thread (where Python cannot install handlers) nothing is caught.
+    """
+
+    __slots__ = ("comm", "signals", "_previous", "_received")
+
+    def __init__(self, comm, signals=(signal.SIGINT, signal.SIGTERM)):
+        self.comm = comm
+        self.signals = tuple(signals)
+        self._previous: dict = {}
+        self._received = 0
+
+    def __enter__(self) -> "StopAtStepEnd":
+        if threading.current_thread() is threading.main_thread():
+            for signum in self.signals:
+                self._previous[signum] = signal.signal(signum, self._note)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._restore()
+
+    def _restore(self) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous = {}
+
+    def _note(self, signum, frame) -> None:
+        if self._received:
+            # The second one: the user does not want to wait for the step.
+            self._restore()
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            os.kill(os.getpid(), signum)
+            return
+        self._received = signum
+
+    def requested(self) -> int:
+        """The signal any rank got (0 for none): collective, call it on every rank."""
+        return int(self.comm.allreduce(self._received, op=MPI.MAX))
+
+
+def raise_for(signum: int) -> None:
+    """What the signal would have done: ``KeyboardInterrupt`` for SIGINT, else
+    ``SystemExit`` with the shell's code for a signal (128 + its number)."""
+    if signum == signal.SIGINT:
+        raise KeyboardInterrupt
+    raise SystemExit(128 + signum)

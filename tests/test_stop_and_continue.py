@@ -1,0 +1,118 @@
+"""A run stopped with Ctrl-C or SIGTERM, and continued from its checkpoint: the state
+and every output file are those of a run that was never stopped."""
+
+import csv
+import os
+import re
+import signal
+
+import numpy as np
+import pytest
+
+from pfem_dolfinx import ParticleCloud, RemeshSettings, geometry
+from pfem_dolfinx.fluid import FluidSettings
+from pfem_dolfinx.simulation import Simulation, TimeSettings
+
+# Wall-clock columns differ from run to run; everything else must not.
+TIMING = {"ms", "ms_remesh", "ms_assembly", "ms_solve"}
+
+
+def _cloud(h=0.04):
+    fluid = geometry.box([h, h], [0.16, 0.24], h)
+    return ParticleCloud.concatenate([fluid, geometry.tank([0.5 + h, 0.4], h, layers=2)])
+
+
+def _simulation(comm, extractors=()):
+    return Simulation(comm, _cloud(), FluidSettings(), RemeshSettings(),
+                      TimeSettings(dt_max=4e-3, courant=1.0), extractors=list(extractors))
+
+
+def _signal_at(step: int, signum, times: int = 1, ranks=(0,)):
+    """An extractor that sends ``signum`` to this process after ``step`` (on ``ranks``)."""
+    def send(sim):
+        if sim.step_count == step and sim.comm.rank in ranks:
+            for _ in range(times):
+                os.kill(os.getpid(), signum)
+        return {}
+    return send
+
+
+@pytest.mark.parametrize("signum, raised", [(signal.SIGINT, KeyboardInterrupt),
+                                            (signal.SIGTERM, SystemExit)])
+def test_a_signal_stops_every_rank_at_the_end_of_the_step_with_a_checkpoint(
+        comm, shared_tmp, signum, raised):
+    # Only rank 0 gets the signal: the ranks agree at the step's end and stop together.
+    path = shared_tmp / f"stopped_{signum}.npz"
+    sim = _simulation(comm, [_signal_at(3, signum)])
+    lines = []
+    with pytest.raises(raised) as stop:
+        sim.run(1.0, progress_every=0, checkpoint_every=100, checkpoint_path=path,
+                log=lambda line, flush=False: lines.append(line))
+    if raised is SystemExit:
+        assert stop.value.code == 128 + signum
+    assert sim.step_count == 3
+    comm.barrier()
+    with np.load(path) as data:
+        assert int(data["step"]) == 3 and float(data["t"]) == sim.t
+    if comm.rank == 0:
+        assert lines[-1].startswith(f"stopped by {signal.Signals(signum).name} after step 3")
+        assert lines[-1].endswith(f"continue from {path}")
+    # The handlers are the caller's again.
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+    # And the run continues from the checkpoint as if it had not stopped.
+    whole = _simulation(comm)
+    whole.run(np.inf, max_steps=6, progress_every=0)
+    again = _simulation(comm)
+    again.restore(path)
+    again.run(np.inf, max_steps=3, progress_every=0)
+    assert again.t == whole.t and np.array_equal(again.cloud.x, whole.cloud.x)
+
+
+def test_a_second_signal_stops_at_once(comm, shared_tmp):
+    path = shared_tmp / "twice.npz"
+    sim = _simulation(comm, [_signal_at(3, signal.SIGINT, times=2, ranks=range(comm.size))])
+    with pytest.raises(KeyboardInterrupt):
+        sim.run(1.0, progress_every=0, checkpoint_every=2, checkpoint_path=path)
+    comm.barrier()
+    with np.load(path) as data:       # the last periodic one: step 3 was not finished
+        assert int(data["step"]) == 2
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return [{k: v for k, v in row.items() if k not in TIMING} for row in csv.DictReader(f)]
+
+
+def _series(folder, name):
+    text = (folder / f"{name}.pvd").read_text()
+    return re.findall(r'timestep="([^"]+)" part="(\d)" file="([^"]+)"', text)
+
+
+def test_output_of_a_continued_run_is_that_of_a_run_never_stopped(comm, shared_tmp):
+    whole_out, parted_out = shared_tmp / "whole", shared_tmp / "parted"
+    whole = _simulation(comm)
+    whole.output(whole_out, every=2, name="run")
+    whole.run(np.inf, max_steps=12, progress_every=0)
+
+    path = shared_tmp / "at_6.npz"
+    first = _simulation(comm)
+    first.output(parted_out, every=2, name="run")
+    first.run(np.inf, max_steps=6, progress_every=0, checkpoint_every=6, checkpoint_path=path)
+    # Killed some steps after its last checkpoint: steps 7-9 are on disk, and are redone.
+    first.run(np.inf, max_steps=3, progress_every=0)
+    comm.barrier()
+    second = _simulation(comm)
+    second.restore(path)
+    second.output(parted_out, every=2, name="run")
+    second.run(np.inf, max_steps=6, progress_every=0)
+    comm.barrier()
+
+    assert _rows(parted_out / "run_diagnostics.csv") == _rows(whole_out / "run_diagnostics.csv")
+    assert _series(parted_out, "run") == _series(whole_out, "run")
+    assert len(_series(whole_out, "run")) == 2 * 6
+    files = sorted(p.name for p in parted_out.glob("run_*.vtu"))
+    assert files == sorted(p.name for p in whole_out.glob("run_*.vtu"))
+    for name in files:      # the last steps' files are those of the redone steps
+        assert (parted_out / name).read_bytes() == (whole_out / name).read_bytes(), name
