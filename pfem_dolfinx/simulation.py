@@ -152,7 +152,7 @@ class Simulation:
 
     __slots__ = ("comm", "cloud", "fluid", "remesh", "time_settings", "solver", "t",
                  "step_count", "volume0", "extractors", "history", "_series", "_csv",
-                 "_out", "_png_every", "_vtk_every", "_previous_volume", "dt_limit",
+                 "_out", "_output_name", "_png_every", "_vtk_every", "_previous_volume", "dt_limit",
                  "flying", "volume_escaped")
 
     def __init__(self, comm, cloud: ParticleCloud, fluid: FluidSettings | None = None,
@@ -186,7 +186,7 @@ class Simulation:
         if not all(callable(f) for f in self.extractors):
             raise TypeError("extractors must be callables f(sim) -> dict")
         self.history: list[dict] = []
-        self._series = self._csv = self._out = None
+        self._series = self._csv = self._out = self._output_name = None
         self._png_every = self._vtk_every = 0
         self.volume0 = self._initialise_mass()
         self.volume_escaped = 0.0   # taken out of the container by escaped particles
@@ -237,39 +237,49 @@ class Simulation:
         ``png_every``; 0 for either: never), and the diagnostics CSV every step, to
         ``folder``.
 
-        Called after :meth:`restore`, the output goes on from the checkpoint: the CSV
-        rows and ParaView steps up to it are kept, those a stopped run wrote after it
-        are dropped (they are computed again). On a new simulation, the files of an
-        earlier run of the same ``name`` in ``folder`` are replaced.
+        A simulation restored from a checkpoint (:meth:`restore`, before or after this
+        call) goes on with the folder's output: the CSV rows and ParaView steps up to the
+        checkpoint are kept, those a stopped run wrote after it are dropped (they are
+        computed again). A new simulation replaces the files of an earlier run of the
+        same ``name`` in ``folder``. Which of the two is decided at the first step.
         """
         for label, value in (("every", every), ("png_every", png_every)):
             if not _is_count(value):
                 raise ValueError(f"Simulation.output: {label} must be an integer >= 0 (0: never), "
                                  f"got {value!r}")
         out = Path(folder)
-        csv_path = out / f"{name}_diagnostics.csv"
 
-        def prepare():
+        def make():
             if out.exists() and not out.is_dir():
                 raise ValueError(f"Simulation.output: {str(out)!r} is a file, not a folder; "
                                  "give the folder the files go into")
             out.mkdir(parents=True, exist_ok=True)
+
+        # Rank 0 makes the folder; its error (a file in the way, no permission) is
+        # every rank's, or the others would wait for it in the first step.
+        _run_on(self.comm, 0, make, share_value=False)
+        self._out, self._csv = out, out / f"{name}_diagnostics.csv"
+        self._vtk_every, self._png_every = int(every), int(png_every)
+        self._series, self._output_name = None, name
+
+    def _open_output(self) -> None:
+        """Start the output series at the first step: anew, or after the checkpoint this
+        simulation was restored from (collective)."""
+        resume = self.t if self.step_count else None
+        name, csv_path = self._output_name, self._csv
+
+        def prepare():
             if csv_path.exists():
-                if self.step_count == 0:
+                if resume is None:
                     csv_path.unlink()
                 else:
                     _keep_rows_up_to(csv_path, self.step_count)
-            return io.ParaViewSeries(out, name, self.comm, resume)
+            return io.ParaViewSeries(self._out, name, self.comm, resume)
 
-        resume = self.t if self.step_count else None
-        # Rank 0 makes the folder; its error (a file in the way, no permission) is
-        # every rank's, or the others would wait for it in the first step.
         made = _attempt(prepare) if self.comm.rank == 0 else _attempt(
-            lambda: io.ParaViewSeries(out, name, self.comm, resume))
+            lambda: io.ParaViewSeries(self._out, name, self.comm, resume))
         _publish(self.comm, 0, made, share_value=False)
         self._series = made[0]
-        self._out, self._csv = out, csv_path
-        self._vtk_every, self._png_every = int(every), int(png_every)
 
     # -- the loop -----------------------------------------------------------------------
     def run(self, t_end: float, max_steps: int | None = None, progress_every: int = 10,
@@ -322,6 +332,8 @@ class Simulation:
     def step(self, t_end: float = math.inf) -> StepInfo:
         """One PFEM step; returns its :class:`StepInfo`."""
         start = time.perf_counter()
+        if self._out is not None and self._series is None:
+            self._open_output()
         if not (self.cloud.kind == Kind.FLUID).any():
             # The cloud is the same on every rank, so every rank stops here.
             raise RuntimeError(f"step {self.step_count + 1} at t={self.t:.6g}: no fluid "

@@ -90,7 +90,8 @@ def _series(folder, name):
     return re.findall(r'timestep="([^"]+)" part="(\d)" file="([^"]+)"', text)
 
 
-def test_output_of_a_continued_run_is_that_of_a_run_never_stopped(comm, shared_tmp):
+@pytest.mark.parametrize("restore_first", [True, False], ids=["restore_output", "output_restore"])
+def test_output_of_a_continued_run_is_that_of_a_run_never_stopped(comm, shared_tmp, restore_first):
     whole_out, parted_out = shared_tmp / "whole", shared_tmp / "parted"
     whole = _simulation(comm)
     whole.output(whole_out, every=2, name="run")
@@ -104,8 +105,11 @@ def test_output_of_a_continued_run_is_that_of_a_run_never_stopped(comm, shared_t
     first.run(np.inf, max_steps=3, progress_every=0)
     comm.barrier()
     second = _simulation(comm)
-    second.restore(path)
+    if restore_first:
+        second.restore(path)
     second.output(parted_out, every=2, name="run")
+    if not restore_first:     # the same: what to keep is decided at the first step
+        second.restore(path)
     second.run(np.inf, max_steps=6, progress_every=0)
     comm.barrier()
 
