@@ -31,7 +31,8 @@ class StopAtStepEnd:
         comm: the communicator whose ranks stop together.
         signals: the signals to catch.
 
-    Outside the main thread (where Python cannot install handlers) nothing is caught.
+    Outside the main thread (where Python cannot install handlers) nothing is caught,
+    and a signal the process ignores stays ignored.
     """
 
     __slots__ = ("comm", "signals", "_previous", "_received")
@@ -45,7 +46,10 @@ class StopAtStepEnd:
     def __enter__(self) -> "StopAtStepEnd":
         if threading.current_thread() is threading.main_thread():
             for signum in self.signals:
-                self._previous[signum] = signal.signal(signum, self._note)
+                # An ignored signal stays ignored (a run started with nohup, or in the
+                # background of a script, is not to be stopped by it).
+                if signal.getsignal(signum) != signal.SIG_IGN:
+                    self._previous[signum] = signal.signal(signum, self._note)
         return self
 
     def __exit__(self, *exc) -> None:

@@ -27,6 +27,18 @@ def _simulation(comm, extractors=()):
                       TimeSettings(dt_max=4e-3, courant=1.0), extractors=list(extractors))
 
 
+@pytest.fixture
+def handlers():
+    """Python's own handlers for the test (a CI shell may start it with SIGINT
+    ignored), and the caller's back after it."""
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    yield
+    for signum, handler in before.items():
+        signal.signal(signum, handler)
+
+
 def _signal_at(step: int, signum, times: int = 1, ranks=(0,)):
     """An extractor that sends ``signum`` to this process after ``step`` (on ``ranks``)."""
     def send(sim):
@@ -40,7 +52,7 @@ def _signal_at(step: int, signum, times: int = 1, ranks=(0,)):
 @pytest.mark.parametrize("signum, raised", [(signal.SIGINT, KeyboardInterrupt),
                                             (signal.SIGTERM, SystemExit)])
 def test_a_signal_stops_every_rank_at_the_end_of_the_step_with_a_checkpoint(
-        comm, shared_tmp, signum, raised):
+        comm, shared_tmp, handlers, signum, raised):
     # Only rank 0 gets the signal: the ranks agree at the step's end and stop together.
     path = shared_tmp / f"stopped_{signum}.npz"
     sim = _simulation(comm, [_signal_at(3, signum)])
@@ -69,7 +81,7 @@ def test_a_signal_stops_every_rank_at_the_end_of_the_step_with_a_checkpoint(
     assert again.t == whole.t and np.array_equal(again.cloud.x, whole.cloud.x)
 
 
-def test_a_second_signal_stops_at_once(comm, shared_tmp):
+def test_a_second_signal_stops_at_once(comm, shared_tmp, handlers):
     path = shared_tmp / "twice.npz"
     sim = _simulation(comm, [_signal_at(3, signal.SIGINT, times=2, ranks=range(comm.size))])
     with pytest.raises(KeyboardInterrupt):
@@ -78,6 +90,14 @@ def test_a_second_signal_stops_at_once(comm, shared_tmp):
     with np.load(path) as data:       # the last periodic one: step 3 was not finished
         assert int(data["step"]) == 2
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_an_ignored_signal_stays_ignored(comm, handlers):
+    signal.signal(signal.SIGINT, signal.SIG_IGN)      # as nohup leaves it
+    sim = _simulation(comm, [_signal_at(2, signal.SIGINT, ranks=range(comm.size))])
+    sim.run(np.inf, max_steps=4, progress_every=0)
+    assert sim.step_count == 4
+    assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN
 
 
 def _rows(path):
