@@ -158,6 +158,7 @@ class Simulation:
     def __init__(self, comm, cloud: ParticleCloud, fluid: FluidSettings | None = None,
                  remesh: RemeshSettings | None = None, time_settings: TimeSettings | None = None,
                  extractors=()):
+        _check_types(comm, cloud, fluid, remesh, time_settings)
         self.comm = comm
         self.fluid = fluid or FluidSettings()
         self.remesh = remesh or RemeshSettings()
@@ -732,6 +733,20 @@ def _peak_over_neighbours(cloud: ParticleCloud, shape) -> float:
 def _is_count(value) -> bool:
     """An integer >= 0 (a number of steps; not a bool, not a float)."""
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 0
+
+
+def _check_types(comm, cloud, fluid, remesh, time_settings) -> None:
+    """A ``TypeError`` that names the argument of :class:`Simulation` given in the
+    wrong place (settings passed positionally in another order, a list for a cloud):
+    otherwise it fails later as an attribute error deep in the set-up."""
+    expected = (("comm", comm, MPI.Comm, False), ("cloud", cloud, ParticleCloud, False),
+                ("fluid", fluid, FluidSettings, True), ("remesh", remesh, RemeshSettings, True),
+                ("time_settings", time_settings, TimeSettings, True))
+    for name, value, kind, optional in expected:
+        if not (isinstance(value, kind) or (optional and value is None)):
+            raise TypeError(f"Simulation: {name} must be a {kind.__name__}"
+                            f"{' or None' if optional else ''}, got {type(value).__name__}; the "
+                            "order is (comm, cloud, fluid, remesh, time_settings)")
 
 
 def _keep_rows_up_to(path: Path, step: int) -> None:

@@ -689,6 +689,18 @@ def test_output_into_a_file_is_a_clear_error_on_every_rank(comm, shared_tmp):
     assert in_the_way.read_text() == "not a folder"
 
 
+def test_arguments_in_the_wrong_place_are_named(comm):
+    # Before: "'RemeshSettings' object has no attribute 'gdim'" from the set-up.
+    with pytest.raises(TypeError, match="fluid must be a FluidSettings or None, got RemeshSettings"):
+        Simulation(comm, _tank(), RemeshSettings())
+    with pytest.raises(TypeError, match="cloud must be a ParticleCloud, got list"):
+        Simulation(comm, [[0.1, 0.1]], FluidSettings())
+    with pytest.raises(TypeError, match="time_settings must be a TimeSettings or None, got FluidSettings"):
+        Simulation(comm, _tank(), FluidSettings(), RemeshSettings(), FluidSettings())
+    with pytest.raises(TypeError, match="comm must be a Comm"):
+        Simulation(_tank(), comm)
+
+
 def test_gravity_of_the_wrong_dimension_is_a_clear_error(comm):
     with pytest.raises(ValueError, match="2-D but gravity has 3"):
         Simulation(comm, _tank(), FluidSettings(gravity=(0.0, 0.0, -G)))
