@@ -21,7 +21,7 @@ import threading
 
 from mpi4py import MPI
 
-__all__ = ["StopAtStepEnd"]
+__all__ = ["StopAtStepEnd", "raise_for"]
 
 
 class StopAtStepEnd:
