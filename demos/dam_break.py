@@ -205,22 +205,22 @@ def main(argv=None):
         fluid = int((sim.cloud.kind == Kind.FLUID).sum())
         print(f"dam break: a = {a} m, h = a/{args.resolution:g}, {fluid} fluid particles, "
               f"{comm.size} rank(s)", flush=True)
-    start = time.perf_counter()
+    start, first_step = time.perf_counter(), sim.step_count
     sim.run(args.t_end, progress_every=20, checkpoint_every=100 if args.checkpoint else 0,
             checkpoint_path=args.checkpoint)
     wall = time.perf_counter() - start
-    if not sim.history:   # restarted from a checkpoint at or past t_end
+    if sim.step_count == first_step:   # restarted from a checkpoint at or past t_end
         if comm.rank == 0:
             print(f"nothing to run: t = {sim.t:.4f} s is already at --t-end {args.t_end:g}", flush=True)
         return sim
     if comm.rank == 0:
-        # The whole run's rows, also those before a restart (sim.history has only the
-        # steps since).
-        history = io.read_diagnostics(args.out / "dam_break_diagnostics.csv")
+        history = sim.history   # the whole run's, also after a restart
         error = plot_front(args.out / "front.png", history, a)
         error_any = front_error(history, a, key="front_any")[0] if REFERENCE.exists() else math.nan
         drift = max(abs(r["volume_drift"]) for r in history)
-        print(f"{sim.step_count} steps in {wall:.1f} s ({1e3 * wall / max(len(sim.history), 1):.1f} "
+        done = sim.step_count - first_step
+        since = f" ({done} since the checkpoint)" if first_step else ""
+        print(f"{sim.step_count} steps{since} in {wall:.1f} s ({1e3 * wall / done:.1f} "
               f"ms/step); front RMS error {100 * error:.1f} % (any mesh particle: "
               f"{100 * error_any:.1f} %); largest volume drift {100 * drift:.2f} %; wrote {args.out}",
               flush=True)

@@ -119,26 +119,35 @@ def make_simulation(comm, h: float, volume_recovery: bool = True,
 
 def simulate(comm, h: float, t_end: float, out: Path, max_steps=None, vtk_every=None,
              png_every=None, log=print, volume_recovery=True,
-             remesh_projection=False) -> tuple[Simulation, str]:
-    """Run one element size; returns the simulation and why it stopped early ('' if not)."""
+             remesh_projection=False, checkpoints: Path | None = None) -> tuple[Simulation, str]:
+    """Run one element size; returns the simulation and why it stopped early ('' if not).
+
+    With ``checkpoints`` (a folder), the run writes ``falling_square_<tag>.npz`` there
+    every 100 steps of the coarsest size (and when stopped), and goes on from it if it
+    exists.
+    """
     scale = max(1, round(0.05 / h))
     sim = make_simulation(comm, h, volume_recovery, remesh_projection)
+    checkpoint = None if checkpoints is None else checkpoints / f"falling_square_{tag(h)}.npz"
+    if checkpoint is not None and checkpoint.exists():
+        sim.restore(checkpoint)
     sim.output(out, every=vtk_every or 10 * scale, png_every=png_every or 40 * scale,
                name=f"falling_square_{tag(h)}")
     if comm.rank == 0:
         fluid = int((sim.cloud.kind == Kind.FLUID).sum())
         log(f"falling square h = {h} m: {fluid} fluid + {sim.cloud.n - fluid} wall particles, "
             f"V0 = {sim.volume0:.5f} m^2, {comm.size} rank(s)", flush=True)
-    start = time.perf_counter()
+    start, first_step = time.perf_counter(), sim.step_count
     failure = ""
     try:
-        sim.run(t_end, max_steps=max_steps, progress_every=50 * scale, log=log)
+        sim.run(t_end, max_steps=max_steps, progress_every=50 * scale, log=log,
+                checkpoint_every=100 * scale if checkpoint else 0, checkpoint_path=checkpoint)
     except RuntimeError as err:   # raised on every rank alike: the step is collective
         failure = str(err)
     if comm.rank == 0:
         wall = time.perf_counter() - start
         log(f"h = {h} m: {sim.step_count} steps to t = {sim.t:.3f} s in {wall:.1f} s "
-            f"({1e3 * wall / max(sim.step_count, 1):.1f} ms/step); largest volume drift "
+            f"({1e3 * wall / max(sim.step_count - first_step, 1):.1f} ms/step); largest volume drift "
             f"{100 * largest_drift(sim):.2f} %, final {100 * final_drift(sim):+.2f} %"
             + (f"; STOPPED: {failure}" if failure else ""), flush=True)
     return sim, failure
@@ -210,6 +219,10 @@ def main(argv=None):
                         help="element sizes h [m]")
     parser.add_argument("--t-end", type=positive, default=1.5, help="end time [s]")
     parser.add_argument("--out", type=Path, default=Path("output/falling_square"))
+    parser.add_argument("--checkpoints", type=Path, default=None,
+                        help="folder of one checkpoint per size, written every 100 steps "
+                             "(scaled with 1/h), at the end and on Ctrl-C; a run goes on "
+                             "from its checkpoint if it exists")
     parser.add_argument("--ci", action="store_true", help="coarse and short, for CI")
     parser.add_argument("--no-volume-recovery", action="store_true",
                         help="leave the free surface where the alpha shape puts it")
@@ -223,7 +236,8 @@ def main(argv=None):
 
     runs = {h: simulate(comm, h, args.t_end, args.out, steps, vtk_every, png_every,
                         volume_recovery=not args.no_volume_recovery,
-                        remesh_projection=args.remesh_projection)
+                        remesh_projection=args.remesh_projection,
+                        checkpoints=args.checkpoints)
             for h in args.sizes}
     if comm.rank == 0:
         plot_volume(args.out / "volume.png", runs)

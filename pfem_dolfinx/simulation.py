@@ -35,10 +35,12 @@ from __future__ import annotations
 import csv
 import hashlib
 import io as _io
+import json
 import math
 import pickle
 import signal
 import time
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -588,12 +590,14 @@ class Simulation:
 
     # -- checkpoints ------------------------------------------------------------------------
     def checkpoint(self, path) -> None:
-        """Write the whole state (cloud, time, step, initial volume) atomically."""
+        """Write the whole state (cloud, time, step, initial volume, the diagnostics
+        history) atomically."""
         def write():
             buffer = _io.BytesIO()
             np.savez(buffer, t=self.t, step=self.step_count, volume0=self.volume0,
                      volume_escaped=self.volume_escaped, volume_previous=self._previous_volume,
-                     dt_limit=self.dt_limit, **self.cloud.as_dict())
+                     dt_limit=self.dt_limit, history=_history_bytes(self.history),
+                     **self.cloud.as_dict())
             io.atomic_write(path, buffer.getvalue())
 
         # Every rank returns once the file is complete, or raises if it could not be.
@@ -620,6 +624,10 @@ class Simulation:
             # row): unknown in checkpoints written before it was kept.
             self._previous_volume = (float(data["volume_previous"]) if "volume_previous" in data
                                      else math.nan)
+            # The diagnostics of the steps before, so that a continued run's history is
+            # the whole run's, as an uninterrupted one's is.
+            self.history = (json.loads(zlib.decompress(data["history"].tobytes()).decode())
+                            if "history" in data else [])
         self.flying = np.zeros(self.cloud.n, dtype=bool)
 
 
@@ -733,6 +741,16 @@ def _peak_over_neighbours(cloud: ParticleCloud, shape) -> float:
 def _is_count(value) -> bool:
     """An integer >= 0 (a number of steps; not a bool, not a float)."""
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 0
+
+
+def _history_bytes(history: list[dict]) -> np.ndarray:
+    """The diagnostics rows as the zlib-compressed bytes of their JSON (floats
+    round-trip exactly; numpy scalars an extractor returned become numbers). Each row
+    repeats its column names, which compress away: 453 dam-break steps take 406 KB as
+    text, 98 KB compressed."""
+    text = json.dumps(history, default=lambda value: value.item() if hasattr(value, "item")
+                      else str(value))
+    return np.frombuffer(zlib.compress(text.encode(), 6), dtype=np.uint8)
 
 
 def _check_types(comm, cloud, fluid, remesh, time_settings) -> None:

@@ -130,5 +130,20 @@ def test_dam_break_demo_continued_from_its_checkpoint_keeps_the_whole_run(shared
     rows = demo.io.read_diagnostics(out / "dam_break_diagnostics.csv")
     # One row for every step of both parts, in order, none twice.
     assert [int(r["step"]) for r in rows] == list(range(1, second.step_count + 1))
-    assert len(second.history) == second.step_count - first.step_count
     assert rows[-1]["t"] == pytest.approx(0.06)
+    # The restored history is the whole run's too, the same as the CSV's.
+    assert [r["step"] for r in second.history] == list(range(1, second.step_count + 1))
+    assert second.history[-1]["front"] == rows[-1]["front"]
+
+
+def test_falling_square_demo_goes_on_from_its_checkpoints(shared_tmp, comm):
+    demo = _load(DEMOS[[p.stem for p in DEMOS].index("falling_square")])
+    out, folder = shared_tmp / "fs_continued", shared_tmp / "fs_checkpoints"
+    common = ["--sizes", "0.05", "--out", str(out), "--checkpoints", str(folder)]
+    first = demo.main(common + ["--t-end", "0.02"])[0.05]
+    second = demo.main(common + ["--t-end", "0.04"])[0.05]
+    comm.barrier()
+    assert second.step_count > first.step_count and second.t == pytest.approx(0.04)
+    assert [r["step"] for r in second.history] == list(range(1, second.step_count + 1))
+    assert (folder / "falling_square_h50mm.npz").exists()
+    assert demo.largest_drift(second) >= demo.largest_drift(first)

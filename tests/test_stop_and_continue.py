@@ -79,6 +79,10 @@ def test_a_signal_stops_every_rank_at_the_end_of_the_step_with_a_checkpoint(
     again.restore(path)
     again.run(np.inf, max_steps=3, progress_every=0)
     assert again.t == whole.t and np.array_equal(again.cloud.x, whole.cloud.x)
+    # Its history is the whole run's: the checkpoint holds the rows before it.
+    untimed = [[{k: v for k, v in r.items() if k not in TIMING} for r in sim_.history]
+               for sim_ in (again, whole)]
+    assert untimed[0] == untimed[1]
 
 
 def test_a_second_signal_stops_at_once(comm, shared_tmp, handlers):
