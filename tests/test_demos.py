@@ -100,8 +100,12 @@ def test_front_validation_compares_successive_resolutions(shared_tmp, comm):
     comm.barrier()
     results = validation.main(["--resolutions", "10", "20", "--t-end", "0.1",
                                "--reference", str(reference),
-                               "--out", str(shared_tmp / "front_validation")])
+                               "--out", str(shared_tmp / "front_validation"),
+                               "--checkpoints", str(shared_tmp / "front_checkpoints")])
     assert sorted(results) == [10, 20] and all(sim is not None for sim, _, _ in results.values())
+    comm.barrier()
+    assert [p.name for p in sorted((shared_tmp / "front_checkpoints").glob("*.npz"))] == \
+        ["a10.npz", "a20.npz"]
     # A run 2 % ahead of another at every time is 2 % ahead on average and at most.
     demo = validation.load_demo()
     coarse = [{"t": t, "front": 0.146 * (1 + 3 * t)} for t in np.linspace(0, 0.3, 31)]

@@ -106,6 +106,9 @@ def main(argv=None):
                         help="correct v^n onto each new mesh before the step (FluidSettings.remesh_projection)")
     parser.add_argument("--wall-refinement", type=float, default=1.0,
                         help="fluid spacing near walls as a fraction of theirs (RemeshSettings.wall_refinement)")
+    parser.add_argument("--checkpoints", type=Path, default=None,
+                        help="folder of one checkpoint per resolution (a<r>.npz); a stopped "
+                             "run goes on from it")
     parser.add_argument("--reference", type=Path, default=None,
                         help="the experiment's table (default: the demo's, in ../shared/validation)")
     args = parser.parse_args(argv)
@@ -121,7 +124,11 @@ def main(argv=None):
 
     comm = MPI.COMM_WORLD
     resolutions = args.resolutions or ([38, 77] if args.fine else [38])
-    results = {r: run(demo, r, args.t_end, args.out / f"a{r}", extra) for r in resolutions}
+    def checkpoint(r):
+        return [] if args.checkpoints is None else ["--checkpoint", str(args.checkpoints / f"a{r:g}.npz")]
+
+    results = {r: run(demo, r, args.t_end, args.out / f"a{r}", extra + checkpoint(r))
+               for r in resolutions}
     if comm.rank == 0:
         print("\ndam break against Martin & Moyce (1952):")
         for r, result in results.items():

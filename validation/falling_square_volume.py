@@ -114,12 +114,15 @@ def main(argv=None):
                         help="leave the free surface where the alpha shape puts it")
     parser.add_argument("--remesh-projection", action="store_true",
                         help="correct v^n onto each new mesh before the step (FluidSettings.remesh_projection)")
+    parser.add_argument("--checkpoints", type=Path, default=None,
+                        help="folder of one checkpoint per size; a stopped run goes on from it")
     args = parser.parse_args(argv)
 
     comm = MPI.COMM_WORLD
     runs = {h: demo.simulate(comm, h, args.t_end, args.out,
                              volume_recovery=not args.no_volume_recovery,
-                             remesh_projection=args.remesh_projection) for h in args.sizes}
+                             remesh_projection=args.remesh_projection,
+                             checkpoints=args.checkpoints) for h in args.sizes}
     if comm.rank == 0:
         print("\nfalling square, alpha = 1.4, V = fluid mesh + flying particles:")
         for h, (sim, failure) in runs.items():
