@@ -130,6 +130,9 @@ def main(argv=None):
     parser.add_argument("--h", type=positive, default=0.02, help="particle spacing [m]")
     parser.add_argument("--t-end", type=positive, default=0.4, help="end time [s]")
     parser.add_argument("--out", type=Path, default=Path("output/column_3d"))
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="write a checkpoint here every 20 steps, at the end and on "
+                             "Ctrl-C; go on from it if it exists")
     parser.add_argument("--ci", action="store_true", help="a few steps, for CI")
     parser.add_argument("--remesh-projection", action="store_true",
                         help="correct v^n onto each new mesh before the step (FluidSettings.remesh_projection)")
@@ -150,15 +153,18 @@ def main(argv=None):
                      RemeshSettings(alpha=1.4),
                      TimeSettings(dt_max=5e-3, courant=1.0),
                      extractors=[front(a)])
+    if args.checkpoint and args.checkpoint.exists():
+        sim.restore(args.checkpoint)
     sim.output(args.out, every=2 if args.ci else 10, name="column_3d")
     if comm.rank == 0:
         fluid = int((sim.cloud.kind == Kind.FLUID).sum())
         print(f"3-D column: h = {args.h:.4g} m, {fluid} fluid + {sim.cloud.n - fluid} wall "
               f"particles, V0 = {sim.volume0:.4e} m^3, {comm.size} rank(s)", flush=True)
-    start = time.perf_counter()
+    start, first_step = time.perf_counter(), sim.step_count
     failure = ""
     try:
-        sim.run(args.t_end, max_steps=steps, progress_every=2 if args.ci else 10)
+        sim.run(args.t_end, max_steps=steps, progress_every=2 if args.ci else 10,
+                checkpoint_every=20 if args.checkpoint else 0, checkpoint_path=args.checkpoint)
     except RuntimeError as err:   # a step that did not converge: keep what was computed
         failure = str(err)
     wall = time.perf_counter() - start
@@ -166,7 +172,7 @@ def main(argv=None):
         plot_diagnostics(args.out / "diagnostics.png", sim)
         drift = max(abs(r["volume_drift"]) for r in sim.history)
         print(f"{sim.step_count} steps to t = {sim.t:.3f} s in {wall:.1f} s "
-              f"({1e3 * wall / max(sim.step_count, 1):.0f} ms/step); largest volume drift "
+              f"({1e3 * wall / max(sim.step_count - first_step, 1):.0f} ms/step); largest volume drift "
               f"{100 * drift:.2f} %; wrote {args.out}", flush=True)
     if failure:
         raise RuntimeError(f"3-D column stopped at t = {sim.t:.3f} s: {failure}")

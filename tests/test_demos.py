@@ -151,3 +151,16 @@ def test_falling_square_demo_goes_on_from_its_checkpoints(shared_tmp, comm):
     assert [r["step"] for r in second.history] == list(range(1, second.step_count + 1))
     assert (folder / "falling_square_h50mm.npz").exists()
     assert demo.largest_drift(second) >= demo.largest_drift(first)
+
+
+def test_column_3d_demo_goes_on_from_its_checkpoint(shared_tmp, comm):
+    demo = _load(DEMOS[[p.stem for p in DEMOS].index("column_3d")])
+    out, checkpoint = shared_tmp / "c3_continued", shared_tmp / "c3_continued.npz"
+    common = ["--out", str(out), "--checkpoint", str(checkpoint)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FlatSimplexWarning)
+        first = demo.main(common + ["--t-end", "0.01"])
+        second = demo.main(common + ["--t-end", "0.02"])
+    comm.barrier()
+    assert second.step_count > first.step_count and second.t == pytest.approx(0.02)
+    assert [r["step"] for r in second.history] == list(range(1, second.step_count + 1))
