@@ -17,8 +17,7 @@ import numpy as np
 
 from .particles import ParticleCloud
 
-__all__ = ["write_vtu", "ParaViewSeries", "plot_alpha_shape", "plot_flow", "atomic_write",
-           "read_diagnostics"]
+__all__ = ["write_vtu", "ParaViewSeries", "plot_alpha_shape", "plot_flow", "atomic_write"]
 
 _VTK_CELL = {2: 5, 3: 10}  # triangle, tetrahedron
 _VTK_VERTEX = 1
@@ -165,16 +164,6 @@ class ParaViewSeries:
         text = ('<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n'
                 f"<Collection>\n{rows}</Collection>\n</VTKFile>\n")
         atomic_write(self.pvd_path, text.encode("ascii"))
-
-
-def read_diagnostics(path) -> list[dict[str, float]]:
-    """The rows of a diagnostics CSV (``Simulation.output``) as dicts of floats: the
-    whole run's, also when it was continued from a checkpoint, whose
-    ``Simulation.history`` holds only the steps since."""
-    import csv
-
-    with open(path, newline="") as f:
-        return [{key: float(value) for key, value in row.items()} for row in csv.DictReader(f)]
 
 
 def _pvd_entries(path: Path) -> list[tuple[float, int, str]]:

@@ -1,5 +1,6 @@
 """Every demo runs, coarse and short, on the ranks pytest runs on (1, and 2 under mpirun)."""
 
+import csv
 import importlib.util
 import warnings
 from types import SimpleNamespace
@@ -128,10 +129,11 @@ def test_dam_break_demo_continued_from_its_checkpoint_keeps_the_whole_run(shared
     demo = _load(DEMOS[[p.stem for p in DEMOS].index("dam_break")])
     out, checkpoint = shared_tmp / "db_continued", shared_tmp / "db_continued.npz"
     common = ["--resolution", "10", "--out", str(out), "--checkpoint", str(checkpoint)]
-    first = demo.main(common + ["--t-end", "0.03"])
+    demo.main(common + ["--t-end", "0.03"])
     second = demo.main(common + ["--t-end", "0.06"])
     comm.barrier()
-    rows = demo.io.read_diagnostics(out / "dam_break_diagnostics.csv")
+    with open(out / "dam_break_diagnostics.csv", newline="") as f:
+        rows = [{key: float(value) for key, value in row.items()} for row in csv.DictReader(f)]
     # One row for every step of both parts, in order, none twice.
     assert [int(r["step"]) for r in rows] == list(range(1, second.step_count + 1))
     assert rows[-1]["t"] == pytest.approx(0.06)
