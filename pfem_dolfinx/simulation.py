@@ -271,16 +271,15 @@ class Simulation:
         resume = self.t if self.step_count else None
         name, csv_path = self._output_name, self._csv
 
-        def prepare():
-            if csv_path.exists():
+        def prepare():   # the files on rank 0; the series (which writes there) everywhere
+            if self.comm.rank == 0 and csv_path.exists():
                 if resume is None:
                     csv_path.unlink()
                 else:
                     _keep_rows_up_to(csv_path, self.step_count)
             return io.ParaViewSeries(self._out, name, self.comm, resume)
 
-        made = _attempt(prepare) if self.comm.rank == 0 else _attempt(
-            lambda: io.ParaViewSeries(self._out, name, self.comm, resume))
+        made = _attempt(prepare)
         _publish(self.comm, 0, made, share_value=False)
         self._series = made[0]
 
