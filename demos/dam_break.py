@@ -120,8 +120,8 @@ def front_error(history, a: float, reference=REFERENCE, key: str = "front"):
     data = np.loadtxt(reference, delimiter=",", comments="#", skiprows=6)
     T = np.array([r["t"] for r in history]) * np.sqrt(2 * G / a)
     Z = np.array([r[key] for r in history]) / a
-    # A run restarted from a checkpoint holds only its own steps: the points before them
-    # are not this history's to judge.
+    # A history that starts late (restored from a checkpoint of before the history was
+    # kept in it) does not judge the points before its first step.
     reached = (data[:, 0] >= T.min()) & (data[:, 0] <= T.max()) & (data[:, 0] <= 3.3)
     if not reached.any():
         return float("nan"), data, T, Z
