@@ -32,11 +32,14 @@ def comm():
 
 @pytest.fixture
 def shared_tmp(comm):
-    """One temporary folder that every rank sees (pytest's tmp_path differs per rank)."""
+    """One temporary folder that every rank sees (pytest's tmp_path differs per rank),
+    removed after the test: pytest's own clean-up does not know it."""
     path = tempfile.mkdtemp(prefix="pfem_test_") if comm.rank == 0 else None
     path = Path(comm.bcast(path, root=0))
     yield path
     comm.barrier()
+    if comm.rank == 0:
+        shutil.rmtree(path, ignore_errors=True)
 
 
 def rank0_shape(comm, cloud, settings=None):
