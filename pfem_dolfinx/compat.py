@@ -375,15 +375,11 @@ class CompiledForm:
         self._names = None
         if DOLFINX_VERSION >= (0, 8, 0):
             self._compiled = dolfinx.fem.compile_form(comm, ufl_form, jit_options=jit_options)
-            if (0, 9, 0) <= DOLFINX_VERSION < (0, 10, 0):
+            if (0, 9, 0) <= DOLFINX_VERSION < (0, 10, 0) or DOLFINX_VERSION >= (0, 11, 0):
                 # create_form finds these names by traversing the UFL form on every call
-                # (0.4 ms a form, seven forms a step): once is enough.
-                import ufl.algorithms
-
-                ufl_coefficients = ufl.algorithms.extract_coefficients(ufl_form)
-                ufl_constants = ufl.algorithms.analysis.extract_constants(ufl_form)
-                self._names = ({c: f"w{ufl_coefficients.index(c)}" for c in self._coefficients},
-                               {c: f"c{ufl_constants.index(c)}" for c in self._constants})
+                # (0.2-0.4 ms a form, seven forms a step): once is enough. 0.10 is not
+                # tested and keeps create_form.
+                self._names = self._cpp_names(ufl_form)
             return
         from dolfinx.fem.forms import FormMetaClass
 
@@ -395,6 +391,23 @@ class CompiledForm:
         self._coefficients = [original[self._ufcx.original_coefficient_position[i]]
                               for i in range(self._ufcx.num_coefficients)]
         self._formcls = type("Form", (FormMetaClass, dolfinx.cpp.fem.Form_float64), {})
+
+    def _cpp_names(self, ufl_form):
+        """The names the C++ form knows each coefficient and constant by, as dolfinx's
+        ``create_form`` finds them: 0.9 numbers the coefficients by their place in the
+        UFL form, 0.11 by the compiled form's (which drops those the form does not use)."""
+        import ufl.algorithms
+
+        ufl_coefficients = ufl.algorithms.extract_coefficients(ufl_form)
+        ufl_constants = ufl.algorithms.analysis.extract_constants(ufl_form)
+        constant_names = {c: f"c{ufl_constants.index(c)}" for c in self._constants}
+        if DOLFINX_VERSION < (0, 10, 0):
+            return ({c: f"w{ufl_coefficients.index(c)}" for c in self._coefficients},
+                    constant_names)
+        ufcx = self._compiled.ufcx_form
+        positions = ufcx.original_coefficient_positions
+        return ({ufl_coefficients[positions[i]]: f"w{i}" for i in range(ufcx.num_coefficients)},
+                constant_names)
 
     def bind(self, mesh, spaces: list, coefficients: dict, constants: dict):
         """The dolfinx Form of this form on ``mesh``.
@@ -422,17 +435,22 @@ class CompiledForm:
             subdomains, mesh.ufl_domain().ufl_cargo(), self._module.ffi, self._code)
 
     def _bind_09(self, mesh, spaces, coefficients, constants):
-        """dolfinx 0.9's ``create_form`` for a cell integral over all cells, with the
-        coefficient and constant names found once."""
+        """dolfinx's ``create_form`` (0.9, 0.11) for a cell integral over all cells, with
+        the coefficient and constant names found once."""
         import dolfinx.fem.forms
 
         compiled = self._compiled
         coefficient_names, constant_names = self._names
         ffi = compiled.module.ffi
+        pointer = ffi.cast("uintptr_t", ffi.addressof(compiled.ufcx_form))
+        # 0.11 takes the pointer as an int and the entity maps as a list, 0.9 a dict.
+        entity_maps = {} if DOLFINX_VERSION < (0, 10, 0) else []
+        if DOLFINX_VERSION >= (0, 10, 0):
+            pointer = int(pointer)
         form = dolfinx.fem.forms.form_cpp_creator(compiled.dtype)(
-            ffi.cast("uintptr_t", ffi.addressof(compiled.ufcx_form)),
+            pointer,
             [V._cpp_object for V in spaces],
             {name: coefficients[c]._cpp_object for c, name in coefficient_names.items()},
             {name: constants[c]._cpp_object for c, name in constant_names.items()},
-            {}, {}, mesh._cpp_object)
+            {}, entity_maps, mesh._cpp_object)
         return dolfinx.fem.Form(form, compiled.ufcx_form, compiled.code)

@@ -103,7 +103,7 @@ def test_abstract_spaces_with_further_vector_sizes(gdim):
 
 
 def test_a_compiled_form_bound_to_a_mesh_assembles_what_dolfinx_assembles(comm):
-    """CompiledForm.bind (0.9's names found once, 0.5's ufcx form, create_form else) against
+    """CompiledForm.bind (0.9 and 0.11: names found once; 0.5: the ufcx form; 0.10: create_form) against
     a form of dolfinx's own on the same spaces, with two coefficients (a mix-up of
     their names would change the vector) and a constant."""
     cloud = geometry.box([0, 0], [1, 1], 0.1, jitter=0.1, seed=3)
