@@ -9,7 +9,8 @@ The pieces, in the order of one PFEM step:
 * :mod:`pfem_dolfinx.fem_mesh` -- the dolfinx mesh and the particle<->dof maps;
 * :mod:`pfem_dolfinx.fluid` -- the FIC forms and the fractional step (Section 3.4);
 * :mod:`pfem_dolfinx.walls` -- wall normals in use: escaped particles, slip walls;
-* :mod:`pfem_dolfinx.simulation` -- the time loop, cloud health, diagnostics, checkpoints;
+* :mod:`pfem_dolfinx.simulation` -- the time loop, diagnostics, checkpoints;
+* :mod:`pfem_dolfinx.cloud_health` -- merging, removal at walls, insertion (end of a step);
 * :mod:`pfem_dolfinx.io` -- ParaView files and PNG pictures;
 * :mod:`pfem_dolfinx.interrupt` -- Ctrl-C and SIGTERM stop a run at the end of a step;
 * :mod:`pfem_dolfinx.compat` -- every dolfinx version difference.

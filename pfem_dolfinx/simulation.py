@@ -24,7 +24,7 @@ One step of :class:`Simulation`:
 6. keep the cloud healthy, from this step's mesh: merge fluid particles closer than
    ``remove_distance * h``, remove fluid particles closer than ``wall_distance * h``
    to a wall, insert particles in fluid cells grown too large (state interpolated),
-   all in :class:`~pfem_dolfinx.RemeshSettings`.
+   all in :class:`~pfem_dolfinx.RemeshSettings` (:mod:`pfem_dolfinx.cloud_health`).
 
 The cloud and the time are the whole state: a run restarted from a checkpoint continues
 exactly as the uninterrupted run on the same number of ranks.
@@ -50,14 +50,14 @@ import scipy.sparse.csgraph
 import scipy.spatial
 from mpi4py import MPI
 
-from . import io
+from . import cloud_health, io
 from .interrupt import StopAtStepEnd, raise_for
 from .fem_mesh import create_fem_mesh
 from .fluid import INVERTED, FluidSettings, FractionalStep, StepResult
-from .mesher import RemeshSettings, _mask, alpha_shape
+from .mesher import RemeshSettings, alpha_shape
 from .particles import Kind, ParticleCloud
 from .volume import facet_normals, recover_volume, signed_measure, time_to_inversion
-from .walls import behind_wall, beside_every_wall, slip_normals
+from .walls import beside_every_wall, slip_normals
 
 __all__ = ["TimeSettings", "Simulation", "StepInfo"]
 
@@ -413,14 +413,14 @@ class Simulation:
         self.t += dt
         self.step_count += 1
         if self.remesh.refines_near_walls():
-            self.cloud.h = _wall_refined_spacing(self.cloud, self.remesh)
+            self.cloud.h = cloud_health.wall_refined_spacing(self.cloud, self.remesh)
 
         # The cloud's health, decided from this step's cloud and mesh and applied last.
         # What needs only the cloud (behind a wall, pairs too close) the helper rank
         # decides while rank 0 measures the mesh and picks the cells to insert in.
-        checked = (_attempt(lambda: _cloud_checks(self.cloud, self.remesh))
+        checked = (_attempt(lambda: cloud_health.cloud_checks(self.cloud, self.remesh))
                    if self.comm.rank == helper else None)
-        grown = (_attempt(lambda: _new_particles(self.cloud, self.remesh, shape))
+        grown = (_attempt(lambda: cloud_health.new_particles(self.cloud, self.remesh, shape))
                  if self.comm.rank == 0 else None)
         info = self._diagnostics(shape, isolated, dt, result, retries)
         escaped, remove = _publish(self.comm, helper, checked)
@@ -862,7 +862,7 @@ def _check_nothing_behind_walls(cloud: ParticleCloud) -> None:
     wall's gap); in the cloud a run starts from they are a set-up mistake, and removing
     them would silently take water the user asked for.
     """
-    _refuse_fluid(cloud, _escaped(cloud),
+    _refuse_fluid(cloud, cloud_health.escaped_particles(cloud),
                   "inside or behind a wall or below every wall (on the side its normals do "
                   "not point to)", "move them to the fluid side of the walls or leave them out")
 
@@ -891,11 +891,6 @@ def _refuse_fluid(cloud: ParticleCloud, mask: np.ndarray, where: str, remedy: st
             f"{np.round(cloud.x[first], 6).tolist()}: {remedy}")
 
 
-def _escaped(cloud: ParticleCloud) -> np.ndarray:
-    """Fluid particles inside or behind a wall, or below every wall (:func:`walls.behind_wall`)."""
-    return behind_wall(cloud)
-
-
 def _pressure_references(cloud: ParticleCloud, shape, up) -> np.ndarray:
     """The nodes where p = 0: the atmospheric ones, and one in each piece without any.
 
@@ -922,137 +917,3 @@ def _pressure_references(cloud: ParticleCloud, shape, up) -> np.ndarray:
     sorted_piece = piece[nodes][order]
     highest = nodes[order[np.r_[True, sorted_piece[1:] != sorted_piece[:-1]]]]
     return np.union1d(shape.atmospheric, highest)
-
-
-def _cloud_checks(cloud: ParticleCloud, settings: RemeshSettings):
-    """What the cloud alone decides: the escaped particles and the particles to remove."""
-    escaped = _escaped(cloud)
-    return escaped, _removals(cloud, settings, escaped)
-
-
-def _new_particles(cloud: ParticleCloud, settings: RemeshSettings, shape):
-    """The particles to insert in this step's grown cells (None for none)."""
-    _, wall_distance, insert_factor = settings.cloud_health(cloud.gdim)
-    if shape is None or insert_factor <= 0 or not (cloud.kind == Kind.FLUID).any():
-        return None
-    return _insertions(cloud, shape, insert_factor, settings.inserts_at_walls(cloud.gdim),
-                       wall_distance)
-
-
-def _wall_refined_spacing(cloud: ParticleCloud, settings: RemeshSettings) -> np.ndarray:
-    """h of every particle with the fluid's taken from the nearest solid particle's:
-    ``wall_refinement`` times it within ``wall_refinement_band`` of its spacings, then
-    growing linearly back to all of it over as many spacings again
-    (:attr:`RemeshSettings.wall_refinement`).
-
-    The cloud's health acts on the new h in the same step: cells in the band that are
-    large for it get particles, and pairs that leave it closer than the merge distance
-    of the coarse spacing are merged.
-    """
-    h = cloud.h.copy()
-    fluid = np.flatnonzero(cloud.kind == Kind.FLUID)
-    solid = np.flatnonzero(cloud.kind != Kind.FLUID)
-    if fluid.size == 0 or solid.size == 0:
-        return h
-    distance, nearest = scipy.spatial.cKDTree(cloud.x[solid]).query(cloud.x[fluid])
-    h_wall = cloud.h[solid[nearest]]
-    # The fine spacing up to the band's edge, then graded back to the walls' over as
-    # far again: with a step in h at the edge the particles there flipped between the
-    # two spacings, and the insertions and merges that set off kept water at rest
-    # moving (0.03 sqrt(g H) in the test's tank).
-    band = settings.wall_refinement_band
-    ramp = np.clip(distance / (band * h_wall) - 1.0, 0.0, 1.0)
-    fine = settings.wall_refinement
-    h[fluid] = h_wall * (fine + (1.0 - fine) * ramp)
-    return h
-
-
-def _removals(cloud: ParticleCloud, settings: RemeshSettings, escaped) -> np.ndarray:
-    """Sorted indices of the particles to remove: merged, too near a wall, or escaped.
-
-    Fluid particles inside or behind a wall go (the diagnostics counted them as
-    escaped first): they cannot come back through the wall, and shut in between its
-    layers they make a piece of mesh the pressure has no hold on.
-    """
-    remove = set(np.flatnonzero(escaped).tolist())
-    remove_distance, wall_distance, _ = settings.cloud_health(cloud.gdim)
-    tree = scipy.spatial.cKDTree(cloud.x)
-    factor = max(remove_distance, wall_distance)
-    for i, j in tree.query_pairs(factor * cloud.h.max(), output_type="ndarray"):
-        fi, fj = cloud.kind[i] == Kind.FLUID, cloud.kind[j] == Kind.FLUID
-        if not (fi or fj):
-            continue
-        limit = remove_distance if fi and fj else wall_distance
-        if np.linalg.norm(cloud.x[i] - cloud.x[j]) >= limit * min(cloud.h[i], cloud.h[j]):
-            continue
-        if fi and fj and i not in remove and j not in remove:
-            remove.add(max(i, j))
-        elif fi != fj:
-            remove.add(i if fi else j)       # fluid too close to a wall goes
-    return np.array(sorted(remove), dtype=np.int64)
-
-
-def _insertions(cloud: ParticleCloud, shape, insert_factor: float, at_walls: bool = False,
-                wall_distance: float = 0.0):
-    """A particle at the centroid of every fluid cell grown past the threshold.
-
-    Cells of only fluid nodes always; with ``at_walls`` also cells of one solid node
-    (the contact layer, see :meth:`RemeshSettings.inserts_at_walls`) that do not touch
-    the free surface, where the new particle is more than 1.2 ``wall_distance`` h from
-    every solid particle (a fifth to spare, so that the next step's check does not
-    take it straight back).
-    """
-    cells = shape.cells
-    if cells.size == 0 or cells.max() >= cloud.n:
-        return None
-    gdim = cloud.gdim
-    fluid = cloud.kind == Kind.FLUID
-    fluid_nodes = fluid[cells].sum(axis=1)
-    eligible = fluid_nodes == gdim + 1
-    if at_walls:
-        # Atmospheric: the free surface and the wall nodes wetted only by it.
-        surface = _mask(cloud.n, shape.atmospheric)
-        eligible |= (fluid_nodes == gdim) & ~surface[cells].any(axis=1)
-    h = cloud.h[cells].mean(axis=1)
-    regular = (math.sqrt(3) / 4 * h**2) if gdim == 2 else (h**3 / (6 * math.sqrt(2)))
-    measure = np.abs(signed_measure(cloud.x, cells))
-    big = np.flatnonzero(eligible & (measure > insert_factor * regular))
-    centroid = cloud.x[cells[big]].mean(axis=1)
-    contact = fluid_nodes[big] < gdim + 1
-    if contact.any():
-        gap = scipy.spatial.cKDTree(cloud.x[~fluid]).query(centroid[contact])[0]
-        keep = np.ones(big.size, dtype=bool)
-        keep[contact] = gap > 1.2 * wall_distance * h[big[contact]]
-        big, centroid = big[keep], centroid[keep]
-    if big.size == 0:
-        return None
-    # In the order of the cells' sorted nodes, not the triangulator's: that order
-    # follows round-off (points of one lattice column tie in x), so 1 and 2 ranks
-    # numbered the same new particles differently, and later merges, which keep the
-    # lower number, took different ones.
-    order = np.lexsort(np.sort(cells[big], axis=1).T[::-1])
-    big, centroid = big[order], centroid[order]
-    nodes = cells[big]
-    # The velocity interpolated at the centroid, a no-slip wall node's zero included:
-    # the cell split in three carries the same linear field, so the integral of
-    # rho v over it is unchanged. (The mean of the fluid nodes' velocities instead
-    # adds momentum with the wall node's share of the cell: it took the a/38 front
-    # error from 9.9 to 11.6 % and a/77's from 12.3 to 13.8 %.)
-    new = ParticleCloud(centroid, h[big], v=cloud.v[nodes].mean(axis=1),
-                        p=cloud.p[nodes].mean(axis=1),
-                        material=_majority_material(cloud, nodes, centroid))
-    new.mass[:] = 0.0   # set from the mesh at the end of the step
-    return new
-
-
-def _majority_material(cloud: ParticleCloud, nodes: np.ndarray, centroid: np.ndarray) -> np.ndarray:
-    """The material most of each cell's (fluid) nodes have; a tie goes to the node
-    nearest the centroid, so a new particle is of a fluid that is there."""
-    material = cloud.material[nodes]                                   # (cells, d + 1)
-    fluid = cloud.kind[nodes] == Kind.FLUID
-    # Only fluid nodes vote, and only for themselves (a wall node's material means nothing).
-    votes = ((material[:, :, None] == material[:, None, :]) & fluid[:, None, :]).sum(axis=2)
-    votes[~fluid] = -1
-    distance = np.linalg.norm(cloud.x[nodes] - centroid[:, None, :], axis=2)
-    distance[votes < votes.max(axis=1, keepdims=True)] = np.inf
-    return material[np.arange(len(nodes)), np.argmin(distance, axis=1)]

@@ -460,29 +460,29 @@ def _contact_cell(height):
 
 
 def test_a_grown_cell_of_the_contact_layer_gets_a_particle():
-    from pfem_dolfinx.simulation import _insertions
+    from pfem_dolfinx.cloud_health import insertions
 
     cloud = _contact_cell(1.0)
-    new = _insertions(cloud, _ContactShape(), 2.0, at_walls=True, wall_distance=0.5)
+    new = insertions(cloud, _ContactShape(), 2.0, at_walls=True, wall_distance=0.5)
     assert new.n == 1
     assert np.allclose(new.x[0], [0.5, 2 / 3])
     # The velocity interpolated at the centroid counts the no-slip wall node's zero;
     # the material is the fluid's, which the wall node has no vote in.
     assert np.allclose(new.v[0], [4 / 3, 0.0]) and new.material[0] == 1
-    assert _insertions(cloud, _ContactShape(), 2.0, at_walls=False, wall_distance=0.5) is None
+    assert insertions(cloud, _ContactShape(), 2.0, at_walls=False, wall_distance=0.5) is None
 
 
 def test_no_particle_goes_into_a_contact_cell_at_the_free_surface_or_near_the_wall():
-    from pfem_dolfinx.simulation import _insertions
+    from pfem_dolfinx.cloud_health import insertions
 
     at_surface = _ContactShape()
     # As an AlphaShape has it: a free-surface node is atmospheric too.
     at_surface.free_surface = at_surface.atmospheric = np.array([2])
-    assert _insertions(_contact_cell(1.0), at_surface, 2.0, True, 0.5) is None
+    assert insertions(_contact_cell(1.0), at_surface, 2.0, True, 0.5) is None
     # Flat against the floor: the centroid is 0.053 from the wall node, below
     # 1.2 * 0.5 h = 0.06, and the next step would take the particle back out.
-    assert _insertions(_contact_cell(0.08), _ContactShape(), 2.0, True, 0.5) is None
-    assert _insertions(_contact_cell(0.08), _ContactShape(), 2.0, True, 0.4).n == 1
+    assert insertions(_contact_cell(0.08), _ContactShape(), 2.0, True, 0.5) is None
+    assert insertions(_contact_cell(0.08), _ContactShape(), 2.0, True, 0.4).n == 1
 
 
 def _floor_pockets(sim, a):
@@ -590,15 +590,15 @@ def test_the_remesh_projection_takes_the_divergence_of_v_n_out_of_the_pressure(c
 def test_a_pair_closer_than_the_remove_distance_is_merged():
     # Two fluid particles 0.4 h apart in a lattice of spacing h: merged with the 2-D
     # default (0.5 h), kept with 0.2 h.
-    from pfem_dolfinx.simulation import _removals
+    from pfem_dolfinx.cloud_health import removals
 
     h = 0.1
     cloud = ParticleCloud.concatenate([geometry.box([0.0, 0.0], [0.5, 0.5], h),
                                        ParticleCloud([[0.24, 0.2]], h)])
     escaped = np.zeros(cloud.n, bool)
-    removed = _removals(cloud, RemeshSettings(), escaped)
+    removed = removals(cloud, RemeshSettings(), escaped)
     assert removed.tolist() == [cloud.n - 1]
-    kept = _removals(cloud, RemeshSettings(remove_distance=0.2), escaped)
+    kept = removals(cloud, RemeshSettings(remove_distance=0.2), escaped)
     assert kept.size == 0
 
 
@@ -804,19 +804,21 @@ def test_time_step_after_a_cut_grows_back_and_survives_a_restart(comm, shared_tm
     assert again.dt_limit == sim.dt_limit
 
 
-@pytest.mark.parametrize("where", ["alpha_shape", "_escaped", "_nearest_distance"])
-def test_an_error_on_one_rank_is_raised_on_every_rank(comm, monkeypatch, where):
+@pytest.mark.parametrize("module, where", [("simulation", "alpha_shape"),
+                                           ("cloud_health", "escaped_particles"),
+                                           ("simulation", "_nearest_distance")])
+def test_an_error_on_one_rank_is_raised_on_every_rank(comm, monkeypatch, module, where):
     # Rank 0 alone triangulates and decides, the helper rank (1) finds the nearest
     # distances and the escaped particles: if one fails alone, the other ranks must
     # not wait for it in the next collective for ever.
-    import pfem_dolfinx.simulation as simulation
+    import importlib
 
     sim = _run(comm, _tank(0.04), 1)
 
     def broken(*args, **kwargs):
         raise ValueError(f"{where} failed here")
 
-    monkeypatch.setattr(simulation, where, broken)
+    monkeypatch.setattr(importlib.import_module(f"pfem_dolfinx.{module}"), where, broken)
     with pytest.raises((ValueError, RuntimeError), match=f"{where} failed here"):
         sim.step()
 
@@ -841,12 +843,12 @@ def test_water_flows_around_an_obstacle_and_never_into_it(comm):
 
 
 def test_the_spacing_near_walls_is_graded_from_the_refined_fraction_to_theirs():
-    from pfem_dolfinx.simulation import _wall_refined_spacing
+    from pfem_dolfinx.cloud_health import wall_refined_spacing
 
     h = 0.05
     cloud = _tank(h, width=0.4, depth=0.4)
     cloud.h[cloud.kind == Kind.FLUID] = 0.123          # replaced: the walls carry h
-    spacing = _wall_refined_spacing(cloud, RemeshSettings(wall_refinement=0.5,
+    spacing = wall_refined_spacing(cloud, RemeshSettings(wall_refinement=0.5,
                                                           wall_refinement_band=1.5))
     fluid = cloud.kind == Kind.FLUID
     walls = ~fluid

@@ -9,7 +9,8 @@ from mpi4py import MPI
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, compat, create_fem_mesh, geometry, io
 from pfem_dolfinx.fluid import Fluid, FluidSettings, _cell_properties
 from pfem_dolfinx.mesher import circumradius_and_measure
-from pfem_dolfinx.simulation import Simulation, TimeSettings, _insertions
+from pfem_dolfinx.cloud_health import insertions
+from pfem_dolfinx.simulation import Simulation, TimeSettings
 
 from conftest import lattice_tank_3d, rank0_shape
 
@@ -261,11 +262,11 @@ def test_inserted_particles_take_the_material_of_their_cell():
     class Shape:
         cells = np.array([[0, 1, 2]])
 
-    new = _insertions(cloud, Shape(), RemeshSettings().cloud_health(2)[2])
+    new = insertions(cloud, Shape(), RemeshSettings().cloud_health(2)[2])
     assert new.n == 1 and new.material[0] == 2       # two nodes of 2 against one of 0
     cloud.material[:3] = [4, 1, 3]                   # a tie: the node nearest the centroid
     cloud.x[1] = [0.3, 0.3]
-    new = _insertions(cloud, Shape(), RemeshSettings().cloud_health(2)[2])
+    new = insertions(cloud, Shape(), RemeshSettings().cloud_health(2)[2])
     assert new.material[0] == 1
 
 

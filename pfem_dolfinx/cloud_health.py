@@ -1,0 +1,174 @@
+"""Keeping the cloud healthy (the fluid issue's item 4), decided at the end of a step.
+
+PFEM's particles are its mesh nodes, so the cloud must stay fit to mesh:
+
+* **merging**: two fluid particles closer than ``remove_distance * h`` become one (the
+  higher number goes); two nodes that close make cells that Eq. (33) turns into a
+  vanishing time step;
+* **walls**: a fluid particle closer than ``wall_distance * h`` to a wall or body
+  particle goes, and so does one inside or behind a wall (escaped: it cannot come
+  back through it);
+* **insertion**: a particle at the centroid of each fluid cell grown past
+  ``insert_factor`` times the regular cell of its spacing, with the state
+  interpolated there; in 2-D also in grown cells of the contact layer (one wall
+  node), away from the free surface and the walls;
+* **wall refinement** (optional): the fluid spacing h taken from the nearest wall's.
+
+Every threshold is a field of :class:`~pfem_dolfinx.RemeshSettings`. The functions
+take the cloud (identical on every rank) and, for insertion, this step's alpha shape;
+:class:`~pfem_dolfinx.simulation.Simulation` applies what they return.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.spatial
+
+from .mesher import RemeshSettings, _mask
+from .particles import Kind, ParticleCloud
+from .volume import signed_measure
+from .walls import behind_wall
+
+__all__ = ["escaped_particles", "cloud_checks", "new_particles", "wall_refined_spacing",
+           "removals", "insertions"]
+
+
+def escaped_particles(cloud: ParticleCloud) -> np.ndarray:
+    """Fluid particles inside or behind a wall, or below every wall (:func:`walls.behind_wall`)."""
+    return behind_wall(cloud)
+
+
+def cloud_checks(cloud: ParticleCloud, settings: RemeshSettings):
+    """What the cloud alone decides: the escaped particles and the particles to remove."""
+    escaped = escaped_particles(cloud)
+    return escaped, removals(cloud, settings, escaped)
+
+
+def new_particles(cloud: ParticleCloud, settings: RemeshSettings, shape):
+    """The particles to insert in this step's grown cells (None for none)."""
+    _, wall_distance, insert_factor = settings.cloud_health(cloud.gdim)
+    if shape is None or insert_factor <= 0 or not (cloud.kind == Kind.FLUID).any():
+        return None
+    return insertions(cloud, shape, insert_factor, settings.inserts_at_walls(cloud.gdim),
+                       wall_distance)
+
+
+def wall_refined_spacing(cloud: ParticleCloud, settings: RemeshSettings) -> np.ndarray:
+    """h of every particle with the fluid's taken from the nearest solid particle's:
+    ``wall_refinement`` times it within ``wall_refinement_band`` of its spacings, then
+    growing linearly back to all of it over as many spacings again
+    (:attr:`RemeshSettings.wall_refinement`).
+
+    The cloud's health acts on the new h in the same step: cells in the band that are
+    large for it get particles, and pairs that leave it closer than the merge distance
+    of the coarse spacing are merged.
+    """
+    h = cloud.h.copy()
+    fluid = np.flatnonzero(cloud.kind == Kind.FLUID)
+    solid = np.flatnonzero(cloud.kind != Kind.FLUID)
+    if fluid.size == 0 or solid.size == 0:
+        return h
+    distance, nearest = scipy.spatial.cKDTree(cloud.x[solid]).query(cloud.x[fluid])
+    h_wall = cloud.h[solid[nearest]]
+    # The fine spacing up to the band's edge, then graded back to the walls' over as
+    # far again: with a step in h at the edge the particles there flipped between the
+    # two spacings, and the insertions and merges that set off kept water at rest
+    # moving (0.03 sqrt(g H) in the test's tank).
+    band = settings.wall_refinement_band
+    ramp = np.clip(distance / (band * h_wall) - 1.0, 0.0, 1.0)
+    fine = settings.wall_refinement
+    h[fluid] = h_wall * (fine + (1.0 - fine) * ramp)
+    return h
+
+
+def removals(cloud: ParticleCloud, settings: RemeshSettings, escaped) -> np.ndarray:
+    """Sorted indices of the particles to remove: merged, too near a wall, or escaped.
+
+    Fluid particles inside or behind a wall go (the diagnostics counted them as
+    escaped first): they cannot come back through the wall, and shut in between its
+    layers they make a piece of mesh the pressure has no hold on.
+    """
+    remove = set(np.flatnonzero(escaped).tolist())
+    remove_distance, wall_distance, _ = settings.cloud_health(cloud.gdim)
+    tree = scipy.spatial.cKDTree(cloud.x)
+    factor = max(remove_distance, wall_distance)
+    for i, j in tree.query_pairs(factor * cloud.h.max(), output_type="ndarray"):
+        fi, fj = cloud.kind[i] == Kind.FLUID, cloud.kind[j] == Kind.FLUID
+        if not (fi or fj):
+            continue
+        limit = remove_distance if fi and fj else wall_distance
+        if np.linalg.norm(cloud.x[i] - cloud.x[j]) >= limit * min(cloud.h[i], cloud.h[j]):
+            continue
+        if fi and fj and i not in remove and j not in remove:
+            remove.add(max(i, j))
+        elif fi != fj:
+            remove.add(i if fi else j)       # fluid too close to a wall goes
+    return np.array(sorted(remove), dtype=np.int64)
+
+
+def insertions(cloud: ParticleCloud, shape, insert_factor: float, at_walls: bool = False,
+                wall_distance: float = 0.0):
+    """A particle at the centroid of every fluid cell grown past the threshold.
+
+    Cells of only fluid nodes always; with ``at_walls`` also cells of one solid node
+    (the contact layer, see :meth:`RemeshSettings.inserts_at_walls`) that do not touch
+    the free surface, where the new particle is more than 1.2 ``wall_distance`` h from
+    every solid particle (a fifth to spare, so that the next step's check does not
+    take it straight back).
+    """
+    cells = shape.cells
+    if cells.size == 0 or cells.max() >= cloud.n:
+        return None
+    gdim = cloud.gdim
+    fluid = cloud.kind == Kind.FLUID
+    fluid_nodes = fluid[cells].sum(axis=1)
+    eligible = fluid_nodes == gdim + 1
+    if at_walls:
+        # Atmospheric: the free surface and the wall nodes wetted only by it.
+        surface = _mask(cloud.n, shape.atmospheric)
+        eligible |= (fluid_nodes == gdim) & ~surface[cells].any(axis=1)
+    h = cloud.h[cells].mean(axis=1)
+    regular = (math.sqrt(3) / 4 * h**2) if gdim == 2 else (h**3 / (6 * math.sqrt(2)))
+    measure = np.abs(signed_measure(cloud.x, cells))
+    big = np.flatnonzero(eligible & (measure > insert_factor * regular))
+    centroid = cloud.x[cells[big]].mean(axis=1)
+    contact = fluid_nodes[big] < gdim + 1
+    if contact.any():
+        gap = scipy.spatial.cKDTree(cloud.x[~fluid]).query(centroid[contact])[0]
+        keep = np.ones(big.size, dtype=bool)
+        keep[contact] = gap > 1.2 * wall_distance * h[big[contact]]
+        big, centroid = big[keep], centroid[keep]
+    if big.size == 0:
+        return None
+    # In the order of the cells' sorted nodes, not the triangulator's: that order
+    # follows round-off (points of one lattice column tie in x), so 1 and 2 ranks
+    # numbered the same new particles differently, and later merges, which keep the
+    # lower number, took different ones.
+    order = np.lexsort(np.sort(cells[big], axis=1).T[::-1])
+    big, centroid = big[order], centroid[order]
+    nodes = cells[big]
+    # The velocity interpolated at the centroid, a no-slip wall node's zero included:
+    # the cell split in three carries the same linear field, so the integral of
+    # rho v over it is unchanged. (The mean of the fluid nodes' velocities instead
+    # adds momentum with the wall node's share of the cell: it took the a/38 front
+    # error from 9.9 to 11.6 % and a/77's from 12.3 to 13.8 %.)
+    new = ParticleCloud(centroid, h[big], v=cloud.v[nodes].mean(axis=1),
+                        p=cloud.p[nodes].mean(axis=1),
+                        material=_majority_material(cloud, nodes, centroid))
+    new.mass[:] = 0.0   # set from the mesh at the end of the step
+    return new
+
+
+def _majority_material(cloud: ParticleCloud, nodes: np.ndarray, centroid: np.ndarray) -> np.ndarray:
+    """The material most of each cell's (fluid) nodes have; a tie goes to the node
+    nearest the centroid, so a new particle is of a fluid that is there."""
+    material = cloud.material[nodes]                                   # (cells, d + 1)
+    fluid = cloud.kind[nodes] == Kind.FLUID
+    # Only fluid nodes vote, and only for themselves (a wall node's material means nothing).
+    votes = ((material[:, :, None] == material[:, None, :]) & fluid[:, None, :]).sum(axis=2)
+    votes[~fluid] = -1
+    distance = np.linalg.norm(cloud.x[nodes] - centroid[:, None, :], axis=2)
+    distance[votes < votes.max(axis=1, keepdims=True)] = np.inf
+    return material[np.arange(len(nodes)), np.argmin(distance, axis=1)]
