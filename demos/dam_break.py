@@ -50,7 +50,7 @@ import scipy.spatial
 from mpi4py import MPI
 
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry, io
-from pfem_dolfinx.cli import positive
+from pfem_dolfinx.cli import fraction, positive
 from pfem_dolfinx.fluid import FluidSettings
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
@@ -66,8 +66,9 @@ G = 9.81
 
 
 # +
-def make_cloud(a: float, h: float, length: float = 5.0) -> ParticleCloud:
-    column = geometry.box([h, h], [a, 2 * a], h)
+def make_cloud(a: float, h: float, length: float = 5.0, jitter: float = 0.0,
+               seed: int = 0) -> ParticleCloud:
+    column = geometry.box([h, h], [a, 2 * a], h, jitter=jitter, seed=seed)
     walls = geometry.tank([length * a + h, 3 * a], h, layers=2, body=0)
     return ParticleCloud.concatenate([column, walls])
 
@@ -184,13 +185,17 @@ def main(argv=None):
     parser.add_argument("--wall-refinement", type=float, default=1.0,
                         help="fluid spacing near walls as a fraction of theirs, e.g. 0.5 "
                              "(RemeshSettings.wall_refinement; 1 is off)")
+    parser.add_argument("--jitter", type=fraction, default=0.0,
+                        help="move the column's particles off the lattice at random by up to "
+                             "this fraction of h (0: the exact lattice)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed of --jitter")
     args = parser.parse_args(argv)
     if args.ci:
         args.resolution, args.t_end = 10, 0.06
 
     comm = MPI.COMM_WORLD
     a, h = args.a, args.a / args.resolution
-    sim = Simulation(comm, make_cloud(a, h, args.length),
+    sim = Simulation(comm, make_cloud(a, h, args.length, args.jitter, args.seed),
                      FluidSettings(rho=1000.0, mu=1e-3, gravity=(0.0, -G),
                                    remesh_projection=args.remesh_projection),
                      RemeshSettings(alpha=1.4, backend="auto",

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import math
 
-__all__ = ["positive", "positive_int"]
+__all__ = ["positive", "positive_int", "fraction"]
 
 
 def _number(text: str) -> float:
@@ -42,3 +42,10 @@ def positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"must be a positive whole number, got {text!r}")
     return value
 
+
+def fraction(text: str) -> float:
+    """A number in [0, 1) (a jitter as a fraction of the spacing)."""
+    value = _number(text)
+    if not 0 <= value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 0 and below 1, got {text!r}")
+    return value

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pfem_dolfinx import Kind
 from pfem_dolfinx.mesher import FlatSimplexWarning
 
 DEMOS = sorted((Path(__file__).parents[1] / "demos").glob("*.py"))
@@ -116,6 +117,38 @@ def test_front_validation_compares_successive_resolutions(shared_tmp, comm):
     assert mean == pytest.approx(0.02) and largest == pytest.approx(0.02)
     with pytest.raises(SystemExit, match="reference data .* is not there"):
         validation.main(["--reference", str(shared_tmp / "missing.csv")])
+
+
+def test_front_validation_draws_jittered_runs_and_reports_their_spread(shared_tmp, comm, capsys):
+    validation = _load(Path(__file__).parents[1] / "validation" / "dam_break_front.py")
+    reference = shared_tmp / "front_reference.csv"
+    if comm.rank == 0:
+        reference.write_text("#\n#\n#\n#\n#\nT,Z\n0.41,1.11\n0.84,1.22\n")
+    comm.barrier()
+    draws = validation.main(["--resolutions", "10", "20", "--t-end", "0.04", "--seeds", "2",
+                             "--reference", str(reference), "--out", str(shared_tmp / "draws")])
+    assert sorted(draws) == [1, 2]
+    assert all(sorted(results) == [10, 20] for results in draws.values())
+    # Each draw starts from its own cloud: the columns differ, the walls do not.
+    first, second = (draws[seed][10][0] for seed in (1, 2))
+    assert first.history[0]["fluid_particles"] == second.history[0]["fluid_particles"]
+    if comm.rank == 0:
+        out = capsys.readouterr().out
+        assert "seed 1 (jitter 0.02 h)" in out and "seed 2 (jitter 0.02 h)" in out
+        assert "over 2 draws (jitter 0.02 h)" in out
+        assert "a/20 against a/10, mean difference at the data points" in out
+
+
+def test_dam_break_cloud_jitter_moves_the_column_only():
+    demo = _load(Path(__file__).parents[1] / "demos" / "dam_break.py")
+    a, h = 0.146, 0.146 / 10
+    lattice, jittered = demo.make_cloud(a, h), demo.make_cloud(a, h, jitter=0.02, seed=3)
+    fluid = lattice.kind == Kind.FLUID
+    assert (jittered.kind == lattice.kind).all()
+    moved = np.abs(jittered.x - lattice.x).max(axis=1)
+    assert moved[fluid].max() <= 0.02 * h and moved[fluid].min() > 0
+    assert (moved[~fluid] == 0).all()
+    assert np.array_equal(demo.make_cloud(a, h, jitter=0.02, seed=3).x, jittered.x)
 
 
 def test_falling_square_validation_counts_single_node_peaks():

@@ -8,6 +8,12 @@ largest volume drift and the cost; for each pair of successive resolutions also 
 mean and the largest difference of Z at the data points both reached. Writes
 ``front.png`` (every resolution against the experiment) to ``--out``.
 
+The surge tip is chaotic after T of about 2 (droplets, merges): one run's front is one
+draw. ``--seeds N`` runs every resolution N times with the column's particles moved
+off the lattice by up to ``--jitter`` h (default 0.02) at random, seeds 1 to N, and
+prints the mean and the spread over the draws of the error and of the difference
+between the resolutions.
+
 The reference data is ``../shared/validation/martin_moyce_1952_front_n2_2.csv``
 (read through the demo, never copied here); its provenance is in its header and in
 validation/README.md.
@@ -17,6 +23,7 @@ Run it: ``mpirun -n 2 python3 validation/dam_break_front.py`` (a few minutes).
 
 import argparse
 import importlib.util
+import statistics
 import time
 from pathlib import Path
 
@@ -24,7 +31,7 @@ import numpy as np
 from mpi4py import MPI
 
 from pfem_dolfinx import io
-from pfem_dolfinx.cli import positive
+from pfem_dolfinx.cli import fraction, positive, positive_int
 
 DEMO = Path(__file__).resolve().parents[1] / "demos" / "dam_break.py"
 A = 0.146   # the demo's column width [m]
@@ -74,7 +81,7 @@ def resolution_gap(demo, coarse, fine, reference, key: str = "front") -> tuple[f
     return float(np.mean(ratio)), float(np.max(np.abs(ratio)))
 
 
-def plot(path, demo, results: dict, reference) -> None:
+def plot(path, demo, draws: dict, reference) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -82,11 +89,17 @@ def plot(path, demo, results: dict, reference) -> None:
 
     fig, ax = plt.subplots(figsize=(6.5, 4.5), dpi=110)
     data = None
-    for resolution, (sim, _, _) in results.items():
-        if sim is None:
-            continue
-        error, data, T, Z = demo.front_error(sim.history, A, reference)
-        ax.plot(T, Z, "-", label=f"h = a/{resolution:g}: RMS error {100 * error:.1f} %")
+    colours = {}
+    for seed, results in draws.items():
+        for resolution, (sim, _, _) in results.items():
+            if sim is None:
+                continue
+            error, data, T, Z = demo.front_error(sim.history, A, reference)
+            first = resolution not in colours
+            line, = ax.plot(T, Z, "-", lw=1.2 if first else 0.6, color=colours.get(resolution),
+                            label=(f"h = a/{resolution:g}: RMS error {100 * error:.1f} %"
+                                   + ("" if seed is None else f" (seed {seed})")) if first else None)
+            colours.setdefault(resolution, line.get_color())
     if data is not None:
         ax.plot(data[:, 0], data[:, 1], "ko", ms=4, label="Martin & Moyce (1952), $n^2 = 2$")
     io.finish_axes(ax, r"$T = t\sqrt{2g/a}$", r"$Z = x/a$", f"dam break, a = {A} m")
@@ -109,6 +122,12 @@ def main(argv=None):
     parser.add_argument("--checkpoints", type=Path, default=None,
                         help="folder of one checkpoint per resolution (a<r>.npz); a stopped "
                              "run goes on from it")
+    parser.add_argument("--seeds", type=positive_int, default=None,
+                        help="run every resolution this many times, the column jittered by "
+                             "--jitter h with seeds 1..N, and print the spread")
+    parser.add_argument("--jitter", type=fraction, default=None,
+                        help="jitter of the column's particles as a fraction of h (default "
+                             "0 for one run, 0.02 with --seeds)")
     parser.add_argument("--reference", type=Path, default=None,
                         help="the experiment's table (default: the demo's, in ../shared/validation)")
     args = parser.parse_args(argv)
@@ -124,30 +143,65 @@ def main(argv=None):
 
     comm = MPI.COMM_WORLD
     resolutions = args.resolutions or ([38, 77] if args.fine else [38])
-    def checkpoint(r):
-        return [] if args.checkpoints is None else ["--checkpoint", str(args.checkpoints / f"a{r:g}.npz")]
+    jitter = args.jitter if args.jitter is not None else (0.02 if args.seeds else 0.0)
+    seeds = list(range(1, args.seeds + 1)) if args.seeds else [1 if jitter else None]
 
-    results = {r: run(demo, r, args.t_end, args.out / f"a{r}", extra + checkpoint(r))
-               for r in resolutions}
+    def name(r, seed):
+        return f"a{r:g}" + ("" if seed is None else f"_seed{seed}")
+
+    def options(r, seed):
+        drawn = [] if seed is None else ["--jitter", f"{jitter:g}", "--seed", str(seed)]
+        kept = ([] if args.checkpoints is None else
+                ["--checkpoint", str(args.checkpoints / f"{name(r, seed)}.npz")])
+        return extra + drawn + kept
+
+    draws = {seed: {r: run(demo, r, args.t_end, args.out / name(r, seed), options(r, seed))
+                    for r in resolutions} for seed in seeds}
     if comm.rank == 0:
-        print("\ndam break against Martin & Moyce (1952):")
+        report(demo, draws, resolutions, args.reference, jitter)
+        if any(sim is not None for results in draws.values() for sim, _, _ in results.values()):
+            args.out.mkdir(parents=True, exist_ok=True)
+            plot(args.out / "front.png", demo, draws, args.reference)
+            print(f"wrote {args.out / 'front.png'}", flush=True)
+    return draws[seeds[0]] if len(seeds) == 1 else draws
+
+
+def report(demo, draws: dict, resolutions, reference, jitter: float) -> None:
+    """Every run's line and the differences of successive resolutions; with several
+    draws, their mean and spread."""
+    print("\ndam break against Martin & Moyce (1952):")
+    errors = {r: [] for r in resolutions}
+    gaps = {pair: [] for pair in zip(resolutions, resolutions[1:])}
+    for seed, results in draws.items():
+        lead = "" if seed is None else f"seed {seed} (jitter {jitter:g} h): "
         for r, result in results.items():
-            print(summary(demo, r, *result, args.reference))
-        pairs = list(zip(resolutions, resolutions[1:]))
-        for coarse, fine in pairs:
+            print(lead + summary(demo, r, *result, reference))
+            if result[0] is not None:
+                errors[r].append(demo.front_error(result[0].history, A, reference)[0])
+        for coarse, fine in gaps:
             sims = results[coarse][0], results[fine][0]
             if None in sims:
                 continue
-            mean, largest = resolution_gap(demo, *sims, args.reference)
-            any_mean, any_largest = resolution_gap(demo, *sims, args.reference, key="front_any")
-            print(f"a/{fine:g} against a/{coarse:g} at the data points: {100 * mean:+.1f} % on "
-                  f"average, at most {100 * largest:.1f} % (any mesh particle "
+            mean, largest = resolution_gap(demo, *sims, reference)
+            any_mean, any_largest = resolution_gap(demo, *sims, reference, key="front_any")
+            gaps[coarse, fine].append(mean)
+            print(f"{lead}a/{fine:g} against a/{coarse:g} at the data points: {100 * mean:+.1f} % "
+                  f"on average, at most {100 * largest:.1f} % (any mesh particle "
                   f"{100 * any_mean:+.1f} %, {100 * any_largest:.1f} %)")
-        if any(sim is not None for sim, _, _ in results.values()):
-            args.out.mkdir(parents=True, exist_ok=True)
-            plot(args.out / "front.png", demo, results, args.reference)
-            print(f"wrote {args.out / 'front.png'}", flush=True)
-    return results
+    if len(draws) < 2:
+        return
+    print(f"\nover {len(draws)} draws (jitter {jitter:g} h), mean [smallest, largest]:")
+    def spread(values, sign=""):
+        return (f"{100 * statistics.mean(values):{sign}.1f} % "
+                f"[{100 * min(values):{sign}.1f}, {100 * max(values):{sign}.1f}]")
+
+    for r, values in errors.items():
+        if values:
+            print(f"a/{r:g}: front RMS relative error {spread(values)} ({len(values)} runs)")
+    for (coarse, fine), values in gaps.items():
+        if values:
+            print(f"a/{fine:g} against a/{coarse:g}, mean difference at the data points: "
+                  f"{spread(values, '+')} ({len(values)} pairs)")
 
 
 if __name__ == "__main__":
