@@ -107,6 +107,8 @@ def plot(path, demo, draws: dict, reference) -> None:
 
 
 def main(argv=None):
+    """Runs and reports; returns ``{resolution: (sim, seconds, failure)}``, or with
+    ``--seeds`` above 1 ``{seed: {resolution: ...}}``."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--fine", action="store_true", help="also run h = a/77 (long)")
     parser.add_argument("--resolutions", type=positive, nargs="+", default=None,
@@ -191,6 +193,7 @@ def report(demo, draws: dict, resolutions, reference, jitter: float) -> None:
     if len(draws) < 2:
         return
     print(f"\nover {len(draws)} draws (jitter {jitter:g} h), mean [smallest, largest]:")
+
     def spread(values, sign=""):
         return (f"{100 * statistics.mean(values):{sign}.1f} % "
                 f"[{100 * min(values):{sign}.1f}, {100 * max(values):{sign}.1f}]")
