@@ -59,7 +59,7 @@ import numpy as np
 from mpi4py import MPI
 
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry, io
-from pfem_dolfinx.cli import positive
+from pfem_dolfinx.cli import fraction, positive
 from pfem_dolfinx.fluid import FluidSettings
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
@@ -83,16 +83,17 @@ SIZES = (0.05, 0.025, 0.01)
 
 # +
 def make_cloud(h: float, width: float = 1.0, height: float = 1.2, side: float = 0.5,
-               drop: float = 0.4) -> ParticleCloud:
+               drop: float = 0.4, jitter: float = 0.0, seed: int = 0) -> ParticleCloud:
     left = 0.5 * (width - side)
-    square = geometry.box([left, drop], [left + side, drop + side], h)
+    square = geometry.box([left, drop], [left + side, drop + side], h, jitter=jitter, seed=seed)
     walls = geometry.tank([width, height], h, layers=2, body=0)
     return ParticleCloud.concatenate([square, walls])
 
 
-def tag(h: float) -> str:
-    """File-name tag of an element size in millimetres: 0.025 -> 'h25mm'."""
-    return f"h{1e3 * h:g}mm"
+def tag(h: float, seed: int | None = None) -> str:
+    """File-name tag of an element size in millimetres, 0.025 -> 'h25mm', and of the
+    draw of a jittered square, if any: 'h25mm_seed2'."""
+    return f"h{1e3 * h:g}mm" + ("" if seed is None else f"_seed{seed}")
 
 
 # -
@@ -109,8 +110,9 @@ def tag(h: float) -> str:
 
 # +
 def make_simulation(comm, h: float, volume_recovery: bool = True,
-                    remesh_projection: bool = False) -> Simulation:
-    return Simulation(comm, make_cloud(h),
+                    remesh_projection: bool = False, jitter: float = 0.0,
+                    seed: int = 0) -> Simulation:
+    return Simulation(comm, make_cloud(h, jitter=jitter, seed=seed),
                       FluidSettings(rho=1000.0, mu=1e-3, gravity=(0.0, -G),
                                     remesh_projection=remesh_projection),
                       RemeshSettings(alpha=1.4, backend="auto", volume_recovery=volume_recovery),
@@ -119,20 +121,24 @@ def make_simulation(comm, h: float, volume_recovery: bool = True,
 
 def simulate(comm, h: float, t_end: float, out: Path, max_steps=None, vtk_every=None,
              png_every=None, log=print, volume_recovery=True,
-             remesh_projection=False, checkpoints: Path | None = None) -> tuple[Simulation, str]:
+             remesh_projection=False, checkpoints: Path | None = None,
+             jitter: float = 0.0, seed: int | None = None) -> tuple[Simulation, str]:
     """Run one element size; returns the simulation and why it stopped early ('' if not).
 
     With ``checkpoints`` (a folder), the run writes ``falling_square_<tag>.npz`` there
     every 100 steps of the coarsest size (and when stopped), and goes on from it if it
-    exists.
+    exists. With a ``seed``, the square's particles are moved off the lattice at random
+    by up to ``jitter`` h (one draw of the same case), and its files are tagged with it.
     """
     scale = max(1, round(0.05 / h))
-    sim = make_simulation(comm, h, volume_recovery, remesh_projection)
-    checkpoint = None if checkpoints is None else checkpoints / f"falling_square_{tag(h)}.npz"
+    sim = make_simulation(comm, h, volume_recovery, remesh_projection,
+                          jitter if seed is not None else 0.0, seed or 0)
+    name = tag(h, seed)
+    checkpoint = None if checkpoints is None else checkpoints / f"falling_square_{name}.npz"
     if checkpoint is not None and checkpoint.exists():
         sim.restore(checkpoint)
     sim.output(out, every=vtk_every or 10 * scale, png_every=png_every or 40 * scale,
-               name=f"falling_square_{tag(h)}")
+               name=f"falling_square_{name}")
     if comm.rank == 0:
         fluid = int((sim.cloud.kind == Kind.FLUID).sum())
         log(f"falling square h = {h} m: {fluid} fluid + {sim.cloud.n - fluid} wall particles, "
@@ -228,6 +234,10 @@ def main(argv=None):
                         help="leave the free surface where the alpha shape puts it")
     parser.add_argument("--remesh-projection", action="store_true",
                         help="correct v^n onto each new mesh before the step (FluidSettings.remesh_projection)")
+    parser.add_argument("--jitter", type=fraction, default=0.0,
+                        help="move the square's particles off the lattice at random by up to "
+                             "this fraction of h (0: the exact lattice)")
+    parser.add_argument("--seed", type=int, default=1, help="random seed of --jitter")
     args = parser.parse_args(argv)
     comm = MPI.COMM_WORLD
     steps = vtk_every = png_every = None
@@ -237,7 +247,8 @@ def main(argv=None):
     runs = {h: simulate(comm, h, args.t_end, args.out, steps, vtk_every, png_every,
                         volume_recovery=not args.no_volume_recovery,
                         remesh_projection=args.remesh_projection,
-                        checkpoints=args.checkpoints)
+                        checkpoints=args.checkpoints, jitter=args.jitter,
+                        seed=args.seed if args.jitter else None)
             for h in args.sizes}
     if comm.rank == 0:
         plot_volume(args.out / "volume.png", runs)

@@ -158,6 +158,33 @@ def test_falling_square_validation_counts_single_node_peaks():
     assert validation.pressure_peaks(SimpleNamespace(history=rows)) == (2, 2500.0)
 
 
+def test_falling_square_validation_draws_jittered_squares(shared_tmp, comm, capsys):
+    validation = _load(Path(__file__).parents[1] / "validation" / "falling_square_volume.py")
+    out = shared_tmp / "square_draws"
+    draws = validation.main(["--sizes", "0.05", "--t-end", "0.03", "--seeds", "2",
+                             "--out", str(out)])
+    assert sorted(draws) == [1, 2] and all(list(runs) == [0.05] for runs in draws.values())
+    first, second = (draws[seed][0.05][0] for seed in (1, 2))
+    assert first.cloud.n == second.cloud.n
+    comm.barrier()
+    # Each draw writes its own files.
+    assert {p.name for p in out.glob("*.csv")} == {"falling_square_h50mm_seed1_diagnostics.csv",
+                                                    "falling_square_h50mm_seed2_diagnostics.csv"}
+    if comm.rank == 0:
+        printed = capsys.readouterr().out
+        assert "seed 2 (jitter 0.02 h): h = 0.05" in printed
+        assert "over 2 draws (jitter 0.02 h)" in printed and "single-node peak steps" in printed
+
+
+def test_falling_square_jitter_moves_the_square_only():
+    demo = _load(Path(__file__).parents[1] / "demos" / "falling_square.py")
+    lattice, jittered = demo.make_cloud(0.05), demo.make_cloud(0.05, jitter=0.02, seed=2)
+    fluid = lattice.kind == Kind.FLUID
+    moved = np.abs(jittered.x - lattice.x).max(axis=1)
+    assert moved[fluid].max() <= 0.02 * 0.05 and moved[fluid].min() > 0
+    assert (moved[~fluid] == 0).all()
+
+
 def test_dam_break_demo_continued_from_its_checkpoint_keeps_the_whole_run(shared_tmp, comm):
     demo = _load(DEMOS[[p.stem for p in DEMOS].index("dam_break")])
     out, checkpoint = shared_tmp / "db_continued", shared_tmp / "db_continued.npz"

@@ -9,19 +9,25 @@ inserted particles), the particles in flight and the water that splashed out; an
 steps with a single-node pressure peak and the largest pressure. Writes ``volume.png``
 (Fig. 10 and the shares) to ``--out``.
 
+The splashes are chaotic: one run's peak count and drift are one draw. ``--seeds N``
+runs every size N times with the square's particles moved off the lattice by up to
+``--jitter`` h (default 0.02) at random, seeds 1 to N, and prints the mean, smallest
+and largest of the largest drift and of the peak steps over the draws.
+
 Run it: ``mpirun -n 2 python3 validation/falling_square_volume.py`` (the demo's
 default end time; see validation/README.md for the run times and measured numbers).
 """
 
 import argparse
 import importlib.util
+import statistics
 from pathlib import Path
 
 import numpy as np
 from mpi4py import MPI
 
 from pfem_dolfinx import Kind
-from pfem_dolfinx.cli import positive
+from pfem_dolfinx.cli import fraction, positive, positive_int
 
 DEMO = Path(__file__).resolve().parents[1] / "demos" / "falling_square.py"
 
@@ -116,20 +122,47 @@ def main(argv=None):
                         help="correct v^n onto each new mesh before the step (FluidSettings.remesh_projection)")
     parser.add_argument("--checkpoints", type=Path, default=None,
                         help="folder of one checkpoint per size; a stopped run goes on from it")
+    parser.add_argument("--seeds", type=positive_int, default=None,
+                        help="run every size this many times, the square jittered by --jitter "
+                             "h with seeds 1..N, and print the spread")
+    parser.add_argument("--jitter", type=fraction, default=None,
+                        help="jitter of the square's particles as a fraction of h (default 0 "
+                             "for one run, 0.02 with --seeds)")
     args = parser.parse_args(argv)
 
     comm = MPI.COMM_WORLD
-    runs = {h: demo.simulate(comm, h, args.t_end, args.out,
-                             volume_recovery=not args.no_volume_recovery,
-                             remesh_projection=args.remesh_projection,
-                             checkpoints=args.checkpoints) for h in args.sizes}
+    jitter = args.jitter if args.jitter is not None else (0.02 if args.seeds else 0.0)
+    seeds = list(range(1, args.seeds + 1)) if args.seeds else [1 if jitter else None]
+    draws = {seed: {h: demo.simulate(comm, h, args.t_end, args.out,
+                                     volume_recovery=not args.no_volume_recovery,
+                                     remesh_projection=args.remesh_projection,
+                                     checkpoints=args.checkpoints, jitter=jitter, seed=seed)
+                    for h in args.sizes} for seed in seeds}
     if comm.rank == 0:
         print("\nfalling square, alpha = 1.4, V = fluid mesh + flying particles:")
-        for h, (sim, failure) in runs.items():
-            print(summary(h, sim, failure, demo))
-        plot(args.out / "volume.png", runs, demo)
+        for seed, runs in draws.items():
+            lead = "" if seed is None else f"seed {seed} (jitter {jitter:g} h): "
+            for h, (sim, failure) in runs.items():
+                print(lead + summary(h, sim, failure, demo))
+        if len(draws) > 1:
+            print(spread(draws, jitter, demo))
+        plot(args.out / "volume.png", draws[seeds[0]], demo)
         print(f"wrote {args.out / 'volume.png'}", flush=True)
-    return runs
+    return draws[seeds[0]] if len(seeds) == 1 else draws
+
+
+def spread(draws: dict, jitter: float, demo) -> str:
+    """Per size, the mean [smallest, largest] over the draws of the largest drift and
+    of the steps with a single-node peak."""
+    lines = [f"\nover {len(draws)} draws (jitter {jitter:g} h), mean [smallest, largest]:"]
+    sizes = next(iter(draws.values())).keys()
+    for h in sizes:
+        drifts = [100 * demo.largest_drift(runs[h][0]) for runs in draws.values()]
+        peaks = [pressure_peaks(runs[h][0])[0] for runs in draws.values()]
+        lines.append(f"h = {h:<6g} largest |volume drift| {statistics.mean(drifts):.2f} % "
+                     f"[{min(drifts):.2f}, {max(drifts):.2f}]; single-node peak steps "
+                     f"{statistics.mean(peaks):.1f} [{min(peaks)}, {max(peaks)}]")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
