@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import math
 
-__all__ = ["positive", "positive_int", "fraction"]
+__all__ = ["positive", "positive_int", "fraction", "add_draw_options", "draw_seeds"]
 
 
 def _number(text: str) -> float:
@@ -49,3 +49,21 @@ def fraction(text: str) -> float:
     if not 0 <= value < 1:
         raise argparse.ArgumentTypeError(f"must be at least 0 and below 1, got {text!r}")
     return value
+
+
+def add_draw_options(parser: argparse.ArgumentParser, runs: str, particles: str) -> None:
+    """``--seeds N`` and ``--jitter F``: N draws of a case whose ``particles`` start
+    off the lattice at random (see :func:`draw_seeds`)."""
+    parser.add_argument("--seeds", type=positive_int, default=None,
+                        help=f"run every {runs} this many times, the {particles} jittered by "
+                             "--jitter h with seeds 1..N, and print the spread")
+    parser.add_argument("--jitter", type=fraction, default=None,
+                        help=f"jitter of the {particles}'s particles as a fraction of h "
+                             "(default 0 for one run, 0.02 with --seeds)")
+
+
+def draw_seeds(args) -> tuple[float, list]:
+    """The jitter and the seeds the options of :func:`add_draw_options` ask for: seeds
+    1 to N, or one run (seed None on the exact lattice, seed 1 with a jitter)."""
+    jitter = args.jitter if args.jitter is not None else (0.02 if args.seeds else 0.0)
+    return jitter, (list(range(1, args.seeds + 1)) if args.seeds else [1 if jitter else None])

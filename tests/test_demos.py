@@ -50,6 +50,21 @@ def test_a_demo_refuses_a_bad_argument_by_its_name(path, shared_tmp, capsys):
     assert not (shared_tmp / "never").exists()
 
 
+def test_draw_options_give_one_lattice_run_one_jittered_run_or_n_draws():
+    import argparse
+
+    from pfem_dolfinx.cli import add_draw_options, draw_seeds
+
+    parser = argparse.ArgumentParser()
+    add_draw_options(parser, "size", "square")
+    assert draw_seeds(parser.parse_args([])) == (0.0, [None])
+    assert draw_seeds(parser.parse_args(["--jitter", "0.1"])) == (0.1, [1])
+    assert draw_seeds(parser.parse_args(["--seeds", "3"])) == (0.02, [1, 2, 3])
+    for bad in (["--seeds", "0"], ["--jitter", "1"], ["--jitter", "-0.1"]):
+        with pytest.raises(SystemExit):
+            parser.parse_args(bad)
+
+
 def test_dam_break_demo_runs_with_wall_refinement(shared_tmp, comm):
     demo = _load(DEMOS[[p.stem for p in DEMOS].index("dam_break")])
     sim = demo.main(["--ci", "--wall-refinement", "0.5", "--out", str(shared_tmp / "db_refined")])

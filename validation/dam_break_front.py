@@ -31,7 +31,7 @@ import numpy as np
 from mpi4py import MPI
 
 from pfem_dolfinx import io
-from pfem_dolfinx.cli import fraction, positive, positive_int
+from pfem_dolfinx.cli import add_draw_options, draw_seeds, positive
 
 DEMO = Path(__file__).resolve().parents[1] / "demos" / "dam_break.py"
 A = 0.146   # the demo's column width [m]
@@ -124,12 +124,7 @@ def main(argv=None):
     parser.add_argument("--checkpoints", type=Path, default=None,
                         help="folder of one checkpoint per resolution (a<r>.npz); a stopped "
                              "run goes on from it")
-    parser.add_argument("--seeds", type=positive_int, default=None,
-                        help="run every resolution this many times, the column jittered by "
-                             "--jitter h with seeds 1..N, and print the spread")
-    parser.add_argument("--jitter", type=fraction, default=None,
-                        help="jitter of the column's particles as a fraction of h (default "
-                             "0 for one run, 0.02 with --seeds)")
+    add_draw_options(parser, "resolution", "column")
     parser.add_argument("--reference", type=Path, default=None,
                         help="the experiment's table (default: the demo's, in ../shared/validation)")
     args = parser.parse_args(argv)
@@ -145,8 +140,7 @@ def main(argv=None):
 
     comm = MPI.COMM_WORLD
     resolutions = args.resolutions or ([38, 77] if args.fine else [38])
-    jitter = args.jitter if args.jitter is not None else (0.02 if args.seeds else 0.0)
-    seeds = list(range(1, args.seeds + 1)) if args.seeds else [1 if jitter else None]
+    jitter, seeds = draw_seeds(args)
 
     def name(r, seed):
         return f"a{r:g}" + ("" if seed is None else f"_seed{seed}")

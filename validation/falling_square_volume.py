@@ -27,7 +27,7 @@ import numpy as np
 from mpi4py import MPI
 
 from pfem_dolfinx import Kind
-from pfem_dolfinx.cli import fraction, positive, positive_int
+from pfem_dolfinx.cli import add_draw_options, draw_seeds, positive
 
 DEMO = Path(__file__).resolve().parents[1] / "demos" / "falling_square.py"
 
@@ -122,17 +122,11 @@ def main(argv=None):
                         help="correct v^n onto each new mesh before the step (FluidSettings.remesh_projection)")
     parser.add_argument("--checkpoints", type=Path, default=None,
                         help="folder of one checkpoint per size; a stopped run goes on from it")
-    parser.add_argument("--seeds", type=positive_int, default=None,
-                        help="run every size this many times, the square jittered by --jitter "
-                             "h with seeds 1..N, and print the spread")
-    parser.add_argument("--jitter", type=fraction, default=None,
-                        help="jitter of the square's particles as a fraction of h (default 0 "
-                             "for one run, 0.02 with --seeds)")
+    add_draw_options(parser, "size", "square")
     args = parser.parse_args(argv)
 
     comm = MPI.COMM_WORLD
-    jitter = args.jitter if args.jitter is not None else (0.02 if args.seeds else 0.0)
-    seeds = list(range(1, args.seeds + 1)) if args.seeds else [1 if jitter else None]
+    jitter, seeds = draw_seeds(args)
     draws = {seed: {h: demo.simulate(comm, h, args.t_end, args.out,
                                      volume_recovery=not args.no_volume_recovery,
                                      remesh_projection=args.remesh_projection,
