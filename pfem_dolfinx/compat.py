@@ -442,11 +442,9 @@ class CompiledForm:
         compiled = self._compiled
         coefficient_names, constant_names = self._names
         ffi = compiled.module.ffi
-        pointer = ffi.cast("uintptr_t", ffi.addressof(compiled.ufcx_form))
-        # 0.11 takes the pointer as an int and the entity maps as a list, 0.9 a dict.
-        entity_maps = {} if DOLFINX_VERSION < (0, 10, 0) else []
-        if DOLFINX_VERSION >= (0, 10, 0):
-            pointer = int(pointer)
+        pointer, entity_maps = ffi.cast("uintptr_t", ffi.addressof(compiled.ufcx_form)), {}
+        if DOLFINX_VERSION >= (0, 10, 0):   # 0.11: the pointer as an int, the maps a list
+            pointer, entity_maps = int(pointer), []
         form = dolfinx.fem.forms.form_cpp_creator(compiled.dtype)(
             pointer,
             [V._cpp_object for V in spaces],
