@@ -188,7 +188,7 @@ def main(argv=None):
     parser.add_argument("--jitter", type=fraction, default=0.0,
                         help="move the column's particles off the lattice at random by up to "
                              "this fraction of h (0: the exact lattice)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed of --jitter")
+    parser.add_argument("--seed", type=int, default=1, help="random seed of --jitter")
     args = parser.parse_args(argv)
     if args.ci:
         args.resolution, args.t_end = 10, 0.06

@@ -144,7 +144,8 @@ def test_front_validation_draws_jittered_runs_and_reports_their_spread(shared_tm
                              "--reference", str(reference), "--out", str(shared_tmp / "draws")])
     assert sorted(draws) == [1, 2]
     assert all(sorted(results) == [10, 20] for results in draws.values())
-    # Each draw starts from its own cloud: the columns differ, the walls do not.
+    # Each draw is the same case: as many particles (that the column itself moves is
+    # test_dam_break_cloud_jitter_moves_the_column_only).
     first, second = (draws[seed][10][0] for seed in (1, 2))
     assert first.history[0]["fluid_particles"] == second.history[0]["fluid_particles"]
     if comm.rank == 0:
