@@ -137,11 +137,16 @@ def create_mesh(comm, cells: np.ndarray, x: np.ndarray, domain: ufl.Mesh, destin
         x: ``(num_nodes, gdim)`` float64 coordinates this rank contributes.
         domain: the UFL domain from :func:`coordinate_domain`.
         destinations: optional ``f(cells) -> ranks`` choosing the rank of every cell of
-            this rank; None uses dolfinx's graph partitioner. On one rank on 0.9 neither
-            is called: every cell stays where it is.
+            this rank; None uses dolfinx's graph partitioner. On one rank neither is
+            called: every cell stays on it, and from 0.10 on the mesh is made from its
+            topology and geometry (:func:`_one_rank_mesh`).
     """
     cells = np.ascontiguousarray(cells, dtype=np.int64)
     x = np.ascontiguousarray(x, dtype=np.float64)
+    if comm.size == 1 and DOLFINX_VERSION >= (0, 10, 0):
+        mesh = _one_rank_mesh(comm, cells, x, domain)
+        if mesh is not None:
+            return mesh
     if comm.size == 1 and DOLFINX_VERSION >= (0, 9, 0):
         # No partitioner on one rank: 0.9 then skips distributing the cells, which
         # with one took half of create_mesh (0.9.0, 3k particles: 7 ms instead of
@@ -165,6 +170,65 @@ def create_mesh(comm, cells: np.ndarray, x: np.ndarray, domain: ufl.Mesh, destin
     if DOLFINX_VERSION < (0, 10, 0):
         return dolfinx.mesh.create_mesh(comm, cells, x, domain, partitioner=partitioner)
     return dolfinx.mesh.create_mesh(comm, cells, domain, x, partitioner=partitioner)
+
+
+# Whether dolfinx's topology and geometry bindings take the arguments _one_rank_mesh
+# gives them: found at the first call (0.11 has been measured; 0.10 is not in Debian).
+_MESH_PARTS: dict = {}
+
+
+def _one_rank_mesh(comm, cells: np.ndarray, x: np.ndarray, domain: ufl.Mesh):
+    """The mesh of one rank from dolfinx's topology and geometry constructors (0.10+).
+
+    On one rank ``create_mesh`` also takes every exterior vertex as a possible
+    process-boundary vertex and works out who owns it: there is nothing to find, and
+    on 0.11.0 it is a third of the call (3.2k nodes: 9.9 ms against 6.3 here, with
+    the cells in the same order). On 0.9.0 this way is no faster: its dual-graph
+    binding alone takes 2.7 ms. Returns None where the bindings differ from the ones
+    known, and the caller then uses ``create_mesh``.
+    """
+    if _MESH_PARTS.get("usable") is False:
+        return None
+    cpp_mesh = dolfinx.cpp.mesh
+    cell_type, cmap = _coordinate_map(_SIMPLEX_NAME[cells.shape[1] - 1])
+    try:
+        original = _locality_order(comm, cell_type, cells)
+        cells = cells[original]
+        flat = cells.ravel()
+        # Lists: these bindings take sequences of ints and read a numpy array entry
+        # by entry (3.8 ms against 2.8 for the topology of 7k cells).
+        topology = cpp_mesh.create_topology(comm, [cell_type], [flat.tolist()],
+                                            [original.tolist()], [[]], [], 0)   # 0 threads
+        nodes = np.unique(flat)
+        geometry = cpp_mesh.create_geometry(topology, [cmap], nodes, flat,
+                                            x[nodes].ravel(), x.shape[1])
+        mesh = cpp_mesh.Mesh_float64(comm, topology, geometry)
+    except (TypeError, AttributeError):
+        _MESH_PARTS["usable"] = False
+        return None
+    _MESH_PARTS["usable"] = True
+    return dolfinx.mesh.Mesh(mesh, domain)
+
+
+def _locality_order(comm, cell_type, cells: np.ndarray) -> np.ndarray:
+    """The order ``create_mesh`` gives the cells: Gibbs-Poole-Stockmeyer on their dual
+    graph. The dofs are numbered along the cells; in the cloud's own order the
+    pressure matrix has five times the bandwidth and its AMG takes a third longer."""
+    dual = dolfinx.cpp.mesh.build_dual_graph(comm, [cell_type], [cells.ravel()], 2)
+    # One rank: the graph's global cell indices are the local ones.
+    local = dolfinx.cpp.graph.AdjacencyList_int32(np.asarray(dual.array, dtype=np.int32),
+                                                  np.asarray(dual.offsets, dtype=np.int32))
+    position = np.asarray(dolfinx.cpp.graph.reorder_gps(local), dtype=np.int64)
+    original = np.empty_like(position)
+    original[position] = np.arange(position.size)
+    return original
+
+
+@functools.lru_cache(maxsize=None)
+def _coordinate_map(cell: str):
+    """The cell type and the C++ affine coordinate element (float64) of ``cell``."""
+    cell_type = dolfinx.mesh.to_type(cell)
+    return cell_type, dolfinx.fem.coordinate_element(cell_type, 1)._cpp_object
 
 
 # Compiled elements of dolfinx < 0.6, by UFL element: there, every FunctionSpace runs

@@ -95,6 +95,47 @@ def test_create_mesh_keeps_every_cell_and_coordinate(comm, slab):
 
 
 @pytest.mark.parametrize("gdim", [2, 3])
+def test_one_rank_mesh_is_the_mesh_of_create_mesh(monkeypatch, gdim):
+    """On one rank (0.10 and newer) the mesh is built from dolfinx's topology and
+    geometry constructors; it has create_mesh's cells in create_mesh's order, so the
+    same dof numbering and matrix bandwidth. Each rank checks it on its own."""
+    comm = MPI.COMM_SELF
+    lower, upper = [0.0] * gdim, [1.0] * gdim
+    cloud = geometry.box(lower, upper, 0.1 if gdim == 2 else 0.25, jitter=0.2, seed=5)
+    cells = rank0_shape(comm, cloud).cells
+    made = {}
+    for path in ("parts", "create_mesh"):
+        if path == "create_mesh":
+            monkeypatch.setitem(compat._MESH_PARTS, "usable", False)
+        mesh = compat.create_mesh(comm, cells, cloud.x, compat.coordinate_domain(gdim))
+        if path == "parts" and compat.DOLFINX_VERSION >= (0, 10, 0):
+            assert compat._MESH_PARTS["usable"] is True
+        inputs = np.asarray(mesh.geometry.input_global_indices, dtype=np.int64)
+        assert np.array_equal(mesh.geometry.x[:, :gdim], cloud.x[inputs])
+        dofs = compat.dofmap_list(compat.functionspace(mesh, 1))
+        # Cells as input nodes, in the mesh's order; the largest dof spread in a cell.
+        made[path] = inputs[compat.geometry_dofmap(mesh)], np.ptp(dofs, axis=1).max()
+    assert np.array_equal(made["parts"][0], made["create_mesh"][0])
+    assert made["parts"][1] <= 1.5 * made["create_mesh"][1]
+
+
+@pytest.mark.skipif(compat.DOLFINX_VERSION < (0, 10, 0), reason="made from parts on 0.10+")
+def test_one_rank_mesh_falls_back_to_create_mesh_where_the_bindings_differ(monkeypatch):
+    def other_binding(*args):
+        raise TypeError("create_topology(): incompatible function arguments")
+
+    monkeypatch.setattr(dolfinx.cpp.mesh, "create_topology", other_binding)
+    monkeypatch.delitem(compat._MESH_PARTS, "usable", raising=False)
+    cloud = geometry.box([0, 0], [1, 1], 0.1, jitter=0.2, seed=5)
+    cells = rank0_shape(MPI.COMM_SELF, cloud).cells
+    mesh = compat.create_mesh(MPI.COMM_SELF, cells, cloud.x, compat.coordinate_domain(2))
+    assert compat._MESH_PARTS["usable"] is False
+    inputs = np.asarray(mesh.geometry.input_global_indices, dtype=np.int64)
+    made = np.sort(inputs[compat.geometry_dofmap(mesh)], axis=1)
+    assert {tuple(c) for c in made} == {tuple(c) for c in np.sort(cells, axis=1)}
+
+
+@pytest.mark.parametrize("gdim", [2, 3])
 def test_abstract_spaces_with_further_vector_sizes(gdim):
     domain, scalar, vector, pair = compat.abstract_spaces(gdim, 2 * gdim)
     assert ufl.TestFunction(scalar).ufl_shape == ()
