@@ -29,7 +29,7 @@
 # spacing cannot hold: a/77's front is 2 % ahead. `--wall-refinement 0.5` halves the
 # fluid spacing within 3 wall spacings of the walls (graded back over 3 more), and a/38
 # then runs within 0.6 % of a/77 on average, at about five times the cost (the
-# README's "Wall refinement").
+# "Wall refinement" in docs/measured.md).
 #
 # Run it: `mpirun -n 2 python3 demos/dam_break.py` (about a/38, 3k fluid particles).
 # It writes to `output/dam_break/`: `dam_break.pvd` for ParaView (mesh and particles,

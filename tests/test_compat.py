@@ -97,8 +97,10 @@ def test_create_mesh_keeps_every_cell_and_coordinate(comm, slab):
 @pytest.mark.parametrize("gdim", [2, 3])
 def test_one_rank_mesh_is_the_mesh_of_create_mesh(monkeypatch, gdim):
     """On one rank (0.10 and newer) the mesh is built from dolfinx's topology and
-    geometry constructors; it has create_mesh's cells in create_mesh's order, so the
-    same dof numbering and matrix bandwidth. Each rank checks it on its own."""
+    geometry constructors. It must be create_mesh's mesh: the same cells in the same
+    order, and the same node of the cloud at every dof, so the same matrices (in the
+    cloud's own order the pressure matrix had five times the bandwidth). Each rank
+    checks it on its own."""
     comm = MPI.COMM_SELF
     lower, upper = [0.0] * gdim, [1.0] * gdim
     cloud = geometry.box(lower, upper, 0.1 if gdim == 2 else 0.25, jitter=0.2, seed=5)
@@ -113,10 +115,11 @@ def test_one_rank_mesh_is_the_mesh_of_create_mesh(monkeypatch, gdim):
         inputs = np.asarray(mesh.geometry.input_global_indices, dtype=np.int64)
         assert np.array_equal(mesh.geometry.x[:, :gdim], cloud.x[inputs])
         dofs = compat.dofmap_list(compat.functionspace(mesh, 1))
-        # Cells as input nodes, in the mesh's order; the largest dof spread in a cell.
-        made[path] = inputs[compat.geometry_dofmap(mesh)], np.ptp(dofs, axis=1).max()
-    assert np.array_equal(made["parts"][0], made["create_mesh"][0])
-    assert made["parts"][1] <= 1.5 * made["create_mesh"][1]
+        node_of_dof = np.empty(dofs.max() + 1, dtype=np.int64)
+        node_of_dof[dofs.ravel()] = inputs[compat.geometry_dofmap(mesh)].ravel()
+        made[path] = inputs[compat.geometry_dofmap(mesh)], node_of_dof
+    for parts, made_by_create_mesh in zip(made["parts"], made["create_mesh"]):
+        assert np.array_equal(parts, made_by_create_mesh)
 
 
 @pytest.mark.skipif(compat.DOLFINX_VERSION < (0, 10, 0), reason="made from parts on 0.10+")
