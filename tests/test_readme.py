@@ -1,0 +1,59 @@
+"""The README's Python examples run as they are written, on 1 and 2 ranks.
+
+A user copies them first, so they are tested like the demos: each example is run in
+order in one namespace (the later ones use the earlier ones' ``comm``, ``cloud`` and
+``h``), with the runs shortened to their first steps and nothing else changed.
+"""
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from pfem_dolfinx import Kind
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _examples() -> list[str]:
+    return re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+
+
+def _shortened(example: str, old: str, new: str) -> str:
+    assert old in example, f"the README example no longer has {old!r}"
+    return example.replace(old, new)
+
+
+def test_the_readme_examples_run_as_written(shared_tmp, monkeypatch):
+    examples = _examples()
+    assert len(examples) == 3, "a README example was added or removed: test it here"
+    monkeypatch.chdir(shared_tmp)   # the examples write output/ and run.npz where they run
+    namespace: dict = {}
+
+    # 1. The cloud, its alpha shape and the dolfinx mesh with the particle <-> dof maps.
+    exec(compile(examples[0], f"{README}, example 1", "exec"), namespace)
+    fem, cloud, p = namespace["fem"], namespace["cloud"], namespace["p"]
+    fem.to_function(cloud.x[:, 0].copy(), p)    # the maps it shows, both ways
+    back = np.zeros(cloud.n)
+    fem.from_function(p, back)
+    assert np.array_equal(back[fem.particles], cloud.x[fem.particles, 0])
+
+    # 2. A run with an extractor, output and checkpoints: 0.4 s shortened to 0.01 s.
+    run = _shortened(examples[1], "sim.run(0.4,", "sim.run(0.01,")
+    exec(compile(run, f"{README}, example 2", "exec"), namespace)
+    history = namespace["sim"].history
+    assert len(history) >= 2 and history[-1]["t"] > 0.0099
+    # The extractor sees the water's front, not the far wall (at x = 0.58 m).
+    assert 0.146 <= history[-1]["front"] < 0.16
+    comm = namespace["comm"]
+    if comm.rank == 0:
+        assert (shared_tmp / "run.npz").exists()
+        assert any((shared_tmp / "output" / "run").glob("*.csv"))
+    comm.barrier()
+
+    # 3. Two fluids, one step.
+    exec(compile(examples[2] + "\nsim.run(0.002)\n", f"{README}, example 3", "exec"),
+         namespace)
+    two_fluids = namespace["sim"]
+    assert len(two_fluids.history) >= 1
+    assert set(np.unique(two_fluids.cloud.material[two_fluids.cloud.kind == Kind.FLUID])) == {0, 1}
