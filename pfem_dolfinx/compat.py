@@ -190,8 +190,8 @@ def _one_rank_mesh(comm, cells: np.ndarray, x: np.ndarray, domain: ufl.Mesh):
     if _MESH_PARTS.get("usable") is False:
         return None
     cpp_mesh = dolfinx.cpp.mesh
-    cell_type, cmap = _coordinate_map(_SIMPLEX_NAME[cells.shape[1] - 1])
     try:
+        cell_type, cmap = _coordinate_map(_SIMPLEX_NAME[cells.shape[1] - 1])
         original = _locality_order(comm, cell_type, cells)
         cells = cells[original]
         flat = cells.ravel()
