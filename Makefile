@@ -2,7 +2,11 @@
 # the set-up is idempotent and takes about a second once done.
 VENV ?= .venv
 PY := $(VENV)/bin/python
-MPIRUN := mpirun --allow-run-as-root --oversubscribe
+# Open MPI refuses to start as root without --allow-run-as-root and, on 2 cores, more
+# than 2 ranks without --oversubscribe; MPICH's mpirun knows neither flag. Set MPIRUN
+# to use another launcher (the benchmarks read the same variable).
+OPEN_MPI := $(shell mpirun --version 2>/dev/null | grep -q "Open MPI" && echo yes)
+MPIRUN ?= mpirun $(if $(OPEN_MPI),--allow-run-as-root --oversubscribe)
 export OMP_NUM_THREADS ?= 1
 
 .PHONY: setup demo test test-serial test-parallel bench clean

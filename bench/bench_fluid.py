@@ -241,7 +241,7 @@ def _run_case(case: str, ranks: int, warmup: int, steps: int, timeout: float,
         if t_end is not None:
             cmd += ["--t-end", str(t_end)]
         if ranks > 1:
-            cmd = ["mpirun", "--allow-run-as-root", "--oversubscribe", "-n", str(ranks)] + cmd
+            cmd = cli.mpirun_prefix(ranks) + cmd
         print(f"running: {' '.join(cmd)}", flush=True)
         start = time.perf_counter()
         try:

@@ -137,7 +137,7 @@ def main() -> None:
             cmd = [sys.executable, __file__, "--worker", str(part), "--repeat", str(args.repeat)]
             cmd += ["--quick"] if args.quick else []
             if ranks > 1:
-                cmd = ["mpirun", "--allow-run-as-root", "--oversubscribe", "-n", str(ranks)] + cmd
+                cmd = cli.mpirun_prefix(ranks) + cmd
             print(f"running: {' '.join(cmd)}", flush=True)
             subprocess.run(cmd, check=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
             data = json.loads(part.read_text())

@@ -1,4 +1,4 @@
-"""Argument types of the demo, validation and benchmark scripts.
+"""Argument types of the demo, validation and benchmark scripts, and their MPI launcher.
 
 ``argparse`` turns a ``ValueError`` of a type function into a usage error that names
 the option, so ``--resolution 0`` stops before any work with
@@ -10,8 +10,12 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import shlex
+import subprocess
 
-__all__ = ["positive", "positive_int", "fraction", "add_draw_options", "draw_seeds"]
+__all__ = ["positive", "positive_int", "fraction", "add_draw_options", "draw_seeds",
+           "mpirun_prefix"]
 
 
 def _number(text: str) -> float:
@@ -67,3 +71,27 @@ def draw_seeds(args) -> tuple[float, list]:
     1 to N, or one run (seed None on the exact lattice, seed 1 with a jitter)."""
     jitter = args.jitter if args.jitter is not None else (0.02 if args.seeds else 0.0)
     return jitter, (list(range(1, args.seeds + 1)) if args.seeds else [1 if jitter else None])
+
+
+def mpirun_prefix(ranks: int, version_text: str | None = None) -> list[str]:
+    """The command that starts ``ranks`` MPI processes, as the Makefile's ``MPIRUN``.
+
+    ``$MPIRUN`` if it is set (split as a shell would). Otherwise ``mpirun``, with
+    ``--allow-run-as-root --oversubscribe`` where it is Open MPI's: as root Open MPI
+    refuses to start without the first, and on 2 cores it needs the second for more
+    than 2 ranks. MPICH's ``mpirun`` knows neither and would stop on them.
+
+    Args:
+        ranks: the number of processes.
+        version_text: what ``mpirun --version`` prints (asked for when None).
+    """
+    if os.environ.get("MPIRUN"):
+        return shlex.split(os.environ["MPIRUN"]) + ["-n", str(ranks)]
+    if version_text is None:
+        try:
+            version_text = subprocess.run(["mpirun", "--version"], capture_output=True,
+                                          text=True, timeout=30).stdout
+        except (OSError, subprocess.TimeoutExpired):
+            version_text = ""
+    flags = ["--allow-run-as-root", "--oversubscribe"] if "Open MPI" in version_text else []
+    return ["mpirun", *flags, "-n", str(ranks)]

@@ -37,3 +37,19 @@ def test_a_failed_repeat_is_the_row_reported():
     bench = _load()
     failed = {"case": "2d-3k", "gdim": 2, "resolution": 38, "ranks": 1, "error": "timed out"}
     assert bench.median_of_repeats([_row(50.0), failed]) is failed
+
+
+def test_the_launcher_gives_open_mpi_its_flags_and_mpich_none(monkeypatch):
+    from pfem_dolfinx import cli
+
+    monkeypatch.delenv("MPIRUN", raising=False)
+    open_mpi = "mpirun (Open MPI) 4.1.4\n\nReport bugs to http://www.open-mpi.org/community/help/"
+    mpich = "HYDRA build details:\n    Version:                                 4.1"
+    assert cli.mpirun_prefix(2, open_mpi) == ["mpirun", "--allow-run-as-root",
+                                              "--oversubscribe", "-n", "2"]
+    assert cli.mpirun_prefix(3, mpich) == ["mpirun", "-n", "3"]
+    # What this machine's mpirun is, asked: the flags only with Open MPI.
+    asked = cli.mpirun_prefix(2)
+    assert asked[0] == "mpirun" and asked[-2:] == ["-n", "2"]
+    monkeypatch.setenv("MPIRUN", "mpiexec --bind-to none")
+    assert cli.mpirun_prefix(2, open_mpi) == ["mpiexec", "--bind-to", "none", "-n", "2"]
