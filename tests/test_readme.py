@@ -30,17 +30,9 @@ def test_the_readme_examples_run_as_written(shared_tmp, monkeypatch):
     monkeypatch.chdir(shared_tmp)   # the examples write output/ and run.npz where they run
     namespace: dict = {}
 
-    # 1. The cloud, its alpha shape and the dolfinx mesh with the particle <-> dof maps.
-    exec(compile(examples[0], f"{README}, example 1", "exec"), namespace)
-    fem, cloud, p = namespace["fem"], namespace["cloud"], namespace["p"]
-    fem.to_function(cloud.x[:, 0].copy(), p)    # the maps it shows, both ways
-    back = np.zeros(cloud.n)
-    fem.from_function(p, back)
-    assert np.array_equal(back[fem.particles], cloud.x[fem.particles, 0])
-
-    # 2. A run with an extractor, output and checkpoints: 0.4 s shortened to 0.01 s.
-    run = _shortened(examples[1], "sim.run(0.4,", "sim.run(0.01,")
-    exec(compile(run, f"{README}, example 2", "exec"), namespace)
+    # 1. A run with an extractor, output and checkpoints: 0.4 s shortened to 0.01 s.
+    run = _shortened(examples[0], "sim.run(0.4,", "sim.run(0.01,")
+    exec(compile(run, f"{README}, example 1", "exec"), namespace)
     history = namespace["sim"].history
     assert len(history) >= 2 and history[-1]["t"] > 0.0099
     # The extractor sees the water's front, not the far wall (at x = 0.58 m).
@@ -50,6 +42,14 @@ def test_the_readme_examples_run_as_written(shared_tmp, monkeypatch):
         assert (shared_tmp / "run.npz").exists()
         assert any((shared_tmp / "output" / "run").glob("*.csv"))
     comm.barrier()
+
+    # 2. The alpha shape, the dolfinx mesh and the particle <-> dof maps of the cloud.
+    exec(compile(examples[1], f"{README}, example 2", "exec"), namespace)
+    fem, cloud, p = namespace["fem"], namespace["cloud"], namespace["p"]
+    fem.to_function(cloud.x[:, 0].copy(), p)    # the maps it shows, both ways
+    back = np.zeros(cloud.n)
+    fem.from_function(p, back)
+    assert np.array_equal(back[fem.particles], cloud.x[fem.particles, 0])
 
     # 3. Two fluids, one step.
     exec(compile(examples[2] + "\nsim.run(0.002)\n", f"{README}, example 3", "exec"),
