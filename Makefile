@@ -4,8 +4,9 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 # Open MPI refuses to start as root without --allow-run-as-root and, on 2 cores, more
 # than 2 ranks without --oversubscribe; MPICH's mpirun knows neither flag. Set MPIRUN
-# to use another launcher (the benchmarks read the same variable).
-OPEN_MPI := $(shell mpirun --version 2>/dev/null | grep -q "Open MPI" && echo yes)
+# to use another launcher (the benchmarks read the same variable). Asked when a recipe
+# runs, not when make reads this file: on a new machine the set-up installs mpirun.
+OPEN_MPI = $(shell mpirun --version 2>/dev/null | grep -q "Open MPI" && echo yes)
 MPIRUN ?= mpirun $(if $(OPEN_MPI),--allow-run-as-root --oversubscribe)
 export OMP_NUM_THREADS ?= 1
 
