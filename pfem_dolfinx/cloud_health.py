@@ -31,18 +31,14 @@ from .particles import Kind, ParticleCloud
 from .volume import signed_measure
 from .walls import behind_wall
 
-__all__ = ["escaped_particles", "cloud_checks", "new_particles", "wall_refined_spacing",
+__all__ = ["cloud_checks", "new_particles", "wall_refined_spacing",
            "removals", "insertions"]
 
 
-def escaped_particles(cloud: ParticleCloud) -> np.ndarray:
-    """Fluid particles inside or behind a wall, or below every wall (:func:`walls.behind_wall`)."""
-    return behind_wall(cloud)
-
-
 def cloud_checks(cloud: ParticleCloud, settings: RemeshSettings):
-    """What the cloud alone decides: the escaped particles and the particles to remove."""
-    escaped = escaped_particles(cloud)
+    """What the cloud alone decides: the escaped particles (inside or behind a wall, or
+    below every wall: :func:`~pfem_dolfinx.walls.behind_wall`) and the particles to remove."""
+    escaped = behind_wall(cloud)
     return escaped, removals(cloud, settings, escaped)
 
 

@@ -57,7 +57,7 @@ from .fluid import INVERTED, FluidSettings, FractionalStep, StepResult
 from .mesher import RemeshSettings, alpha_shape
 from .particles import Kind, ParticleCloud
 from .volume import facet_normals, recover_volume, signed_measure, time_to_inversion
-from .walls import beside_every_wall, slip_normals
+from .walls import behind_wall, beside_every_wall, slip_normals
 
 __all__ = ["TimeSettings", "Simulation", "StepInfo"]
 
@@ -862,7 +862,7 @@ def _check_nothing_behind_walls(cloud: ParticleCloud) -> None:
     wall's gap); in the cloud a run starts from they are a set-up mistake, and removing
     them would silently take water the user asked for.
     """
-    _refuse_fluid(cloud, cloud_health.escaped_particles(cloud),
+    _refuse_fluid(cloud, behind_wall(cloud),
                   "inside or behind a wall or below every wall (on the side its normals do "
                   "not point to)", "move them to the fluid side of the walls or leave them out")
 

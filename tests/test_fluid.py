@@ -805,7 +805,7 @@ def test_time_step_after_a_cut_grows_back_and_survives_a_restart(comm, shared_tm
 
 
 @pytest.mark.parametrize("module, where", [("simulation", "alpha_shape"),
-                                           ("cloud_health", "escaped_particles"),
+                                           ("cloud_health", "behind_wall"),
                                            ("simulation", "_nearest_distance")])
 def test_an_error_on_one_rank_is_raised_on_every_rank(comm, monkeypatch, module, where):
     # Rank 0 alone triangulates and decides, the helper rank (1) finds the nearest

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from pfem_dolfinx import Kind, ParticleCloud, geometry
-from pfem_dolfinx.cloud_health import escaped_particles
+from pfem_dolfinx import RemeshSettings
+from pfem_dolfinx.cloud_health import cloud_checks
 from pfem_dolfinx.walls import behind_wall, beside_every_wall, slip_normals
 
 H = 0.1
@@ -97,8 +98,9 @@ def test_no_walls_no_escape_and_simulation_uses_the_check():
     assert not behind_wall(drops).any()
     cloud = ParticleCloud.concatenate([ParticleCloud([[-0.05, 0.4]], H),
                                        geometry.tank([1.0, 0.8], H, layers=2)])
-    assert escaped_particles(cloud).tolist() == behind_wall(cloud).tolist()
-    assert escaped_particles(cloud)[0]
+    escaped = cloud_checks(cloud, RemeshSettings())[0]
+    assert escaped.tolist() == behind_wall(cloud).tolist()
+    assert escaped[0]
 
 
 @pytest.mark.parametrize("kwargs", [dict(tolerance=-1.0), dict(reach=0.0)])
