@@ -57,3 +57,28 @@ def test_the_readme_examples_run_as_written(shared_tmp, monkeypatch):
     two_fluids = namespace["sim"]
     assert len(two_fluids.history) >= 1
     assert set(np.unique(two_fluids.cloud.material[two_fluids.cloud.kind == Kind.FLUID])) == {0, 1}
+
+
+def _anchor(heading: str) -> str:
+    """GitHub's anchor for a heading: lower case, punctuation dropped, spaces to '-'."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+def test_every_link_between_the_documents_finds_its_file_and_heading():
+    root = README.parent
+    documents = [README, root / "docs" / "measured.md", root / "validation" / "README.md"]
+    broken = []
+    for document in documents:
+        text = re.sub(r"```.*?```", "", document.read_text(), flags=re.S)
+        for target in re.findall(r"\]\(([^)\s]+)\)", text):
+            if re.match(r"[a-z]+://", target):
+                continue
+            path, _, anchor = target.partition("#")
+            linked = (document.parent / path).resolve() if path else document
+            if not linked.exists():
+                broken.append(f"{document.name}: {target} (no such file)")
+            elif anchor and linked.suffix == ".md":
+                headings = re.findall(r"^#+ (.*)$", linked.read_text(), flags=re.M)
+                if anchor not in {_anchor(h) for h in headings}:
+                    broken.append(f"{document.name}: {target} (no such heading)")
+    assert not broken, "\n".join(broken)
