@@ -12,7 +12,7 @@ The pieces, in the order of one PFEM step:
 * :mod:`pfem_dolfinx.simulation` -- the time loop, diagnostics, checkpoints;
 * :mod:`pfem_dolfinx.cloud_health` -- merging, removal at walls, insertion (end of a step);
 * :mod:`pfem_dolfinx.io` -- ParaView files and PNG pictures;
-* :mod:`pfem_dolfinx.interrupt` -- Ctrl-C and SIGTERM stop a run at the end of a step;
+* :mod:`pfem_dolfinx.interrupt` -- Ctrl-C, SIGTERM and SIGUSR1 stop a run at the end of a step;
 * :mod:`pfem_dolfinx.compat` -- every dolfinx version difference.
 """
 

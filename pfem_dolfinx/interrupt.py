@@ -1,16 +1,20 @@
-"""Stopping a run at the end of a step: Ctrl-C and SIGTERM, on every rank alike.
+"""Stopping a run at the end of a step: Ctrl-C, SIGTERM and SIGUSR1, on every rank alike.
 
 A step that is stopped half-way leaves the cloud half-updated, and under MPI a rank
 that leaves a step while the others are in a collective call makes them wait for
 ever. So while :meth:`Simulation.run <pfem_dolfinx.simulation.Simulation.run>` runs,
-the first SIGINT or SIGTERM is only noted; at the end of each step the ranks agree on
-whether any of them got one (one small all-reduce), and if so they stop together, the
-run writes its checkpoint and then raises ``KeyboardInterrupt`` (SIGINT) or
-``SystemExit`` (SIGTERM). A second signal stops at once, as without this.
+the first SIGINT, SIGTERM or SIGUSR1 is only noted; at the end of each step the ranks
+agree on whether any of them got one (one small all-reduce), and if so they stop
+together, the run writes its checkpoint and then raises ``KeyboardInterrupt`` (SIGINT)
+or ``SystemExit`` (the others). A second signal stops at once, as without this.
 
-Under ``mpirun``, Ctrl-C reaches the ranks as SIGTERM and Open MPI kills them about a
-second later (its ``odls_base_sigkill_timeout``): a step shorter than that ends with
-its checkpoint; a longer one leaves the last periodic checkpoint.
+Under ``mpirun``, Ctrl-C reaches the ranks as SIGTERM and mpirun kills them soon after
+(Open MPI 4.1: SIGTERM after its ``odls_base_sigkill_timeout`` of 1 s and SIGKILL 1 s
+later; Open MPI 5.0: SIGTERM at once and SIGKILL 0.5 s later, both measured): a step
+shorter than that ends with its checkpoint, a longer one leaves the last periodic
+checkpoint. SIGUSR1 is why the third signal is caught: mpirun forwards it to every
+rank and kills nothing (Open MPI 4.1 and 5.0 alike), so ``kill -USR1 <mpirun's pid>``
+stops a run at the end of its step however long the step is.
 """
 
 from __future__ import annotations
@@ -25,19 +29,19 @@ __all__ = ["StopAtStepEnd", "raise_for"]
 
 
 class StopAtStepEnd:
-    """A context in which SIGINT and SIGTERM ask for a stop at the next step's end.
+    """A context in which SIGINT, SIGTERM and SIGUSR1 ask for a stop at the next step's end.
 
     Args:
         comm: the communicator whose ranks stop together.
         signals: the signals to catch.
 
     Outside the main thread (where Python cannot install handlers) nothing is caught,
-    and a signal the process ignores stays ignored.
+    and a signal the process ignores, or handles in C, is left as it is.
     """
 
     __slots__ = ("comm", "signals", "_previous", "_received")
 
-    def __init__(self, comm, signals=(signal.SIGINT, signal.SIGTERM)):
+    def __init__(self, comm, signals=(signal.SIGINT, signal.SIGTERM, signal.SIGUSR1)):
         self.comm = comm
         self.signals = tuple(signals)
         self._previous: dict = {}
@@ -47,8 +51,9 @@ class StopAtStepEnd:
         if threading.current_thread() is threading.main_thread():
             for signum in self.signals:
                 # An ignored signal stays ignored (a run started with nohup, or in the
-                # background of a script, is not to be stopped by it).
-                if signal.getsignal(signum) != signal.SIG_IGN:
+                # background of a script, is not to be stopped by it); one handled from
+                # C (None here) is left alone, as Python could not put it back.
+                if signal.getsignal(signum) not in (signal.SIG_IGN, None):
                     self._previous[signum] = signal.signal(signum, self._note)
         return self
 

@@ -1,4 +1,4 @@
-"""A run stopped with Ctrl-C or SIGTERM, and continued from its checkpoint: the state
+"""A run stopped with Ctrl-C, SIGTERM or SIGUSR1, and continued from its checkpoint: the state
 and every output file are those of a run that was never stopped."""
 
 import csv
@@ -31,9 +31,10 @@ def _simulation(comm, extractors=()):
 def handlers():
     """Python's own handlers for the test (a CI shell may start it with SIGINT
     ignored), and the caller's back after it."""
-    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1)}
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGUSR1, signal.SIG_DFL)
     yield
     for signum, handler in before.items():
         signal.signal(signum, handler)
@@ -50,7 +51,8 @@ def _signal_at(step: int, signum, times: int = 1, ranks=(0,)):
 
 
 @pytest.mark.parametrize("signum, raised", [(signal.SIGINT, KeyboardInterrupt),
-                                            (signal.SIGTERM, SystemExit)])
+                                            (signal.SIGTERM, SystemExit),
+                                            (signal.SIGUSR1, SystemExit)])
 def test_a_signal_stops_every_rank_at_the_end_of_the_step_with_a_checkpoint(
         comm, shared_tmp, handlers, signum, raised):
     # Only rank 0 gets the signal: the ranks agree at the step's end and stop together.
@@ -72,6 +74,7 @@ def test_a_signal_stops_every_rank_at_the_end_of_the_step_with_a_checkpoint(
     # The handlers are the caller's again.
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+    assert signal.getsignal(signal.SIGUSR1) == signal.SIG_DFL
     # And the run continues from the checkpoint as if it had not stopped.
     whole = _simulation(comm)
     whole.run(np.inf, max_steps=6, progress_every=0)
