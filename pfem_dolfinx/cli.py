@@ -9,6 +9,7 @@ zero deep in the set-up.
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import os
 import shlex
@@ -88,10 +89,17 @@ def mpirun_prefix(ranks: int, version_text: str | None = None) -> list[str]:
     if os.environ.get("MPIRUN"):
         return shlex.split(os.environ["MPIRUN"]) + ["-n", str(ranks)]
     if version_text is None:
-        try:
-            version_text = subprocess.run(["mpirun", "--version"], capture_output=True,
-                                          text=True, timeout=30).stdout
-        except (OSError, subprocess.TimeoutExpired):
-            version_text = ""
+        version_text = _mpirun_version()
     flags = ["--allow-run-as-root", "--oversubscribe"] if "Open MPI" in version_text else []
     return ["mpirun", *flags, "-n", str(ranks)]
+
+
+@functools.lru_cache(maxsize=1)
+def _mpirun_version() -> str:
+    """What ``mpirun --version`` prints ("" without one), asked once: a benchmark
+    starts mpirun for every case and rank count."""
+    try:
+        return subprocess.run(["mpirun", "--version"], capture_output=True, text=True,
+                              timeout=30).stdout
+    except (OSError, subprocess.TimeoutExpired):
+        return ""

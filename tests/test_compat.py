@@ -100,7 +100,8 @@ def test_one_rank_mesh_is_the_mesh_of_create_mesh(monkeypatch, gdim):
     geometry constructors. It must be create_mesh's mesh: the same cells in the same
     order, and the same node of the cloud at every dof, so the same matrices (in the
     cloud's own order the pressure matrix had five times the bandwidth). Each rank
-    checks it on its own."""
+    checks it on its own. Below 0.10 both are create_mesh's mesh, and what is checked
+    is its maps: the coordinates and the node at every dof are the cloud's."""
     comm = MPI.COMM_SELF
     lower, upper = [0.0] * gdim, [1.0] * gdim
     cloud = geometry.box(lower, upper, 0.1 if gdim == 2 else 0.25, jitter=0.2, seed=5)
