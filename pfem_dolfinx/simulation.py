@@ -370,6 +370,12 @@ class Simulation:
         dt_inversion = (self.time_settings.inversion_margin * inversion
                         if np.isfinite(inversion) else math.inf)
         dt = min(dt, max(dt_inversion, dt / 16))
+        # The last two steps to t_end share what is left, so that the run does not end
+        # on a sliver of a step: with dt small, p takes up within it whatever the new
+        # mesh left of divergence, rho |dv| h / dt (the falling square's last step, dt
+        # 5.7e-5 s: 147 kPa, 1.6 times its neighbours').
+        if dt < t_end - self.t < 2 * dt:
+            dt = 0.5 * (t_end - self.t)
 
         fixed = self.cloud.kind != Kind.FLUID
         surface = np.zeros(self.cloud.n, dtype=bool)

@@ -944,3 +944,16 @@ def test_the_iterations_vector_products_are_those_of_the_matrices(comm):
         L.destroy()
         step.destroy()
 
+
+
+def test_a_run_to_t_end_does_not_end_on_a_sliver_of_a_step(comm):
+    # Water at rest takes dt_max every step. 10.1 of them to t_end: not ten and a
+    # tenth (whose p would take up the remesh's divergence over dt / 10), but nine and
+    # two of 0.55 dt_max.
+    dt = 4e-3
+    sim = _simulation(comm, _tank(0.04), dt=dt)
+    sim.run(10.1 * dt, progress_every=0)
+    dts = [r["dt"] for r in sim.history]
+    assert sim.t == pytest.approx(10.1 * dt, abs=1e-15)
+    assert dts[:9] == pytest.approx([dt] * 9, rel=1e-12)
+    assert dts[9:] == pytest.approx([0.55 * dt] * 2, rel=1e-9)
