@@ -298,6 +298,10 @@ class Simulation:
         (:mod:`pfem_dolfinx.interrupt`).
         """
         _check_run_arguments(t_end, max_steps, progress_every, checkpoint_every, checkpoint_path)
+        if progress_every and checkpoint_path is not None and self.comm.size > 1 and self.comm.rank == 0:
+            # mpirun gives its ranks 0.5-2 s after Ctrl-C (see interrupt.py); say what waits.
+            log(f"to stop at the end of a step with {checkpoint_path} written: Ctrl-C, or for "
+                f"steps over 0.5 s kill -USR1 <pid of mpirun>", flush=True)
         steps, stopped, written = 0, 0, False
         with StopAtStepEnd(self.comm) as stop:
             while self.t < t_end - 1e-12 and (max_steps is None or steps < max_steps):

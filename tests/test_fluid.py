@@ -282,6 +282,10 @@ def test_a_run_that_asks_for_checkpoints_ends_with_one(comm, shared_tmp):
             log=lambda line, flush=False: lines.append(line))
     if comm.rank == 0:
         assert lines[-1].endswith(f"checkpoint written to {path}") and "step     5" in lines[-1]
+        # Under mpirun, the first line says how to stop a run whose steps outlast
+        # mpirun's grace after Ctrl-C.
+        hint = [line for line in lines if "kill -USR1" in line]
+        assert hint == ([lines[0]] if comm.size > 1 else [])
 
 
 def test_a_cloud_that_differs_between_ranks_is_a_clear_error(comm):
