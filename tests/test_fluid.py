@@ -949,7 +949,6 @@ def test_the_iterations_vector_products_are_those_of_the_matrices(comm):
         step.destroy()
 
 
-
 def test_a_run_to_t_end_does_not_end_on_a_sliver_of_a_step(comm):
     # Water at rest takes dt_max every step. 10.1 of them to t_end: not ten and a
     # tenth (whose p would take up the remesh's divergence over dt / 10), but nine and

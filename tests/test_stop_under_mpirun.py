@@ -28,8 +28,9 @@ SCRIPT = textwrap.dedent("""
     h = 0.04
     cloud = ParticleCloud.concatenate([geometry.box([h, h], [0.16, 0.24], h),
                                        geometry.tank([0.5 + h, 0.4], h, layers=2)])
-    # Each step 1.5 s longer: past the 0.5-1 s mpirun leaves its ranks after Ctrl-C.
-    slow = lambda sim: time.sleep(1.5) or {}
+    # Each step 2.5 s longer: past the 0.5 s (Open MPI 5.0) to 2 s (4.1) mpirun leaves
+    # its ranks after Ctrl-C, so only a stop that kills nothing keeps the step.
+    slow = lambda sim: time.sleep(2.5) or {}
     sim = Simulation(MPI.COMM_WORLD, cloud, FluidSettings(), RemeshSettings(),
                      TimeSettings(dt_max=4e-3), extractors=[slow])
     sim.run(1.0, progress_every=1, checkpoint_path=sys.argv[1])
@@ -52,7 +53,7 @@ def test_sigusr1_to_mpirun_stops_every_rank_at_a_step_end_with_a_checkpoint(comm
         for line in run.stdout:          # wait for a step to end, then ask for the stop
             lines.append(line)
             if line.startswith("step     1 "):
-                time.sleep(0.3)          # inside step 2, which takes 1.5 s more
+                time.sleep(0.3)          # inside step 2, which takes 2.5 s more
                 run.send_signal(signal.SIGUSR1)
                 break
         lines += run.stdout.readlines()
