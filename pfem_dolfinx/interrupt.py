@@ -10,11 +10,14 @@ or ``SystemExit`` (the others). A second signal stops at once, as without this.
 
 Under ``mpirun``, Ctrl-C reaches the ranks as SIGTERM and mpirun kills them soon after
 (Open MPI 4.1: SIGTERM after its ``odls_base_sigkill_timeout`` of 1 s and SIGKILL 1 s
-later; Open MPI 5.0: SIGTERM at once and SIGKILL 0.5 s later, both measured): a step
-shorter than that ends with its checkpoint, a longer one leaves the last periodic
-checkpoint. SIGUSR1 is why the third signal is caught: mpirun forwards it to every
-rank and kills nothing (Open MPI 4.1 and 5.0 alike), so ``kill -USR1 <mpirun's pid>``
-stops a run at the end of its step however long the step is.
+later; Open MPI 5.0: SIGTERM at once and SIGKILL 0.5 s later, both measured), and a
+batch system's SIGTERM is followed by SIGKILL too. So the first signal also calls
+``on_signal`` at once, in the handler: the run gives one that writes the checkpoint of
+the last whole step, which a step longer than the grace time would otherwise lose. A
+step that ends in time then writes its own. SIGUSR1 is why the third signal is caught:
+mpirun forwards it to every rank and kills nothing (Open MPI 4.1 and 5.0 alike), so
+``kill -USR1 <mpirun's pid>`` stops a run at the end of its step however long the
+step is.
 """
 
 from __future__ import annotations
@@ -34,16 +37,21 @@ class StopAtStepEnd:
     Args:
         comm: the communicator whose ranks stop together.
         signals: the signals to catch.
+        on_signal: called with the signal's number when the first one comes, from the
+            handler (so between two bytecodes of whatever the rank is doing): it must
+            not use MPI, as the other ranks are elsewhere.
 
     Outside the main thread (where Python cannot install handlers) nothing is caught,
     and a signal the process ignores, or handles in C, is left as it is.
     """
 
-    __slots__ = ("comm", "signals", "_previous", "_received")
+    __slots__ = ("comm", "signals", "on_signal", "_previous", "_received")
 
-    def __init__(self, comm, signals=(signal.SIGINT, signal.SIGTERM, signal.SIGUSR1)):
+    def __init__(self, comm, signals=(signal.SIGINT, signal.SIGTERM, signal.SIGUSR1),
+                 on_signal=None):
         self.comm = comm
         self.signals = tuple(signals)
+        self.on_signal = on_signal
         self._previous: dict = {}
         self._received = 0
 
@@ -74,6 +82,8 @@ class StopAtStepEnd:
             os.kill(os.getpid(), signum)
             return
         self._received = signum
+        if self.on_signal is not None:
+            self.on_signal(signum)
 
     def requested(self) -> int:
         """The signal any rank got (0 for none): collective, call it on every rank."""

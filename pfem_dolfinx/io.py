@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import base64
 import os
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +31,9 @@ def atomic_write(path, data: bytes) -> None:
     """Write bytes to ``path`` through a temporary file and a rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    # A name of its own for every write: a signal handler may write the same file
+    # while the code it interrupted is half-way through writing it (interrupt.py).
+    tmp = path.with_name(f".{path.name}.tmp{uuid.uuid4().hex[:12]}")
     try:
         with open(tmp, "wb") as f:
             f.write(data)

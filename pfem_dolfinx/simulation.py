@@ -292,20 +292,29 @@ class Simulation:
         ``checkpoint_path`` every ``checkpoint_every`` steps (0: none) and at the end of
         the run. A ``t_end`` at or before the present time does nothing.
 
-        Ctrl-C (SIGINT) or SIGTERM stops the run at the end of the step it is in, on
-        every rank; the checkpoint is written (when ``checkpoint_path`` is given), then
-        ``KeyboardInterrupt`` or ``SystemExit`` is raised. A second one stops at once
-        (:mod:`pfem_dolfinx.interrupt`).
+        Ctrl-C (SIGINT), SIGTERM or SIGUSR1 stops the run at the end of the step it is
+        in, on every rank; the checkpoint is written (when ``checkpoint_path`` is given),
+        then ``KeyboardInterrupt`` or ``SystemExit`` is raised. A second one stops at
+        once (:mod:`pfem_dolfinx.interrupt`). The signal also has rank 0 write the
+        checkpoint of the last whole step at once, so that a run killed before its step
+        ends (mpirun kills its ranks 0.5-2 s after Ctrl-C) still leaves one.
         """
         _check_run_arguments(t_end, max_steps, progress_every, checkpoint_every, checkpoint_path)
         if progress_every and checkpoint_path is not None and self.comm.size > 1 and self.comm.rank == 0:
             # mpirun gives its ranks 0.5-2 s after Ctrl-C (see interrupt.py); say what waits.
-            log(f"to stop at the end of a step with {checkpoint_path} written: Ctrl-C, or for "
-                f"steps over 0.5 s kill -USR1 <pid of mpirun>", flush=True)
+            log(f"to stop with {checkpoint_path} written: Ctrl-C (a step longer than the "
+                f"0.5-2 s mpirun then gives is done again after the restart), or "
+                f"kill -USR1 <pid of mpirun> (at the end of the step)", flush=True)
         steps, stopped, written = 0, 0, False
-        with StopAtStepEnd(self.comm) as stop:
+        last = None
+        if checkpoint_path is not None and self.comm.rank == 0:
+            last = _LastWholeStep(checkpoint_path, log)
+            last.keep(self)
+        with StopAtStepEnd(self.comm, on_signal=last and last.write) as stop:
             while self.t < t_end - 1e-12 and (max_steps is None or steps < max_steps):
                 info = self.step(t_end)
+                if last is not None:
+                    last.keep(self)
                 steps += 1
                 if progress_every and self.step_count % progress_every == 0 and self.comm.rank == 0:
                     log(f"step {info.step:5d}  t={info.t:.4f}  dt={info.dt:.2e}  "
@@ -601,16 +610,16 @@ class Simulation:
     def checkpoint(self, path) -> None:
         """Write the whole state (cloud, time, step, initial volume, the diagnostics
         history) atomically."""
-        def write():
-            buffer = _io.BytesIO()
-            np.savez(buffer, t=self.t, step=self.step_count, volume0=self.volume0,
-                     volume_escaped=self.volume_escaped, volume_previous=self._previous_volume,
-                     dt_limit=self.dt_limit, history=_history_bytes(self.history),
-                     **self.cloud.as_dict())
-            io.atomic_write(path, buffer.getvalue())
-
+        write = lambda: io.atomic_write(path, _checkpoint_bytes(self._state()))
         # Every rank returns once the file is complete, or raises if it could not be.
         _run_on(self.comm, 0, write, share_value=False)
+
+    def _state(self) -> dict:
+        """What a checkpoint holds, copied: the state between two steps."""
+        return dict(t=self.t, step=self.step_count, volume0=self.volume0,
+                    volume_escaped=self.volume_escaped, volume_previous=self._previous_volume,
+                    dt_limit=self.dt_limit, history=list(self.history),
+                    **{name: array.copy() for name, array in self.cloud.as_dict().items()})
 
     def restore(self, path) -> None:
         """Continue from a checkpoint written by :meth:`checkpoint`."""
@@ -642,6 +651,40 @@ class Simulation:
 
 # -- helpers -------------------------------------------------------------------------------
 _CHECKPOINT_KEYS = ("x", "t", "step", "volume0")
+
+
+def _checkpoint_bytes(state: dict) -> bytes:
+    buffer = _io.BytesIO()
+    np.savez(buffer, **{**state, "history": _history_bytes(state["history"])})
+    return buffer.getvalue()
+
+
+class _LastWholeStep:
+    """The state after the last whole step, kept on rank 0 to be written the moment a
+    signal comes: mpirun (and a batch system) kills the ranks soon after its SIGTERM,
+    and a step longer than that would leave no checkpoint of where the run was."""
+
+    __slots__ = ("path", "log", "state")
+
+    def __init__(self, path, log):
+        self.path, self.log, self.state = path, log, None
+
+    def keep(self, sim: "Simulation") -> None:
+        self.state = sim._state()
+
+    def write(self, signum: int) -> None:
+        state = self.state
+        try:
+            io.atomic_write(self.path, _checkpoint_bytes(state))
+            said = (f"{signal.Signals(signum).name} in step {int(state['step']) + 1}: "
+                    f"{self.path} holds step {int(state['step'])} (t={float(state['t']):.4f}) "
+                    "in case this step cannot end; stopping at its end")
+        except Exception as err:     # the stop at the step's end will try again
+            said = f"{signal.Signals(signum).name}: could not write {self.path}: {err}"
+        try:
+            self.log(said, flush=True)
+        except RuntimeError:         # the handler came inside a print of the same stream
+            pass
 
 
 def _checkpoint(path):

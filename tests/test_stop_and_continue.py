@@ -92,11 +92,52 @@ def test_a_second_signal_stops_at_once(comm, shared_tmp, handlers):
     path = shared_tmp / "twice.npz"
     sim = _simulation(comm, [_signal_at(3, signal.SIGINT, times=2, ranks=range(comm.size))])
     with pytest.raises(KeyboardInterrupt):
-        sim.run(1.0, progress_every=0, checkpoint_every=2, checkpoint_path=path)
+        sim.run(1.0, progress_every=0, checkpoint_path=path)
     comm.barrier()
-    with np.load(path) as data:       # the last periodic one: step 3 was not finished
+    # No periodic checkpoint: the first signal wrote that of step 2, the last whole
+    # one, before the second cut step 3 short.
+    with np.load(path) as data:
         assert int(data["step"]) == 2
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_signal_writes_the_last_whole_step_at_once_in_case_the_step_cannot_end(
+        comm, shared_tmp, handlers):
+    # As mpirun's SIGTERM, which it follows with SIGKILL 0.5-2 s later: what is on disk
+    # while the step goes on must already be a checkpoint to continue from.
+    path, early = shared_tmp / "at_once.npz", shared_tmp / "at_once_early.npz"
+    seen = []
+
+    def look(sim):
+        if sim.step_count == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+            if sim.comm.rank == 0:
+                with np.load(path) as data:
+                    seen.append((int(data["step"]), float(data["t"])))
+                early.write_bytes(path.read_bytes())
+        return {}
+
+    sim = _simulation(comm, [look])
+    lines = []
+    with pytest.raises(SystemExit):
+        sim.run(1.0, progress_every=0, checkpoint_path=path,
+                log=lambda line, flush=False: lines.append(line))
+    comm.barrier()
+    if comm.rank == 0:
+        assert seen == [(2, sim.history[1]["t"])]
+        assert lines[0] == (f"SIGTERM in step 3: {path} holds step 2 (t={seen[0][1]:.4f}) "
+                            "in case this step cannot end; stopping at its end")
+        assert lines[-1].startswith("stopped by SIGTERM after step 3")
+    with np.load(path) as data:       # and then the step that did end
+        assert int(data["step"]) == 3 and float(data["t"]) == sim.t
+    assert not list(shared_tmp.glob(".at_once.npz.tmp*"))
+    # What it held is the run after step 2: continued, it is the run never stopped.
+    whole = _simulation(comm)
+    whole.run(np.inf, max_steps=5, progress_every=0)
+    again = _simulation(comm)
+    again.restore(early)
+    again.run(np.inf, max_steps=3, progress_every=0)
+    assert again.t == whole.t and np.array_equal(again.cloud.x, whole.cloud.x)
 
 
 def test_an_ignored_signal_stays_ignored(comm, handlers):

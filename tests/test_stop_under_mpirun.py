@@ -1,5 +1,6 @@
 """A run under ``mpirun`` whose steps are longer than the time mpirun gives its ranks
-after Ctrl-C: SIGUSR1 to mpirun stops it at the end of a step, with its checkpoint.
+after Ctrl-C: SIGUSR1 to mpirun stops it at the end of a step, with its checkpoint, and
+Ctrl-C leaves the checkpoint of the step before.
 
 Runs mpirun itself, so only from the 1-rank pytest (an MPI rank that starts mpirun is
 not something every MPI allows).
@@ -38,7 +39,11 @@ SCRIPT = textwrap.dedent("""
 
 
 @pytest.mark.skipif(shutil.which("mpirun") is None, reason="no mpirun on PATH")
-def test_sigusr1_to_mpirun_stops_every_rank_at_a_step_end_with_a_checkpoint(comm, tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGUSR1, signal.SIGINT])
+def test_a_signal_to_mpirun_leaves_the_checkpoint_of_a_whole_step(comm, tmp_path, signum):
+    """SIGUSR1: the run stops at the end of the step it is in. SIGINT (Ctrl-C): mpirun
+    sends SIGTERM and kills the ranks before the step can end, and the checkpoint is
+    that of the step before, written when the SIGTERM came."""
     if comm.size > 1:
         pytest.skip("starts mpirun itself: run from the 1-rank pytest")
     script, path = tmp_path / "slow_run.py", tmp_path / "run.npz"
@@ -54,7 +59,7 @@ def test_sigusr1_to_mpirun_stops_every_rank_at_a_step_end_with_a_checkpoint(comm
             lines.append(line)
             if line.startswith("step     1 "):
                 time.sleep(0.3)          # inside step 2, which takes 2.5 s more
-                run.send_signal(signal.SIGUSR1)
+                run.send_signal(signum)
                 break
         lines += run.stdout.readlines()
         run.wait(timeout=120)
@@ -62,10 +67,21 @@ def test_sigusr1_to_mpirun_stops_every_rank_at_a_step_end_with_a_checkpoint(comm
         if run.poll() is None:
             run.kill()
     text = "".join(lines)
-    stopped = [line for line in lines if line.startswith("stopped by SIGUSR1 after step ")]
-    assert stopped, text
-    step = int(stopped[0].split()[5])
-    assert step >= 2, text
-    with np.load(path) as data:          # the checkpoint of the step it stopped after
+    assert run.returncode != 0, text     # SystemExit(128 + SIGUSR1), or killed
+    if signum == signal.SIGUSR1:
+        stopped = [line for line in lines if line.startswith("stopped by SIGUSR1 after step ")]
+        assert stopped, text
+        step = int(stopped[0].split()[5])
+        assert step >= 2, text
+    else:
+        assert not any(line.startswith("stopped by") for line in lines), text
+        # The last step whose progress line came before the kill. The ranks' line on
+        # the SIGTERM reaches the terminal through Open MPI 4.1, not through 5.0,
+        # which stops forwarding their output when it gets the SIGINT.
+        step = max(int(line.split()[1]) for line in lines if line.startswith("step "))
+        assert step >= 1, text
+        early = [line for line in lines if line.startswith("SIGTERM in step ")]
+        assert all(f"holds step {step} " in line for line in early), text
+    with np.load(path) as data:          # a checkpoint, of the whole step it names
         assert int(data["step"]) == step
-    assert run.returncode != 0           # SystemExit(128 + SIGUSR1), as the shell's code
+    assert not list(tmp_path.glob(".run.npz.tmp*")), text
