@@ -106,6 +106,8 @@ class FluidSettings:
             mu)``. When given, ``rho`` and ``mu`` are not used.
         gravity: body acceleration [m/s^2], one entry per dimension.
         tau: ``"bounded"`` (default) or ``"paper"`` (Eq. 15), see the module doc.
+        tau_inertia: c in the bounded ``1/tau = 8 mu / (3 h^2) + c rho / dt``. None:
+            :meth:`tau_inertia_factor`.
         pressure_operator: ``"schur"`` for ``S = G^T M_d^-1 G`` (Eq. 29b) or
             ``"laplacian"`` for the Laplacian approximation.
         free_surface_pressure: impose p = 0 (atmospheric) on free-surface nodes.
@@ -150,6 +152,7 @@ class FluidSettings:
     fluids: tuple = ()
     gravity: tuple = (0.0, -9.81)
     tau: str = "bounded"
+    tau_inertia: float | None = None
     pressure_operator: str = "schur"
     free_surface_pressure: bool = True
     projection: str = "implicit"
@@ -175,6 +178,8 @@ class FluidSettings:
             raise ValueError(f"FluidSettings.gravity must have 2 or 3 finite entries, got {self.gravity!r}")
         if self.tau not in _TAU:
             raise ValueError(f"FluidSettings.tau must be one of {_TAU}, got {self.tau!r}")
+        if self.tau_inertia is not None:
+            _check_positive("FluidSettings", "tau_inertia", self.tau_inertia)
         if self.pressure_operator not in _OPERATORS:
             raise ValueError(f"FluidSettings.pressure_operator must be one of {_OPERATORS}, "
                              f"got {self.pressure_operator!r}")
@@ -194,6 +199,10 @@ class FluidSettings:
                 and math.isfinite(self.pressure_tolerance) and 0 < self.pressure_tolerance < 1):
             raise ValueError(f"FluidSettings.pressure_tolerance must be in (0, 1) or None, got "
                              f"{self.pressure_tolerance!r}")
+
+    def tau_inertia_factor(self) -> float:
+        """The c of the bounded tau in use: ``tau_inertia``, or its default, 2."""
+        return 2.0 if self.tau_inertia is None else float(self.tau_inertia)
 
     def pressure_stop(self) -> float:
         """The pressure tolerance in use: ``pressure_tolerance``, or its default.
@@ -322,7 +331,7 @@ class _Forms:
         if settings.tau == "paper":
             tau = 3 * h**2 / (8 * self.mu)
         else:
-            tau = 1.0 / (8 * self.mu / (3 * h**2) + 2 * self.rho / self.dt)
+            tau = 1.0 / (8 * self.mu / (3 * h**2) + settings.tau_inertia_factor() * self.rho / self.dt)
 
         def eps(u):
             return ufl.sym(ufl.grad(u))

@@ -335,6 +335,8 @@ def test_a_file_that_is_not_a_fitting_checkpoint_is_a_clear_error(comm, shared_t
     (dict(gravity=(0.0,)), "gravity must have 2 or 3"),
     (dict(gravity=(0.0, float("nan"))), "gravity must have 2 or 3 finite"),
     (dict(tau="kratos"), "tau must be one of"),
+    (dict(tau_inertia=0.0), "tau_inertia must be a positive"),
+    (dict(tau_inertia=float("nan")), "tau_inertia must be a positive"),
     (dict(pressure_operator="exact"), "pressure_operator must be one of"),
     (dict(max_iterations=0), "max_iterations must be an integer"),
     (dict(tolerance=2.0), "tolerance must be in"),
