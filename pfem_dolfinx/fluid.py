@@ -35,9 +35,11 @@ single Newtonian fluid, unchanged.
 
 The stabilisation parameter of Eq. (15), ``tau = 3 h^2 / (8 mu)``, is about 10^4 times
 ``dt / rho`` for water at h = 1 cm: L then swamps dt S and the pressure collapses. The
-default bounds it with an inertial term, ``1/tau = 8 mu / (3 h^2) + 2 rho / dt`` (in
-the spirit of the Kratos two-step FIC elements, ``1/tau = rho |v| / h + rho / dt +
-8 mu / h^2``); ``tau="paper"`` keeps Eq. (15). h is ``V_e^(1/d)`` as in the paper.
+default bounds it with an inertial term, ``1/tau = 8 mu / (3 h^2) + c rho / dt``, with
+c = 1 in 2-D as in Kratos' PFEM fluid elements (``1/tau = rho |v| / h + rho / dt +
+8 mu / h^2``) and c = 2 in 3-D (``FluidSettings.tau_inertia``, measured in
+:meth:`FluidSettings.tau_inertia_factor`); ``tau="paper"`` keeps Eq. (15). h is
+``V_e^(1/d)`` as in the paper.
 """
 
 from __future__ import annotations
@@ -107,7 +109,7 @@ class FluidSettings:
         gravity: body acceleration [m/s^2], one entry per dimension.
         tau: ``"bounded"`` (default) or ``"paper"`` (Eq. 15), see the module doc.
         tau_inertia: c in the bounded ``1/tau = 8 mu / (3 h^2) + c rho / dt``. None:
-            :meth:`tau_inertia_factor`.
+            1 in 2-D, 2 in 3-D (:meth:`tau_inertia_factor`).
         pressure_operator: ``"schur"`` for ``S = G^T M_d^-1 G`` (Eq. 29b) or
             ``"laplacian"`` for the Laplacian approximation.
         free_surface_pressure: impose p = 0 (atmospheric) on free-surface nodes.
@@ -115,7 +117,8 @@ class FluidSettings:
             pressure does not wait for pi over the iterations: about 4 iterations a step
             instead of 10; Step 4 is unchanged) or ``"lagged"`` (the paper: pi^j in
             Step 2, updated in Step 4; each iteration then shrinks the pressure error by
-            only about L / (L + dt S) = 1/3 with the bounded tau).
+            only about L / (L + dt S) = 1 / (1 + c) with the bounded tau: 1/2 in 2-D,
+            1/3 in 3-D).
         reuse_preconditioner: build the AMG hierarchy on the first iteration of a step
             and keep it for the others.
         reuse_operator: keep the pressure operator ``L + dt S`` of an iteration for the
@@ -201,8 +204,23 @@ class FluidSettings:
                              f"{self.pressure_tolerance!r}")
 
     def tau_inertia_factor(self) -> float:
-        """The c of the bounded tau in use: ``tau_inertia``, or its default, 2."""
-        return 2.0 if self.tau_inertia is None else float(self.tau_inertia)
+        """The c of the bounded tau in use: ``tau_inertia``, or its default: 1 in 2-D,
+        2 in 3-D.
+
+        c = 1 is the inertial term of Kratos' PFEM fluid elements (``rho / dt``, beside
+        ``rho |v| / h`` and ``8 mu / h^2``). Against the first prototype's c = 2, the
+        larger tau lets L spread the divergence a new cell brings over the patch
+        instead of one node: the falling square at h = 0.01 m had 19.7 steps with a
+        single-node pressure peak over three jittered draws (13-27) against 48.7
+        (43-57), with the same largest drift (0.10 against 0.09 %), the same
+        first-step pressure of the dam break (1026.4 against 1026.7 Pa at the corner)
+        and 1-3 % more iterations. Less is not better: c = 0.5 did not converge
+        where the square lands. In 3-D the column's drift grew from 0.3 to 1.7 % with
+        c = 1, so 3-D keeps c = 2.
+        """
+        if self.tau_inertia is not None:
+            return float(self.tau_inertia)
+        return 1.0 if self.gdim == 2 else 2.0
 
     def pressure_stop(self) -> float:
         """The pressure tolerance in use: ``pressure_tolerance``, or its default.

@@ -352,6 +352,14 @@ def test_bad_fluid_settings_name_the_problem(kwargs, message):
         FluidSettings(**kwargs)
 
 
+def test_the_bounded_tau_takes_kratos_inertial_term_in_2d_and_twice_it_in_3d():
+    # 1/tau = 8 mu/(3 h^2) + c rho/dt: c = 1 as Kratos' PFEM fluid elements in 2-D
+    # (fewer single-node peaks, docs/measured.md), 2 in 3-D (the column's drift).
+    assert FluidSettings(gravity=(0.0, -9.81)).tau_inertia_factor() == 1.0
+    assert FluidSettings(gravity=(0.0, 0.0, -9.81)).tau_inertia_factor() == 2.0
+    assert FluidSettings(tau_inertia=2).tau_inertia_factor() == 2.0
+
+
 @pytest.mark.parametrize("kwargs, message", [
     (dict(dt_max=0.0), "dt_max must be positive"),
     (dict(courant=1.5), "courant must be in"),
