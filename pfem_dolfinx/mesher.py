@@ -373,7 +373,7 @@ def delaunay(x: np.ndarray, backend: str = "qhull") -> tuple[np.ndarray, np.ndar
         simplices, neighbors = _lifted_delaunay(x)
     else:
         try:
-            tri = scipy.spatial.Delaunay(x)
+            tri = scipy.spatial.Delaunay(x - _reference_point(x))
         except QhullError as err:
             raise ValueError(f"Delaunay triangulation failed (degenerate point set): {err}") from None
         simplices = tri.simplices.astype(np.int64)
@@ -382,6 +382,22 @@ def delaunay(x: np.ndarray, backend: str = "qhull") -> tuple[np.ndarray, np.ndar
     if not used.all():
         _report_duplicates(x, np.flatnonzero(~used))
     return simplices, neighbors
+
+
+def _reference_point(x: np.ndarray) -> np.ndarray:
+    """The point Qhull's 2-D coordinates are taken from: the bounding-box midpoint,
+    rounded to a multiple of the power of two at or above the cloud's extent.
+
+    Qhull works in the raw coordinates, where far from the origin (5e6 m, a UTM
+    northing) the digits that tell particles 0.04 m apart are rounded away: it found
+    72 false duplicates at 1e6 m and dropped a cell at 1e5 m. The rounding makes the
+    reference 0 for a cloud about the origin, so that its cells stay bit for bit those
+    of its raw coordinates: the cocircular ties of a lattice are broken by rounding,
+    which any other shift changes.
+    """
+    lower, upper = x.min(axis=0), x.max(axis=0)
+    step = 2.0 ** math.ceil(math.log2(max(float(np.max(upper - lower)), 1e-300)))
+    return np.round(0.5 * (lower + upper) / step) * step
 
 
 # Size of the lift that breaks cospherical ties, in units of the squared spacing: far

@@ -114,6 +114,33 @@ def test_triangle_backend_gives_the_same_triangles():
     assert facet_a <= set(b[nb[0, 0]]) or nb[0, 0] < 0
 
 
+@pytest.mark.parametrize("shift", [[0.0, 1e6], [1e6, 1e6]], ids=["northing", "both"])
+def test_a_cloud_far_from_the_origin_gets_the_cells_it_gets_at_the_origin(shift):
+    # Before, Qhull took the raw coordinates: at 1e6 m the digits that tell particles
+    # 0.04 m apart were rounded away (72 false duplicates in the fuzz cloud, a cell
+    # lost at 1e5 m). Jittered, so that no cocircular tie is left to the rounding.
+    h = 0.04
+    cloud = ParticleCloud.concatenate([geometry.box([h, h], [0.3, 0.3], h, jitter=0.2, seed=2),
+                                       geometry.tank([0.5, 0.4], h, layers=2)])
+    far = cloud.copy()
+    far.x += shift
+    settings, up = RemeshSettings(backend="qhull"), np.array([0.0, 1.0])
+    near_shape, far_shape = alpha_shape(cloud, settings, up), alpha_shape(far, settings, up)
+    rows = lambda s: sorted(map(tuple, np.sort(s, axis=1).tolist()))
+    assert len(near_shape.cells) >= 100
+    assert rows(far_shape.cells) == rows(near_shape.cells)
+    assert rows(far_shape.boundary_facets) == rows(near_shape.boundary_facets)
+    assert np.array_equal(np.sort(far_shape.free_surface), np.sort(near_shape.free_surface))
+    # The Delaunay of the jittered water too (the tank's lattice has cocircular ties),
+    # and a cloud about the origin is meshed in its own coordinates: its cells are
+    # those of Qhull itself.
+    water = cloud.kind == Kind.FLUID
+    assert rows(delaunay(far.x[water], "qhull")[0]) == rows(delaunay(cloud.x[water], "qhull")[0])
+    lattice = geometry.box([-0.5, -0.5], [0.5, 0.5], 0.1)
+    assert np.array_equal(delaunay(lattice.x, "qhull")[0],
+                          scipy.spatial.Delaunay(lattice.x).simplices)
+
+
 def _shallow_tank(gdim, h):
     """A shallow jittered pool in a tall tank: most wall particles are dry and far."""
     if gdim == 2:
