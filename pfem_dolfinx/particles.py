@@ -32,15 +32,38 @@ _FIELDS = ("x", "v", "p", "kind", "body", "h", "mass", "work", "normal", "slip",
 _UNIT_TOLERANCE = 1e-6
 
 
-def _integers(name: str, value) -> np.ndarray:
-    """``value`` as integers; a float that is not a whole number is refused, not rounded."""
+def _integers(name: str, value, dtype=np.int32) -> np.ndarray:
+    """``value`` as integers of ``dtype``; a float that is not a whole number is refused,
+    not rounded, and a value ``dtype`` cannot hold is refused, not wrapped round (a
+    body id of 2**32 became 0, merged with the tank's body 0)."""
     value = np.asarray(value)
-    if value.dtype.kind in "iu":
-        return value
-    if value.dtype.kind == "f" and np.isfinite(value).all() and (value == np.round(value)).all():
-        return value.astype(np.int64)
-    raise ValueError(f"{name} must be integers, got {value.dtype} values "
-                     f"{np.ravel(value)[:5].tolist()}")
+    whole = value.dtype.kind in "iu" or (value.dtype.kind == "f" and np.isfinite(value).all()
+                                         and (value == np.round(value)).all())
+    if not whole:
+        raise ValueError(f"{name} must be integers, got {value.dtype} values "
+                         f"{np.ravel(value)[:5].tolist()}")
+    limits = np.iinfo(dtype)
+    outside = np.flatnonzero((np.ravel(value) < limits.min) | (np.ravel(value) > limits.max))
+    if outside.size:
+        i = int(outside[0])
+        raise ValueError(f"{name} must be in [{limits.min}, {limits.max}] (it is kept as "
+                         f"{np.dtype(dtype).name}), got {np.ravel(value)[i]} at entry {i}")
+    return value.astype(dtype)
+
+
+def _check_kinds(kind: np.ndarray) -> None:
+    known = np.isin(kind, [k.value for k in Kind])
+    if not np.all(known):
+        raise ValueError(f"unknown particle kind {np.ravel(kind)[~np.ravel(known)][0]}; "
+                         "use pfem_dolfinx.Kind")
+
+
+def _kinds(value) -> np.ndarray:
+    """``value`` as kinds: integers that name a :class:`Kind` (256 wrapped round to
+    FLUID in int8, 1.5 was cut to WALL)."""
+    kind = _integers("kind", value, np.int64)
+    _check_kinds(kind)
+    return kind.astype(np.int8)
 
 
 def _finite(name: str, array: np.ndarray) -> None:
@@ -65,6 +88,8 @@ class ParticleCloud:
         kind: :class:`Kind` per particle, or one kind for all (fluid by default).
         body: body (or wall) id per particle, -1 for none; particles of one wall or one
             body share an id so that a simplex made only of them can be recognised.
+            ``kind``, ``body`` and ``material`` must be whole numbers that their int8
+            and int32 arrays hold: a fraction, a NaN or an overflow is refused.
         mass: ``(n,)`` masses (zero by default; the solver that knows the density sets them).
         work: ``(n,)`` accumulated frictional work (for erosion, Eq. 34).
         normal: ``(n, gdim)`` unit normal of the wall surface at a wall particle,
@@ -92,8 +117,8 @@ class ParticleCloud:
         self.h = self._scalar("h", h, n, None, np.float64)
         self.mass = self._scalar("mass", mass, n, 0.0, np.float64)
         self.work = self._scalar("work", work, n, 0.0, np.float64)
-        self.kind = self._scalar("kind", kind, n, None, np.int8)
-        self.body = self._scalar("body", body, n, None, np.int32)
+        self.kind = self._scalar("kind", _kinds(kind), n, None, np.int8)
+        self.body = self._scalar("body", _integers("body", body), n, None, np.int32)
         self.normal = self._vector("normal", normal, n, gdim)
         self.slip = self._scalar("slip", slip, n, None, np.bool_)
         self.material = self._scalar("material", _integers("material", material), n, None, np.int32)
@@ -141,9 +166,7 @@ class ParticleCloud:
         if self.h.size and not (self.h > 0).all():
             bad = np.nonzero(~(self.h > 0))[0]
             raise ValueError(f"h must be positive, got {self.h[bad[0]]} at particle {bad[0]}")
-        known = np.isin(self.kind, [k.value for k in Kind])
-        if not known.all():
-            raise ValueError(f"unknown particle kind {self.kind[~known][0]}; use pfem_dolfinx.Kind")
+        _check_kinds(self.kind)
         if (self.mass < 0).any():
             raise ValueError("mass must be non-negative")
         if (self.material < 0).any():
@@ -242,7 +265,7 @@ class ParticleCloud:
             self.normal[np.asarray(indices)] = 0.0
             self.slip[np.asarray(indices)] = False
         if body is not None:
-            self.body[np.asarray(indices)] = body
+            self.body[np.asarray(indices)] = _integers("body", body)
 
     @staticmethod
     def concatenate(clouds) -> "ParticleCloud":

@@ -94,3 +94,27 @@ def test_round_trip_with_normals_and_old_checkpoints_without_them(tmp_path):
         c = ParticleCloud.from_dict(data)
     assert c.normal.shape == (2, 2) and not c.normal.any() and not c.slip.any()
     assert np.array_equal(c.x, a.x)
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("kind", 1.5, r"kind must be integers, got float64 values \[1.5\]"),
+    ("kind", [0, 2.7], r"kind must be integers, got float64 values \[0.0, 2.7\]"),
+    ("kind", np.nan, "kind must be integers"),
+    ("kind", 256, "unknown particle kind 256"),
+    ("kind", "WALL", "kind must be integers"),
+    ("body", 2**32, r"body must be in \[-2147483648, 2147483647\] .*got 4294967296"),
+    ("body", np.nan, "body must be integers"),
+    ("body", [0, 0.5], "body must be integers"),
+    ("material", 2**32, r"material must be in \[-2147483648, 2147483647\]"),
+    ("material", 1e30, r"material must be in"),
+])
+def test_integer_fields_are_refused_not_cut_or_wrapped(field, value, message):
+    # Before: kind 1.5 became WALL, kind 256 FLUID (int8 wrapped round), body 2**32 the
+    # tank's body 0, body NaN -2147483648.
+    with pytest.raises(ValueError, match=message):
+        ParticleCloud([[0.0, 0.0], [1.0, 1.0]], 0.1, **{field: value})
+    whole = ParticleCloud([[0.0, 0.0], [1.0, 1.0]], 0.1, kind=[1.0, 2], body=2**31 - 1)
+    assert whole.kind.tolist() == [Kind.WALL, Kind.RIGID] and whole.body.tolist() == [2**31 - 1] * 2
+    with pytest.raises(ValueError, match="body must be in"):
+        whole.relabel([0], Kind.WALL, body=2**40)
+
