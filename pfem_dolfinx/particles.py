@@ -96,8 +96,8 @@ class ParticleCloud:
             pointing into the fluid side; zero for other particles and where unknown
             (zero by default). Layers behind the first carry the normal of the surface.
         slip: ``(n,)`` bool, True where the wall is a slip wall (only the normal velocity
-            is prescribed), False for no-slip (the default); only particles with a
-            nonzero normal may slip.
+            is prescribed), False for no-slip (the default); only wall and body
+            particles with a nonzero normal may slip.
         material: which fluid a fluid particle is, an integer >= 0 per particle or one
             for all (0 by default): ``FluidSettings.fluids[material]`` gives its density
             and viscosity. Walls and bodies carry the field but the solver ignores it.
@@ -191,6 +191,15 @@ class ParticleCloud:
             raise ValueError(
                 f"slip is set on particle {i}, which has no normal: a slip wall "
                 f"prescribes the normal velocity, so it needs the normal"
+            )
+        fluid = self.slip & (self.kind == Kind.FLUID)
+        if fluid.any():
+            # The solve prescribes a slip particle's normal velocity: fluid with the
+            # flag was held in the air, and nothing said so.
+            i = int(np.flatnonzero(fluid)[0])
+            raise ValueError(
+                f"slip is set on fluid particle {i}: only wall and body particles slip; "
+                f"clear it with cloud.slip[cloud.kind == Kind.FLUID] = False"
             )
 
     # -- sizes -------------------------------------------------------------------------

@@ -118,3 +118,13 @@ def test_integer_fields_are_refused_not_cut_or_wrapped(field, value, message):
     with pytest.raises(ValueError, match="body must be in"):
         whole.relabel([0], Kind.WALL, body=2**40)
 
+
+def test_fluid_particles_do_not_slip():
+    # Slip prescribes the normal velocity of a wall: fluid with it hung in the air.
+    with pytest.raises(ValueError, match="slip is set on fluid particle 1: only wall and body"):
+        ParticleCloud([[0, 0], [1, 1]], 0.1, kind=[Kind.WALL, Kind.FLUID],
+                      normal=[[0, 1], [0, 1]], slip=True)
+    cloud = ParticleCloud([[0, 0], [1, 1]], 0.1, kind=Kind.WALL, normal=[[0, 1], [0, 1]], slip=True)
+    cloud.kind[0] = Kind.FLUID          # changed in place: the check the Simulation runs
+    with pytest.raises(ValueError, match="slip is set on fluid particle 0"):
+        cloud.check()
