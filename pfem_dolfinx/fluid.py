@@ -54,7 +54,7 @@ import ufl
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from . import compat
+from . import checks, compat
 from .fem_mesh import FemMesh
 from .particles import Kind
 from .volume import signed_measure
@@ -67,9 +67,10 @@ _TAU = ("bounded", "paper")
 _OPERATORS = ("schur", "laplacian")
 
 
-def _check_positive(owner: str, name: str, value) -> None:
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-        raise ValueError(f"{owner}.{name} must be a positive number, got {value!r}")
+def _check_positive(settings, name: str, optional: bool = False) -> None:
+    value = checks.real_field(settings, name, "a positive number", optional)
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{type(settings).__name__}.{name} must be a positive number, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -87,7 +88,7 @@ class Fluid:
 
     def __post_init__(self):
         for name in ("rho", "mu"):
-            _check_positive("Fluid", name, getattr(self, name))
+            _check_positive(self, name)
 
     def __reduce__(self):
         # Frozen and slotted: pickle's default would set the slots after creation.
@@ -96,7 +97,8 @@ class Fluid:
 
 @dataclass(frozen=True)
 class FluidSettings:
-    """Material and solver parameters of the fluid (checked when made).
+    """Material and solver parameters of the fluid (checked when made: a number may
+    be numpy's, a bool is none, a flag is True or False).
 
     Attributes:
         rho: density [kg/m^3] of material 0 when ``fluids`` is empty.
@@ -169,17 +171,22 @@ class FluidSettings:
 
     def __post_init__(self):
         for name in ("rho", "mu"):
-            _check_positive("FluidSettings", name, getattr(self, name))
-        object.__setattr__(self, "fluids", tuple(self.fluids))   # a list would be mutable
-        for k, fluid in enumerate(self.fluids):
-            if not isinstance(fluid, Fluid):
-                raise ValueError(f"FluidSettings.fluids[{k}] must be a Fluid(rho, mu), got {fluid!r}")
-        if len(self.gravity) not in (2, 3) or not all(math.isfinite(g) for g in self.gravity):
-            raise ValueError(f"FluidSettings.gravity must have 2 or 3 finite entries, got {self.gravity!r}")
+            _check_positive(self, name)
+        self._check_fluids()
+        self._check_gravity()
         if self.tau not in _TAU:
             raise ValueError(f"FluidSettings.tau must be one of {_TAU}, got {self.tau!r}")
-        if self.tau_inertia is not None:
-            _check_positive("FluidSettings", "tau_inertia", self.tau_inertia)
+        _check_positive(self, "tau_inertia", optional=True)
+        for name in ("free_surface_pressure", "reuse_preconditioner", "reuse_operator",
+                     "remesh_projection"):
+            checks.flag_field(self, name)
+        checks.integer_field(self, "max_iterations", "an integer >= 1")
+        checks.real_field(self, "tolerance", "a number in (0, 1)")
+        checks.real_field(self, "pressure_tolerance", "a number in (0, 1)", optional=True)
+        if not isinstance(self.petsc_options, dict):
+            checks.refuse(self, "petsc_options", "a dict of PETSc options, e.g. {'ksp_type': 'cg'}")
+        if not isinstance(self.petsc_prefix, str):
+            checks.refuse(self, "petsc_prefix", "a str, e.g. 'pfem_pressure_'")
         if self.pressure_operator not in _OPERATORS:
             raise ValueError(f"FluidSettings.pressure_operator must be one of {_OPERATORS}, "
                              f"got {self.pressure_operator!r}")
@@ -187,18 +194,33 @@ class FluidSettings:
             raise ValueError(f"FluidSettings.projection must be 'lagged' or 'implicit', got {self.projection!r}")
         if self.projection == "implicit" and self.pressure_operator != "schur":
             raise ValueError("FluidSettings.projection='implicit' needs pressure_operator='schur'")
-        if not isinstance(self.remesh_projection, bool):
-            raise ValueError(f"FluidSettings.remesh_projection must be True or False, got "
-                             f"{self.remesh_projection!r}")
-        if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
+        if self.max_iterations < 1:
             raise ValueError(f"FluidSettings.max_iterations must be an integer >= 1, got {self.max_iterations!r}")
         if not (math.isfinite(self.tolerance) and 0 < self.tolerance < 1):
             raise ValueError(f"FluidSettings.tolerance must be in (0, 1), got {self.tolerance!r}")
         if self.pressure_tolerance is not None and not (
-                isinstance(self.pressure_tolerance, (int, float))
-                and math.isfinite(self.pressure_tolerance) and 0 < self.pressure_tolerance < 1):
+                math.isfinite(self.pressure_tolerance) and 0 < self.pressure_tolerance < 1):
             raise ValueError(f"FluidSettings.pressure_tolerance must be in (0, 1) or None, got "
                              f"{self.pressure_tolerance!r}")
+
+    def _check_fluids(self) -> None:
+        """``fluids`` as a tuple (a list would be mutable) of :class:`Fluid`."""
+        if isinstance(self.fluids, (str, bytes, dict)) or not hasattr(self.fluids, "__iter__"):
+            checks.refuse(self, "fluids", "a tuple or list of Fluid(rho, mu), () for one fluid")
+        object.__setattr__(self, "fluids", tuple(self.fluids))
+        for k, fluid in enumerate(self.fluids):
+            if not isinstance(fluid, Fluid):
+                raise ValueError(f"FluidSettings.fluids[{k}] must be a Fluid(rho, mu), got {fluid!r}")
+
+    def _check_gravity(self) -> None:
+        """``gravity`` as a tuple of 2 or 3 finite floats (an array would not compare)."""
+        gravity = self.gravity
+        if (isinstance(gravity, (str, bytes)) or not hasattr(gravity, "__len__")
+                or not all(checks.is_real(g) for g in gravity)):
+            checks.refuse(self, "gravity", "a tuple of 2 or 3 finite numbers, e.g. (0.0, -9.81)")
+        if len(gravity) not in (2, 3) or not all(math.isfinite(g) for g in gravity):
+            raise ValueError(f"FluidSettings.gravity must have 2 or 3 finite entries, got {gravity!r}")
+        object.__setattr__(self, "gravity", tuple(float(g) for g in gravity))
 
     def tau_inertia_factor(self) -> float:
         """The c of the bounded tau in use: ``tau_inertia``, or its default, 2."""

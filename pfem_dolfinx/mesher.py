@@ -21,6 +21,7 @@ import scipy.sparse
 import scipy.sparse.csgraph
 import scipy.spatial
 
+from . import checks
 from .particles import Kind, ParticleCloud
 
 __all__ = ["RemeshSettings", "AlphaShape", "delaunay", "alpha_shape", "circumradius_and_measure",
@@ -54,7 +55,8 @@ def _triangle_module():
 
 @dataclass(frozen=True)
 class RemeshSettings:
-    """Every parameter of the remeshing, in one place (checked when made).
+    """Every parameter of the remeshing, in one place (checked when made: a number
+    may be numpy's, a bool is none, a flag is True or False).
 
     Attributes:
         alpha: alpha-shape parameter; a simplex is kept when its circumradius is below
@@ -218,9 +220,10 @@ class RemeshSettings:
         return gdim == 2
 
     def __post_init__(self):
-        if not (isinstance(self.alpha, (int, float)) and math.isfinite(self.alpha) and self.alpha > 0):
+        self._check_types()
+        if not (math.isfinite(self.alpha) and self.alpha > 0):
             raise ValueError(f"RemeshSettings.alpha must be a positive number, got {self.alpha!r}")
-        if not (isinstance(self.contact_alpha, (int, float)) and 0.5 <= self.contact_alpha <= 10):
+        if not (0.5 <= self.contact_alpha <= 10):
             raise ValueError(f"RemeshSettings.contact_alpha must be in [0.5, 10], got {self.contact_alpha!r}")
         if self.alpha < 0.5 or self.alpha > 10:
             raise ValueError(
@@ -228,37 +231,26 @@ class RemeshSettings:
                 "regular lattice falls apart, above 10 the fluid fills its convex hull"
             )
         if self.min_measure is not None and not (
-                isinstance(self.min_measure, (int, float)) and math.isfinite(self.min_measure)
-                and 0 <= self.min_measure < 0.1):
+                math.isfinite(self.min_measure) and 0 <= self.min_measure < 0.1):
             raise ValueError(
                 f"RemeshSettings.min_measure must be in [0, 0.1), got {self.min_measure!r}"
             )
         for name in ("remove_distance", "wall_distance"):
             value = getattr(self, name)
-            if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value)
-                                          and 0 <= value < 0.9):
+            if value is not None and not (math.isfinite(value) and 0 <= value < 0.9):
                 raise ValueError(f"RemeshSettings.{name} must be in [0, 0.9) or None, got {value!r}")
         if self.insert_factor is not None and not (
-                isinstance(self.insert_factor, (int, float)) and math.isfinite(self.insert_factor)
+                math.isfinite(self.insert_factor)
                 and (self.insert_factor == 0 or self.insert_factor > 1.5)):
             raise ValueError(f"RemeshSettings.insert_factor must be 0 (off), above 1.5 or None, got "
                              f"{self.insert_factor!r}")
-        if self.insert_at_walls is not None and not isinstance(self.insert_at_walls, bool):
-            raise ValueError(f"RemeshSettings.insert_at_walls must be True, False or None, got "
-                             f"{self.insert_at_walls!r}")
-        if not isinstance(self.volume_recovery, bool):
-            raise ValueError(f"RemeshSettings.volume_recovery must be True or False, got "
-                             f"{self.volume_recovery!r}")
-        if self.volume_recovery_offset is not None and not (
-                isinstance(self.volume_recovery_offset, (int, float))
-                and 0 < self.volume_recovery_offset <= 1.0):
+        if self.volume_recovery_offset is not None and not (0 < self.volume_recovery_offset <= 1.0):
             raise ValueError(f"RemeshSettings.volume_recovery_offset must be in (0, 1] or None, got "
                              f"{self.volume_recovery_offset!r}")
-        if not (isinstance(self.wall_refinement, (int, float)) and 0.1 <= self.wall_refinement <= 1.0):
+        if not (0.1 <= self.wall_refinement <= 1.0):
             raise ValueError(f"RemeshSettings.wall_refinement must be in [0.1, 1] (1 is off), got "
                              f"{self.wall_refinement!r}")
-        if not (isinstance(self.wall_refinement_band, (int, float))
-                and math.isfinite(self.wall_refinement_band) and self.wall_refinement_band > 0):
+        if not (math.isfinite(self.wall_refinement_band) and self.wall_refinement_band > 0):
             raise ValueError(f"RemeshSettings.wall_refinement_band must be a positive number of "
                              f"spacings, got {self.wall_refinement_band!r}")
         if self.backend not in _BACKENDS:
@@ -268,6 +260,23 @@ class RemeshSettings:
                 "RemeshSettings.backend='triangle' needs the optional PyPI package 'triangle' "
                 "(pip install 'pfem-dolfinx[triangle]')"
             )
+
+    def _check_types(self) -> None:
+        """Every number a real number (not a bool), every flag True or False: a str
+        ``keep_dry_wall_cells="no"`` is truthy and did the opposite."""
+        for name, what in (("alpha", "a positive number"), ("contact_alpha", "a number in [0.5, 10]"),
+                           ("wall_refinement", "a number in [0.1, 1] (1 is off)"),
+                           ("wall_refinement_band", "a positive number of spacings")):
+            checks.real_field(self, name, what)
+        for name, what in (("min_measure", "a number in [0, 0.1)"),
+                           ("remove_distance", "a number in [0, 0.9)"),
+                           ("wall_distance", "a number in [0, 0.9)"),
+                           ("insert_factor", "0 (off), a number above 1.5"),
+                           ("volume_recovery_offset", "a number in (0, 1]")):
+            checks.real_field(self, name, what, optional=True)
+        for name in ("keep_dry_wall_cells", "volume_recovery"):
+            checks.flag_field(self, name)
+        checks.flag_field(self, "insert_at_walls", optional=True)
 
 
 class AlphaShape:

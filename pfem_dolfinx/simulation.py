@@ -50,7 +50,7 @@ import scipy.sparse.csgraph
 import scipy.spatial
 from mpi4py import MPI
 
-from . import cloud_health, io
+from . import checks, cloud_health, io
 from .interrupt import StopAtStepEnd, raise_for
 from .fem_mesh import create_fem_mesh
 from .fluid import INVERTED, FluidSettings, FractionalStep, StepResult
@@ -64,7 +64,7 @@ __all__ = ["TimeSettings", "Simulation", "StepInfo"]
 
 @dataclass(frozen=True)
 class TimeSettings:
-    """Time stepping (checked when made).
+    """Time stepping (checked when made: a number may be numpy's, a bool is none).
 
     Attributes:
         dt_max: largest time step [s].
@@ -91,13 +91,18 @@ class TimeSettings:
     inversion_margin: float = 0.8
 
     def __post_init__(self):
+        for name, what in (("dt_max", "a positive number"), ("courant", "a number in (0, 1]"),
+                           ("dt_min", "a number in (0, dt_max)"), ("growth", "a number above 1"),
+                           ("inversion_margin", "a number in [0, 1)")):
+            checks.real_field(self, name, what)
+        checks.integer_field(self, "retries", "a non-negative integer")
         if not (math.isfinite(self.dt_max) and self.dt_max > 0):
             raise ValueError(f"TimeSettings.dt_max must be positive, got {self.dt_max!r}")
         if not (0 < self.courant <= 1):
             raise ValueError(f"TimeSettings.courant must be in (0, 1], got {self.courant!r}")
         if not (0 < self.dt_min < self.dt_max):
             raise ValueError(f"TimeSettings.dt_min must be in (0, dt_max), got {self.dt_min!r}")
-        if not (isinstance(self.retries, int) and self.retries >= 0):
+        if self.retries < 0:
             raise ValueError(f"TimeSettings.retries must be a non-negative integer, got {self.retries!r}")
         if not (math.isfinite(self.growth) and self.growth > 1):
             raise ValueError(f"TimeSettings.growth must be a number above 1, got {self.growth!r}")

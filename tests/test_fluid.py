@@ -383,6 +383,58 @@ def test_bad_cloud_health_settings_name_the_problem(kwargs, message):
         RemeshSettings(**kwargs)
 
 
+def test_settings_take_numpy_numbers_as_numbers():
+    # Before: "rho must be a positive number, got 1000.0" for np.float32(1000), and the
+    # same for np.int64 in the integer fields. They are kept as Python numbers.
+    from pfem_dolfinx.fluid import Fluid
+
+    fluid = FluidSettings(rho=np.float32(1000), mu=np.float64(1e-3), max_iterations=np.int64(20),
+                          tolerance=np.float32(1e-4), gravity=np.array([0.0, -G]))
+    assert (fluid.rho, fluid.max_iterations, fluid.gravity) == (1000.0, 20, (0.0, -G))
+    assert type(fluid.rho) is float and type(fluid.max_iterations) is int
+    assert FluidSettings(fluids=[Fluid(np.float32(800), np.int64(1))]).fluids[0] == Fluid(800.0, 1.0)
+    assert RemeshSettings(alpha=np.int64(2), keep_dry_wall_cells=np.bool_(True)).alpha == 2.0
+    assert RemeshSettings(alpha=np.float32(1.4)).alpha == pytest.approx(1.4)
+    times = TimeSettings(dt_max=np.float32(4e-3), retries=np.int64(3))
+    assert type(times.dt_max) is float and times.retries == 3
+
+
+@pytest.mark.parametrize("make, kwargs, message", [
+    (TimeSettings, dict(dt_max="5e-3"), r"TimeSettings.dt_max must be a positive number, got '5e-3' \(str\)"),
+    (TimeSettings, dict(dt_max=None), r"TimeSettings.dt_max must be a positive number, got None"),
+    (TimeSettings, dict(dt_max=True), r"TimeSettings.dt_max must be a positive number, got True \(bool\)"),
+    (TimeSettings, dict(courant="0.5"), "TimeSettings.courant must be a number in"),
+    (TimeSettings, dict(growth=None), "TimeSettings.growth must be a number above 1"),
+    (TimeSettings, dict(inversion_margin="0.8"), "TimeSettings.inversion_margin must be"),
+    (TimeSettings, dict(retries=True), "TimeSettings.retries must be a non-negative integer, got True"),
+    (FluidSettings, dict(rho=True), r"FluidSettings.rho must be a positive number, got True \(bool\)"),
+    (FluidSettings, dict(tolerance="1e-4"), "FluidSettings.tolerance must be a number in"),
+    (FluidSettings, dict(tolerance=None), "FluidSettings.tolerance must be a number in"),
+    (FluidSettings, dict(max_iterations=True), "FluidSettings.max_iterations must be an integer"),
+    (FluidSettings, dict(pressure_tolerance="1e-3"), "FluidSettings.pressure_tolerance must be"),
+    (FluidSettings, dict(gravity=None), "FluidSettings.gravity must be a tuple of 2 or 3"),
+    (FluidSettings, dict(gravity=-G), "FluidSettings.gravity must be a tuple of 2 or 3"),
+    (FluidSettings, dict(gravity=("0", "-9.81")), "FluidSettings.gravity must be a tuple of 2 or 3"),
+    (FluidSettings, dict(fluids=None), "FluidSettings.fluids must be a tuple or list of Fluid"),
+    (FluidSettings, dict(free_surface_pressure="no"), "free_surface_pressure must be True or False"),
+    (FluidSettings, dict(reuse_operator="no"), "reuse_operator must be True or False"),
+    (FluidSettings, dict(reuse_preconditioner=1), "reuse_preconditioner must be True or False"),
+    (FluidSettings, dict(petsc_options=None), "FluidSettings.petsc_options must be a dict"),
+    (FluidSettings, dict(petsc_options=[("ksp_type", "cg")]), "petsc_options must be a dict"),
+    (FluidSettings, dict(petsc_prefix=3), "FluidSettings.petsc_prefix must be a str"),
+    (RemeshSettings, dict(alpha=True), "RemeshSettings.alpha must be a positive number, got True"),
+    (RemeshSettings, dict(insert_factor=False), "RemeshSettings.insert_factor must be"),
+    (RemeshSettings, dict(volume_recovery_offset=True), "volume_recovery_offset must be"),
+    (RemeshSettings, dict(wall_distance="0.5"), "RemeshSettings.wall_distance must be a number"),
+    (RemeshSettings, dict(keep_dry_wall_cells="no"), "keep_dry_wall_cells must be True or False"),
+], ids=lambda v: v.__name__ if isinstance(v, type) else None)
+def test_settings_of_the_wrong_type_name_the_field(make, kwargs, message):
+    # Before: TypeErrors that named no field ("must be real number, not str"), bools
+    # taken as 1 and 0, and keep_dry_wall_cells="no" taken as True.
+    with pytest.raises(ValueError, match=message):
+        make(**kwargs)
+
+
 def test_pressure_tolerance_defaults_depend_on_the_dimension_and_a_given_one_wins():
     assert FluidSettings().pressure_stop() == 1e-3
     assert FluidSettings(gravity=(0.0, 0.0, -G), tolerance=2e-4).pressure_stop() == 2e-4

@@ -361,6 +361,8 @@ def test_whole_floats_are_materials():
     (dict(rho=1000.0, mu=0.0), "Fluid.mu must be a positive"),
     (dict(rho=float("nan"), mu=1e-3), "Fluid.rho must be a positive"),
     (dict(rho="water", mu=1e-3), "Fluid.rho must be a positive"),
+    (dict(rho=True, mu=1e-3), r"Fluid.rho must be a positive number, got True \(bool\)"),
+    (dict(rho=1000.0, mu=None), r"Fluid.mu must be a positive number, got None"),
 ])
 def test_bad_fluid_names_the_problem(kwargs, message):
     with pytest.raises(ValueError, match=message):
