@@ -40,6 +40,7 @@ import math
 import pickle
 import signal
 import time
+import zipfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -628,29 +629,27 @@ class Simulation:
 
     def restore(self, path) -> None:
         """Continue from a checkpoint written by :meth:`checkpoint`."""
-        with _checkpoint(path) as data:
-            cloud = ParticleCloud.from_dict(data)
-            if cloud.gdim != self.fluid.gdim:
-                raise ValueError(f"{path}: the checkpoint's cloud is {cloud.gdim}-D, this "
-                                 f"simulation is {self.fluid.gdim}-D (its gravity)")
-            if not (cloud.kind == Kind.FLUID).any():
-                raise ValueError(f"{path}: the checkpoint's cloud has no fluid particles")
-            # Before any state changes: a checkpoint of other fluids leaves this one as it was.
-            self.fluid.check_materials(cloud.kind, cloud.material)
-            self.cloud = cloud
-            self.t = float(data["t"])
-            self.step_count = int(data["step"])
-            self.volume0 = float(data["volume0"])
-            self.volume_escaped = float(data["volume_escaped"]) if "volume_escaped" in data else 0.0
-            self.dt_limit = float(data["dt_limit"]) if "dt_limit" in data else self.time_settings.dt_max
-            # A diagnostic only (the remesh's share of the volume change in the next
-            # row): unknown in checkpoints written before it was kept.
-            self._previous_volume = (float(data["volume_previous"]) if "volume_previous" in data
-                                     else math.nan)
-            # The diagnostics of the steps before, so that a continued run's history is
-            # the whole run's, as an uninterrupted one's is.
-            self.history = (json.loads(zlib.decompress(data["history"].tobytes()).decode())
-                            if "history" in data else [])
+        data = _checkpoint(path)
+        cloud = ParticleCloud.from_dict(data)
+        if cloud.gdim != self.fluid.gdim:
+            raise ValueError(f"{path}: the checkpoint's cloud is {cloud.gdim}-D, this "
+                             f"simulation is {self.fluid.gdim}-D (its gravity)")
+        if not (cloud.kind == Kind.FLUID).any():
+            raise ValueError(f"{path}: the checkpoint's cloud has no fluid particles")
+        # Before any state changes: a checkpoint of other fluids leaves this one as it was.
+        self.fluid.check_materials(cloud.kind, cloud.material)
+        history = _history_of(path, data)
+        self.cloud = cloud
+        self.t = float(data["t"])
+        self.step_count = int(data["step"])
+        self.volume0 = float(data["volume0"])
+        self.volume_escaped = float(data["volume_escaped"]) if "volume_escaped" in data else 0.0
+        self.dt_limit = float(data["dt_limit"]) if "dt_limit" in data else self.time_settings.dt_max
+        # A diagnostic only (the remesh's share of the volume change in the next
+        # row): unknown in checkpoints written before it was kept.
+        self._previous_volume = (float(data["volume_previous"]) if "volume_previous" in data
+                                 else math.nan)
+        self.history = history
         self.flying = np.zeros(self.cloud.n, dtype=bool)
 
 
@@ -662,6 +661,18 @@ def _checkpoint_bytes(state: dict) -> bytes:
     buffer = _io.BytesIO()
     np.savez(buffer, **{**state, "history": _history_bytes(state["history"])})
     return buffer.getvalue()
+
+
+def _history_of(path, data: dict) -> list[dict]:
+    """The diagnostics of the steps before a checkpoint, so that a continued run's
+    history is the whole run's, as an uninterrupted one's is (none in old checkpoints)."""
+    if "history" not in data:
+        return []
+    try:
+        return json.loads(zlib.decompress(data["history"].tobytes()).decode())
+    except (zlib.error, UnicodeDecodeError, ValueError) as err:
+        raise ValueError(f"{path} is not a pfem-dolfinx checkpoint: its history could not be "
+                         f"read ({type(err).__name__}: {err}); the file is corrupt") from None
 
 
 class _LastWholeStep:
@@ -692,22 +703,37 @@ class _LastWholeStep:
             pass
 
 
-def _checkpoint(path):
-    """The arrays of a checkpoint file, or a ``ValueError`` that says it is not one."""
+# What numpy raises for a file that is not a whole .npz archive: a truncated one is a
+# BadZipFile when opened, one with a damaged array a BadZipFile (bad CRC) or a zlib,
+# EOF or reshape error when that array is read.
+_UNREADABLE = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error)
+
+
+def _checkpoint(path) -> dict:
+    """Every array of a checkpoint file, read, or a ``ValueError`` that says it is not one."""
     try:
         data = np.load(path)
     except FileNotFoundError:
         raise
-    except (OSError, ValueError, EOFError) as err:
+    except _UNREADABLE as err:
         raise ValueError(f"{path} is not a pfem-dolfinx checkpoint (numpy could not read "
                          f"it: {err})") from None
     files = getattr(data, "files", None)      # None: a .npy array, not an archive
-    missing = [key for key in _CHECKPOINT_KEYS if files is None or key not in files]
-    if missing:
-        if files is not None:
-            data.close()
-        raise ValueError(f"{path} is not a pfem-dolfinx checkpoint: it has no {missing}")
-    return data
+    if files is None:
+        raise ValueError(f"{path} is not a pfem-dolfinx checkpoint: it has no {list(_CHECKPOINT_KEYS)}")
+    with data:
+        missing = [key for key in _CHECKPOINT_KEYS if key not in files]
+        if missing:
+            raise ValueError(f"{path} is not a pfem-dolfinx checkpoint: it has no {missing}")
+        arrays = {}
+        for key in files:
+            try:
+                arrays[key] = data[key]
+            except _UNREADABLE as err:
+                raise ValueError(f"{path} is not a pfem-dolfinx checkpoint: its array {key!r} "
+                                 f"could not be read ({type(err).__name__}: {err}); the file is "
+                                 "truncated or corrupt") from None
+    return arrays
 
 
 def _attempt(compute):

@@ -329,6 +329,35 @@ def test_a_file_that_is_not_a_fitting_checkpoint_is_a_clear_error(comm, shared_t
     assert sim.step_count == 0 and sim.t == 0.0     # nothing changed
 
 
+@pytest.mark.parametrize("damage", ["truncated", "bad array", "bad history"])
+def test_a_truncated_or_corrupt_checkpoint_is_a_clear_error(comm, shared_tmp, damage):
+    # Before: zipfile.BadZipFile ("File is not a zip file") from np.load, or "Bad CRC-32
+    # for file 'v.npy'" later, from reading the array.
+    import zipfile
+
+    sim = _run(comm, _tank(0.05, width=0.2, depth=0.2), 1)
+    path = shared_tmp / f"{damage.replace(' ', '_')}.npz"
+    sim.checkpoint(path)
+    comm.barrier()
+    if comm.rank == 0:
+        data = bytearray(path.read_bytes())
+        if damage == "truncated":
+            del data[len(data) // 2:]
+        else:       # the last byte of one array's data: the archive itself is whole
+            members = zipfile.ZipFile(path).infolist()
+            k = [m.filename for m in members].index("v.npy" if damage == "bad array" else "history.npy")
+            data[members[k + 1].header_offset - 1] ^= 0xFF
+        path.write_bytes(bytes(data))
+    comm.barrier()
+    fresh = _simulation(comm, _tank(0.05, width=0.2, depth=0.2))
+    message = {"truncated": "is not a pfem-dolfinx checkpoint .numpy could not read it",
+               "bad array": "is not a pfem-dolfinx checkpoint: its array 'v' could not be read",
+               "bad history": "is not a pfem-dolfinx checkpoint: its array 'history' could not"}
+    with pytest.raises(ValueError, match=message[damage]):
+        fresh.restore(path)
+    assert fresh.step_count == 0 and fresh.t == 0.0     # nothing changed
+
+
 @pytest.mark.parametrize("kwargs, message", [
     (dict(rho=0.0), "rho must be a positive"),
     (dict(mu=-1e-3), "mu must be a positive"),
