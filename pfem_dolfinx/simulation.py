@@ -351,7 +351,15 @@ class Simulation:
             log(f"step {self.step_count:5d}  t={self.t:.4f}  checkpoint written to {path}", flush=True)
 
     def step(self, t_end: float = math.inf) -> StepInfo:
-        """One PFEM step; returns its :class:`StepInfo`."""
+        """One PFEM step, at most to ``t_end``; returns its :class:`StepInfo`.
+
+        Raises:
+            ValueError: ``t_end`` is not after the present time (the step would take a
+                dt of zero or below, which ended in six failed retries).
+        """
+        if not t_end > self.t:
+            raise ValueError(f"Simulation.step: t_end ({t_end!r}) must be after the present "
+                             f"time t={self.t:.6g}; run(t_end) does nothing there instead")
         start = time.perf_counter()
         if self._out is not None and self._series is None:
             self._open_output()
