@@ -37,6 +37,7 @@ import hashlib
 import io as _io
 import json
 import math
+import os
 import pickle
 import signal
 import time
@@ -295,8 +296,9 @@ class Simulation:
         """Advance to ``t_end`` (or ``max_steps`` steps), printing progress on rank 0.
 
         Progress every ``progress_every`` steps (0: none); a checkpoint to
-        ``checkpoint_path`` every ``checkpoint_every`` steps (0: none) and at the end of
-        the run. A ``t_end`` at or before the present time does nothing.
+        ``checkpoint_path`` (a file, not a folder) every ``checkpoint_every`` steps (0:
+        none) and, whenever ``checkpoint_path`` is given, at the end of a run that made
+        a step. A ``t_end`` at or before the present time does nothing.
 
         Ctrl-C (SIGINT), SIGTERM or SIGUSR1 stops the run at the end of the step it is
         in, on every rank; the checkpoint is written (when ``checkpoint_path`` is given),
@@ -306,6 +308,9 @@ class Simulation:
         ends (mpirun kills its ranks 0.5-2 s after Ctrl-C) still leaves one.
         """
         _check_run_arguments(t_end, max_steps, progress_every, checkpoint_every, checkpoint_path)
+        if checkpoint_path is not None:
+            # Rank 0 writes it: a folder in the way is its error, and every rank's.
+            _run_on(self.comm, 0, lambda: _check_checkpoint_file(checkpoint_path))
         if progress_every and checkpoint_path is not None and self.comm.size > 1 and self.comm.rank == 0:
             # mpirun gives its ranks 0.5-2 s after Ctrl-C (see interrupt.py); say what waits.
             log(f"to stop with {checkpoint_path} written: Ctrl-C (a step longer than the "
@@ -334,8 +339,9 @@ class Simulation:
                 stopped = stop.requested()
                 if stopped:
                     break
-            if checkpoint_path is not None and steps and not written and (checkpoint_every or stopped):
-                # The end of the run too, so that it can be continued from where it stopped.
+            if checkpoint_path is not None and steps and not written:
+                # The end of the run too, so that it can be continued from where it
+                # stopped (before, with checkpoint_every=0 only a stopped run wrote it).
                 self._checkpoint_and_say(checkpoint_path, progress_every, log)
         if stopped:
             if self.comm.rank == 0:
@@ -888,6 +894,21 @@ def _check_run_arguments(t_end, max_steps, progress_every, checkpoint_every,
     if checkpoint_every and checkpoint_path is None:
         # Otherwise the checkpoints the user asked for would silently not be written.
         raise ValueError(f"Simulation.run: checkpoint_every={checkpoint_every} needs a checkpoint_path")
+    # The first checkpoint is written after a step at the earliest: a bad path must
+    # not wait for it.
+    if checkpoint_path is not None and not isinstance(checkpoint_path, (str, os.PathLike)):
+        raise ValueError(f"Simulation.run: checkpoint_path must be a str or a path, got "
+                         f"{checkpoint_path!r} ({type(checkpoint_path).__name__})")
+    if checkpoint_path is not None and not os.fspath(checkpoint_path):
+        raise ValueError("Simulation.run: checkpoint_path is empty; give the file to write, "
+                         "e.g. 'run.npz'")
+
+
+def _check_checkpoint_file(path) -> None:
+    """Raise when ``path`` is an existing folder (the rename into it failed after step 1)."""
+    if Path(path).is_dir():
+        raise ValueError(f"Simulation.run: checkpoint_path {str(path)!r} is a folder; give the "
+                         f"file to write, e.g. {str(Path(path) / 'run.npz')!r}")
 
 
 def _nearest_distance(cloud: ParticleCloud, nodes: np.ndarray) -> np.ndarray:

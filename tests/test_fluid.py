@@ -288,6 +288,32 @@ def test_a_run_that_asks_for_checkpoints_ends_with_one(comm, shared_tmp):
         assert hint == ([lines[0]] if comm.size > 1 else [])
 
 
+def test_a_run_with_a_checkpoint_path_ends_with_a_checkpoint(comm, shared_tmp):
+    # Before, with checkpoint_every=0 only a stopped run wrote it, though the
+    # docstring said "and at the end of the run".
+    path = shared_tmp / "only_at_the_end.npz"
+    sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2))
+    sim.run(np.inf, max_steps=2, progress_every=0, checkpoint_path=path)
+    comm.barrier()
+    with np.load(path) as data:
+        assert int(data["step"]) == 2 and float(data["t"]) == sim.t
+
+
+@pytest.mark.parametrize("where, message", [
+    ("folder", r"checkpoint_path '.*' is a folder; give the file to write, e.g. '.*run.npz'"),
+    ("empty", "checkpoint_path is empty"),
+    ("number", r"checkpoint_path must be a str or a path, got 5 \(int\)"),
+])
+def test_a_bad_checkpoint_path_is_refused_before_the_first_step(comm, shared_tmp, where, message):
+    # Before: IsADirectoryError on the temporary file's rename, "PosixPath('.') has an
+    # empty name" or a TypeError, each after step 1 (or hundreds of steps later).
+    path = {"folder": shared_tmp, "empty": "", "number": 5}[where]
+    sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2))
+    with pytest.raises(ValueError, match=message):
+        sim.run(np.inf, max_steps=2, progress_every=0, checkpoint_every=1, checkpoint_path=path)
+    assert sim.step_count == 0
+
+
 def test_a_cloud_that_differs_between_ranks_is_a_clear_error(comm):
     cloud = _tank(0.05, width=0.2, depth=0.2)
     _simulation(comm, cloud)                 # the same everywhere: accepted
