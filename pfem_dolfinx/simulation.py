@@ -162,7 +162,7 @@ class Simulation:
     __slots__ = ("comm", "cloud", "fluid", "remesh", "time_settings", "solver", "t",
                  "step_count", "volume0", "extractors", "history", "_series", "_csv",
                  "_out", "_output_name", "_png_every", "_vtk_every", "_previous_volume", "dt_limit",
-                 "flying", "volume_escaped")
+                 "flying", "volume_escaped", "_columns")
 
     def __init__(self, comm, cloud: ParticleCloud, fluid: FluidSettings | None = None,
                  remesh: RemeshSettings | None = None, time_settings: TimeSettings | None = None,
@@ -196,7 +196,7 @@ class Simulation:
         if not all(callable(f) for f in self.extractors):
             raise TypeError("extractors must be callables f(sim) -> dict")
         self.history: list[dict] = []
-        self._series = self._csv = self._out = self._output_name = None
+        self._series = self._csv = self._out = self._output_name = self._columns = None
         self._png_every = self._vtk_every = 0
         self.volume0 = self._initialise_mass()
         self.volume_escaped = 0.0   # taken out of the container by escaped particles
@@ -289,6 +289,7 @@ class Simulation:
         made = _attempt(prepare)
         _publish(self.comm, 0, made, share_value=False)
         self._series = made[0]
+        self._columns = None        # the CSV's header, read or written with the first row
 
     # -- the loop -----------------------------------------------------------------------
     def run(self, t_end: float, max_steps: int | None = None, progress_every: int = 10,
@@ -598,19 +599,31 @@ class Simulation:
 
     def _write_row(self, info: StepInfo) -> None:
         row = info.row()
+        if self._out is not None:
+            # Rank 0 appends; its error (columns that differ from the header) is raised
+            # as the same ValueError on every rank.
+            _run_on(self.comm, 0, lambda: self._append_row(row))
         self.history.append(row)
-        if self._out is None:
-            return
 
-        def append():
-            new = not self._csv.exists()
-            with open(self._csv, "a", newline="") as f:
-                writer = csv.DictWriter(f, fieldnames=list(row))
-                if new:
-                    writer.writeheader()
-                writer.writerow(row)
+    def _append_row(self, row: dict) -> None:
+        """Append ``row`` to the diagnostics CSV under its header, by column name (rank 0).
 
-        _run_on(self.comm, 0, append, share_value=False)
+        Each row was written in its own keys' order under the first row's header, so
+        an extractor that returned its keys in another order swapped the values under
+        their names, and a column that came later gave rows longer than the header.
+        """
+        if self._columns is None:
+            self._columns = _csv_header(self._csv)     # a continued run's CSV has its own
+        new = self._columns is None
+        if not new:
+            _check_columns(self._csv, row, self._columns)
+        columns = list(row) if new else self._columns
+        with open(self._csv, "a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=columns)
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+        self._columns = columns
 
     def _write_fields(self, info: StepInfo, shape) -> None:
         if self._out is None:
@@ -862,6 +875,27 @@ def _check_types(comm, cloud, fluid, remesh, time_settings) -> None:
             raise TypeError(f"Simulation: {name} must be a {kind.__name__}"
                             f"{' or None' if optional else ''}, got {type(value).__name__}; the "
                             "order is (comm, cloud, fluid, remesh, time_settings)")
+
+
+def _csv_header(path: Path) -> list[str] | None:
+    """The column names of a diagnostics CSV, None when it is absent or empty."""
+    if not path.exists():
+        return None
+    with open(path, newline="") as f:
+        return next(csv.reader(f), None)
+
+
+def _check_columns(path: Path, row: dict, columns: list[str]) -> None:
+    """Raise a ``ValueError`` naming the columns of ``row`` that the CSV's header lacks
+    and those it has that ``row`` lacks; nothing is written then."""
+    new = [name for name in row if name not in columns]
+    missing = [name for name in columns if name not in row]
+    if new or missing:
+        raise ValueError(
+            f"step {row.get('step')}: the diagnostics columns differ from the header of "
+            f"{path}: new {new}, missing {missing}; every step must give the same columns "
+            "(each extractor the same keys, and a run continued from a checkpoint the "
+            "extractors of the run that wrote the CSV), or write to another folder or name")
 
 
 def _keep_rows_up_to(path: Path, step: int) -> None:

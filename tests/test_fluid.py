@@ -335,6 +335,62 @@ def test_an_extractor_that_returns_no_dict_is_named(comm):
         _simulation(comm, _tank(0.05, width=0.2, depth=0.2), extractors=[{"front": 1.0}])
 
 
+def _csv_rows(path):
+    import csv
+
+    with open(path, newline="") as f:
+        return list(csv.reader(f))
+
+
+def test_diagnostics_columns_are_written_by_name(comm, shared_tmp):
+    # Before, every row was written in its own keys' order under the first row's
+    # header: the values of a and b were swapped from the second row on.
+    def swapping(sim):
+        return {"a": 1.0, "b": 2.0} if sim.step_count == 1 else {"b": 2.0, "a": 1.0}
+
+    sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2), extractors=[swapping])
+    sim.output(shared_tmp / "by_name")
+    sim.run(np.inf, max_steps=3, progress_every=0)
+    comm.barrier()
+    header, *rows = _csv_rows(shared_tmp / "by_name" / "pfem_diagnostics.csv")
+    a, b = header.index("a"), header.index("b")
+    assert len(rows) == 3 and all((r[a], r[b]) == ("1.0", "2.0") for r in rows)
+    assert all(len(r) == len(header) for r in rows)
+
+
+def test_diagnostics_columns_that_change_are_refused_by_name(comm, shared_tmp):
+    # Before: a column that came later gave rows one field longer than the header.
+    def late(sim):
+        return {} if sim.step_count == 1 else {"front": 0.1}
+
+    sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2), extractors=[late])
+    sim.output(shared_tmp / "late")
+    with pytest.raises(ValueError, match=r"step 2: the diagnostics columns differ from the "
+                                         r"header of .*: new \['front'\], missing \[\]"):
+        sim.run(np.inf, max_steps=3, progress_every=0)
+    comm.barrier()
+    header, *rows = _csv_rows(shared_tmp / "late" / "pfem_diagnostics.csv")
+    assert len(rows) == 1 and "front" not in header     # the row was not written
+    assert len(sim.history) == 1
+
+
+def test_a_run_continued_with_other_extractors_is_refused_by_name(comm, shared_tmp):
+    # Before: the continued rows had a column more than the header of the CSV they went on.
+    front = lambda sim: {"front": 0.1}
+    depth = lambda sim: {"depth": 0.2}
+    path, out = shared_tmp / "continued.npz", shared_tmp / "continued"
+    first = _simulation(comm, _tank(0.05, width=0.2, depth=0.2), extractors=[front])
+    first.output(out)
+    first.run(np.inf, max_steps=2, progress_every=0, checkpoint_path=path)
+    again = _simulation(comm, _tank(0.05, width=0.2, depth=0.2), extractors=[front, depth])
+    again.restore(path)
+    again.output(out)
+    with pytest.raises(ValueError, match=r"step 3: .*new \['depth'\], missing \[\]"):
+        again.run(np.inf, max_steps=1, progress_every=0)
+    comm.barrier()
+    assert len(_csv_rows(out / "pfem_diagnostics.csv")) == 3    # header and steps 1, 2
+
+
 def test_a_file_that_is_not_a_fitting_checkpoint_is_a_clear_error(comm, shared_tmp):
     sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2))
     junk, other, deep = shared_tmp / "junk.npz", shared_tmp / "other.npz", shared_tmp / "3d.npz"
