@@ -155,8 +155,13 @@ class Simulation:
         remesh: remeshing parameters (alpha shape, particle removal and insertion).
         time_settings: time stepping.
         extractors: callables ``f(sim) -> dict`` of extra diagnostics columns (a front
-            position, a probe), evaluated after every step. ``sim.flying`` is then the
-            mask of the particles that flew (were in no cell) in that step.
+            position, a probe), evaluated after every step on every rank; one that
+            raises on one rank raises on every rank. ``sim.flying`` is then the mask
+            of the particles that flew (were in no cell) in that step.
+
+    The set-up checks fail on every rank together (a cloud that is None or has a NaN
+    on one rank only is every rank's error). Every method is collective: call it on
+    every rank, with the same arguments.
     """
 
     __slots__ = ("comm", "cloud", "fluid", "remesh", "time_settings", "solver", "t",
@@ -167,25 +172,14 @@ class Simulation:
     def __init__(self, comm, cloud: ParticleCloud, fluid: FluidSettings | None = None,
                  remesh: RemeshSettings | None = None, time_settings: TimeSettings | None = None,
                  extractors=()):
-        _check_types(comm, cloud, fluid, remesh, time_settings)
+        if not isinstance(comm, MPI.Comm):     # without one, no rank can tell the others
+            raise TypeError(f"Simulation: comm must be a Comm, got {type(comm).__name__}; "
+                            f"the order is {_ORDER}")
+        _check_set_up(comm, cloud, fluid, remesh, time_settings, extractors)
         self.comm = comm
         self.fluid = fluid or FluidSettings()
         self.remesh = remesh or RemeshSettings()
         self.time_settings = time_settings or TimeSettings()
-        if cloud.gdim != self.fluid.gdim:
-            raise ValueError(f"the cloud is {cloud.gdim}-D but gravity has {self.fluid.gdim} entries")
-        cloud.check()
-        _check_same_on_every_rank(comm, cloud)
-        if not (cloud.kind == Kind.FLUID).any():
-            raise ValueError("the cloud has no fluid particles: nothing to simulate")
-        self.fluid.check_materials(cloud.kind, cloud.material)
-        _check_nothing_behind_walls(cloud)
-        _check_nothing_beside_every_wall(cloud, self.fluid.gravity)
-        if self.remesh.refines_near_walls() and cloud.gdim == 3:
-            # Measured: a 3-D tank at rest with wall_refinement=0.5 had its floor pressure
-            # at 0.45 rho g H after 20 steps, moved at 0.39 sqrt(g H) and retried 5 steps.
-            raise ValueError("RemeshSettings.wall_refinement < 1 works in 2-D only: in 3-D "
-                             "a tank at rest with it did not stay at rest")
         self.cloud = cloud.copy()
         self.solver = FractionalStep(comm, self.fluid)
         self.t = 0.0
@@ -193,8 +187,6 @@ class Simulation:
         self.dt_limit = self.time_settings.dt_max   # lowered after a step needed a smaller dt
         self.flying = np.zeros(self.cloud.n, dtype=bool)   # in no cell in the last step
         self.extractors = list(extractors)
-        if not all(callable(f) for f in self.extractors):
-            raise TypeError("extractors must be callables f(sim) -> dict")
         self.history: list[dict] = []
         self._series = self._csv = self._out = self._output_name = self._columns = None
         self._png_every = self._vtk_every = 0
@@ -252,6 +244,10 @@ class Simulation:
         checkpoint are kept, those a stopped run wrote after it are dropped (they are
         computed again). A new simulation replaces the files of an earlier run of the
         same ``name`` in ``folder``. Which of the two is decided at the first step.
+
+        Collective: call it on every rank, not on rank 0 alone (rank 0 writes the
+        files; a call on one rank leaves the ranks' collectives unmatched, and the
+        next step hangs).
         """
         for label, value in (("every", every), ("png_every", png_every)):
             if not _is_count(value):
@@ -585,17 +581,23 @@ class Simulation:
         info.p_max = float(cloud.p[fluid].max(initial=0.0))
         info.p_max_over_neighbours = peak
         info.p_remesh_max = float(result.remesh_pressure)
-        info.extra = {}
         self.flying = np.zeros(cloud.n, dtype=bool)
         self.flying[isolated] = True
+        # Every rank runs them: one that raises on one rank raises on every rank.
+        info.extra = _agree(self.comm, _attempt(self._extracted))
+        return info
+
+    def _extracted(self) -> dict:
+        """The columns the extractors give for this step."""
+        extra = {}
         for k, extractor in enumerate(self.extractors):
             columns = extractor(self)
             if not isinstance(columns, dict):
                 raise TypeError(f"extractor {k} ({getattr(extractor, '__name__', extractor)!s}) "
                                 f"returned {type(columns).__name__}; an extractor returns a dict "
                                 "of diagnostics columns, e.g. {'front': x_max}")
-            info.extra.update(columns)
-        return info
+            extra.update(columns)
+        return extra
 
     def _write_row(self, info: StepInfo) -> None:
         row = info.row()
@@ -642,7 +644,12 @@ class Simulation:
     # -- checkpoints ------------------------------------------------------------------------
     def checkpoint(self, path) -> None:
         """Write the whole state (cloud, time, step, initial volume, the diagnostics
-        history) atomically."""
+        history) atomically.
+
+        Collective: call it on every rank, not on rank 0 alone (rank 0 writes the file
+        and tells the others; a call on one rank leaves the ranks' collectives
+        unmatched, and the next step hangs).
+        """
         write = lambda: io.atomic_write(path, _checkpoint_bytes(self._state()))
         # Every rank returns once the file is complete, or raises if it could not be.
         _run_on(self.comm, 0, write, share_value=False)
@@ -655,7 +662,12 @@ class Simulation:
                     **{name: array.copy() for name, array in self.cloud.as_dict().items()})
 
     def restore(self, path) -> None:
-        """Continue from a checkpoint written by :meth:`checkpoint`."""
+        """Continue from a checkpoint written by :meth:`checkpoint`.
+
+        Collective: call it on every rank, not on rank 0 alone (every rank holds the
+        whole cloud; restored on one rank only, the ranks hold different clouds and
+        times, and the run hangs).
+        """
         data = _checkpoint(path)
         cloud = ParticleCloud.from_dict(data)
         if cloud.gdim != self.fluid.gdim:
@@ -797,6 +809,49 @@ def _publish(comm, root: int, attempt, share_value: bool = True):
     return value
 
 
+def _agree(comm, attempt):
+    """The value of this rank's ``attempt``; the first error of any rank raised on
+    every rank (collective).
+
+    For work that every rank does (the extractors): one rank's error alone would
+    leave the others waiting for ever in the next collective.
+    """
+    value, error = attempt
+    _raise_first(comm, comm.allgather(_portable(error)), error)
+    return value
+
+
+def _portable(error):
+    """An error as ``(type, message)`` for the other ranks (None for none): a type
+    that cannot travel goes as a RuntimeError that names it."""
+    if error is None:
+        return None
+    try:
+        pickle.dumps(type(error))
+        return type(error), str(error)
+    except Exception:  # noqa: BLE001  a class made inside a function
+        return RuntimeError, f"{type(error).__name__}: {error}"
+
+
+def _raise_first(comm, errors: list, own) -> None:
+    """Raise the error of the first rank in ``errors`` that has one, the same on
+    every rank; with the ranks that raised it when not every rank did."""
+    failed = [rank for rank, error in enumerate(errors) if error is not None]
+    if not failed:
+        return
+    kind, message = errors[failed[0]]
+    ranks = [rank for rank in failed if errors[rank] == errors[failed[0]]]
+    if len(ranks) == comm.size and own is not None:
+        raise own       # every rank's own: as on one rank, with its traceback
+    if len(ranks) < comm.size:
+        message = f"{message} (on rank(s) {ranks} of {comm.size})"
+    try:
+        shared = kind(message)
+    except Exception:  # noqa: BLE001  a type that wants more than a message
+        shared = RuntimeError(f"{kind.__name__}: {message}")
+    raise shared from own
+
+
 def _picklable(attempt):
     value, error = attempt
     if error is None:
@@ -863,18 +918,70 @@ def _history_bytes(history: list[dict]) -> np.ndarray:
     return np.frombuffer(zlib.compress(text.encode(), 6), dtype=np.uint8)
 
 
-def _check_types(comm, cloud, fluid, remesh, time_settings) -> None:
+_ORDER = "(comm, cloud, fluid, remesh, time_settings)"
+
+
+def _check_set_up(comm, cloud, fluid, remesh, time_settings, extractors) -> None:
+    """Every check of the arguments of :class:`Simulation`, failing on every rank together.
+
+    A check that raised on one rank only (a cloud built on rank 0 alone, a NaN in one
+    rank's copy) left the others waiting for ever in the comparison of the clouds. So
+    each rank checks its own arguments, and one ``allgather`` of the outcomes decides:
+    an argument's error first, then a cloud that differs between ranks, then the checks
+    of the cloud (then the same everywhere), each raised on every rank.
+    """
+    own = _attempt(lambda: _check_arguments(cloud, fluid, remesh, time_settings, extractors))[1]
+    digest = None if own is not None or comm.size == 1 else _cloud_digest(cloud)
+    later = None if own is not None else _attempt(
+        lambda: _check_cloud(cloud, fluid or FluidSettings(), remesh or RemeshSettings()))[1]
+    outcomes = comm.allgather((_portable(own), digest, _portable(later)))
+    _raise_first(comm, [outcome[0] for outcome in outcomes], own)
+    _check_same_on_every_rank([outcome[1] for outcome in outcomes])
+    _raise_first(comm, [outcome[2] for outcome in outcomes], later)
+
+
+def _check_arguments(cloud, fluid, remesh, time_settings, extractors) -> None:
+    """The checks of one rank's arguments of :class:`Simulation` alone."""
+    _check_types(cloud, fluid, remesh, time_settings)
+    gdim = (fluid or FluidSettings()).gdim
+    if cloud.gdim != gdim:
+        raise ValueError(f"the cloud is {cloud.gdim}-D but gravity has {gdim} entries")
+    # Arrays changed in place since the cloud was made: a NaN velocity stops the set-up.
+    cloud.check()
+    if not all(callable(f) for f in extractors):
+        raise TypeError("extractors must be callables f(sim) -> dict")
+
+
+def _check_cloud(cloud: ParticleCloud, fluid: FluidSettings, remesh: RemeshSettings) -> None:
+    """The checks of a cloud a run can start from (the same on every rank)."""
+    if not (cloud.kind == Kind.FLUID).any():
+        raise ValueError("the cloud has no fluid particles: nothing to simulate")
+    fluid.check_materials(cloud.kind, cloud.material)
+    _check_nothing_behind_walls(cloud)
+    _check_nothing_beside_every_wall(cloud, fluid.gravity)
+    if remesh.refines_near_walls() and cloud.gdim == 3:
+        # Measured: a 3-D tank at rest with wall_refinement=0.5 had its floor pressure
+        # at 0.45 rho g H after 20 steps, moved at 0.39 sqrt(g H) and retried 5 steps.
+        raise ValueError("RemeshSettings.wall_refinement < 1 works in 2-D only: in 3-D "
+                         "a tank at rest with it did not stay at rest")
+
+
+def _check_types(cloud, fluid, remesh, time_settings) -> None:
     """A ``TypeError`` that names the argument of :class:`Simulation` given in the
     wrong place (settings passed positionally in another order, a list for a cloud):
     otherwise it fails later as an attribute error deep in the set-up."""
-    expected = (("comm", comm, MPI.Comm, False), ("cloud", cloud, ParticleCloud, False),
+    if cloud is None:
+        raise TypeError("Simulation: cloud must be a ParticleCloud, got NoneType; build it on "
+                        "every rank, or on rank 0 and broadcast it: cloud = comm.bcast(cloud, "
+                        "root=0)")
+    expected = (("cloud", cloud, ParticleCloud, False),
                 ("fluid", fluid, FluidSettings, True), ("remesh", remesh, RemeshSettings, True),
                 ("time_settings", time_settings, TimeSettings, True))
     for name, value, kind, optional in expected:
         if not (isinstance(value, kind) or (optional and value is None)):
             raise TypeError(f"Simulation: {name} must be a {kind.__name__}"
                             f"{' or None' if optional else ''}, got {type(value).__name__}; the "
-                            "order is (comm, cloud, fluid, remesh, time_settings)")
+                            f"order is {_ORDER}")
 
 
 def _csv_header(path: Path) -> list[str] | None:
@@ -980,20 +1087,22 @@ def _slip_normals(cloud: ParticleCloud, shape):
     return normals if normals.any() else None
 
 
-def _check_same_on_every_rank(comm, cloud: ParticleCloud) -> None:
-    """Raise on every rank when the replicated cloud differs between ranks.
+def _cloud_digest(cloud: ParticleCloud) -> str:
+    digest = hashlib.sha1()
+    for name, array in cloud.as_dict().items():
+        digest.update(name.encode())
+        digest.update(np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()
+
+
+def _check_same_on_every_rank(digests: list) -> None:
+    """Raise on every rank when the replicated cloud differs between ranks (given every
+    rank's digest of it).
 
     Rank 0 triangulates its copy and every rank hands its share of the coordinates
     to dolfinx, so clouds that differ (a jitter drawn without a fixed seed) would give
     a mesh of mixed coordinates, not an error.
     """
-    if comm.size == 1:
-        return
-    digest = hashlib.sha1()
-    for name, array in cloud.as_dict().items():
-        digest.update(name.encode())
-        digest.update(np.ascontiguousarray(array).tobytes())
-    digests = comm.allgather(digest.hexdigest())
     differ = [rank for rank, d in enumerate(digests) if d != digests[0]]
     if differ:
         raise ValueError(

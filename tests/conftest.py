@@ -1,5 +1,6 @@
 """Shared fixtures. Every test runs on 1 rank and under `mpirun -n 2`."""
 
+import faulthandler
 import shutil
 import tempfile
 from pathlib import Path
@@ -28,6 +29,16 @@ def pytest_unconfigure(config):
 @pytest.fixture
 def comm():
     return MPI.COMM_WORLD
+
+
+@pytest.fixture
+def no_hang():
+    """End the process if the test takes more than 120 s: a rank left waiting for ever
+    in a collective (the error it waits for raised on another rank only) then fails
+    the mpirun job instead of hanging the suite."""
+    faulthandler.dump_traceback_later(120, exit=True)
+    yield
+    faulthandler.cancel_dump_traceback_later()
 
 
 @pytest.fixture

@@ -325,6 +325,44 @@ def test_a_cloud_that_differs_between_ranks_is_a_clear_error(comm):
         _simulation(comm, cloud)
 
 
+@pytest.mark.parametrize("mistake", ["no cloud", "nan"])
+def test_a_set_up_error_on_one_rank_is_every_ranks_error(comm, no_hang, mistake):
+    # Before, under mpirun: the cloud built on rank 0 alone (no bcast) or a NaN in one
+    # rank's copy raised on that rank, and the others waited for ever in the
+    # comparison of the clouds.
+    last = comm.size - 1
+    cloud = _tank(0.05, width=0.2, depth=0.2)
+    if comm.rank == last:
+        if mistake == "no cloud":
+            cloud = None
+        else:
+            cloud.x[3, 0] = np.nan
+    error, message = {"no cloud": (TypeError, r"cloud must be a ParticleCloud, got NoneType; "
+                                              r"build it on every rank, .*comm.bcast\(cloud"),
+                      "nan": (ValueError, r"x has 1 non-finite .* particle\(s\) \[3\]")}[mistake]
+    with pytest.raises(error, match=message) as raised:
+        _simulation(comm, cloud)
+    if comm.size > 1:    # the same error everywhere, which says where it came from
+        assert str(raised.value).endswith(f"(on rank(s) [{last}] of {comm.size})")
+        assert comm.allgather(str(raised.value)) == [str(raised.value)] * comm.size
+
+
+def test_an_extractor_that_raises_on_one_rank_raises_on_every_rank(comm, no_hang):
+    # Before, the error reached rank 0 only, and the other ranks waited for ever.
+    def probe(sim):
+        if sim.comm.rank == 0 and sim.step_count == 2:
+            raise ValueError("probe failed here")
+        return {"probe": 1.0}
+
+    sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2), extractors=[probe])
+    with pytest.raises(ValueError, match="probe failed here"):
+        sim.run(np.inf, max_steps=3, progress_every=0)
+    assert sim.step_count == 2
+    sim.extractors = []              # the ranks are still in step: the run goes on
+    sim.run(np.inf, max_steps=1, progress_every=0)
+    assert sim.step_count == 3
+
+
 def test_an_extractor_that_returns_no_dict_is_named(comm):
     def front(sim):
         return sim.cloud.x[:, 0].max()      # a number, not {"front": ...}
