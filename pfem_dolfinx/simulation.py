@@ -37,6 +37,7 @@ import hashlib
 import io as _io
 import json
 import math
+import numbers
 import os
 import pickle
 import signal
@@ -592,10 +593,16 @@ class Simulation:
         extra = {}
         for k, extractor in enumerate(self.extractors):
             columns = extractor(self)
+            named = f"extractor {k} ({getattr(extractor, '__name__', extractor)!s})"
             if not isinstance(columns, dict):
-                raise TypeError(f"extractor {k} ({getattr(extractor, '__name__', extractor)!s}) "
-                                f"returned {type(columns).__name__}; an extractor returns a dict "
-                                "of diagnostics columns, e.g. {'front': x_max}")
+                raise TypeError(f"{named} returned {type(columns).__name__}; an extractor "
+                                "returns a dict of diagnostics columns, e.g. {'front': x_max}")
+            for column, value in columns.items():
+                # Found here, in the step that made it, not at the first checkpoint
+                # (the history's JSON), possibly hundreds of steps later.
+                if not _is_number(value):
+                    raise TypeError(f"{named} column {column!r} is {_described(value)}; a column "
+                                    "is one number a step, e.g. {'probe': float(p[3])}")
             extra.update(columns)
         return extra
 
@@ -903,6 +910,23 @@ def _peak_over_neighbours(cloud: ParticleCloud, shape) -> float:
     return float(cloud.p[top] / highest) if highest > 0 else math.inf
 
 
+def _is_number(value) -> bool:
+    """One real number or bool (numpy's too, or a 0-d array of one): a diagnostics value."""
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value[()]
+    return isinstance(value, (numbers.Real, np.bool_))
+
+
+def _described(value) -> str:
+    if isinstance(value, np.ndarray):
+        return f"an array of shape {value.shape}"
+    if isinstance(value, (str, bytes)):
+        return f"a {type(value).__name__} {value!r}"
+    if isinstance(value, (list, tuple)):
+        return f"a {type(value).__name__} of {len(value)} entries"
+    return f"a {type(value).__name__}"
+
+
 def _is_count(value) -> bool:
     """An integer >= 0 (a number of steps; not a bool, not a float)."""
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 0
@@ -948,6 +972,18 @@ def _check_arguments(cloud, fluid, remesh, time_settings, extractors) -> None:
         raise ValueError(f"the cloud is {cloud.gdim}-D but gravity has {gdim} entries")
     # Arrays changed in place since the cloud was made: a NaN velocity stops the set-up.
     cloud.check()
+    _check_extractors(extractors)
+
+
+def _check_extractors(extractors) -> None:
+    """A list (or tuple) of callables: a single one, or None, failed as "not iterable"."""
+    if not isinstance(extractors, (list, tuple)):
+        name = getattr(extractors, "__name__", "")
+        remedy = (f"write extractors=[{name if name.isidentifier() else 'f'}]" if callable(extractors)
+                  else "leave it out, or give [], for none" if extractors is None
+                  else "e.g. extractors=[front]")
+        raise TypeError(f"Simulation: extractors must be a list of callables f(sim) -> dict, "
+                        f"got {type(extractors).__name__}; {remedy}")
     if not all(callable(f) for f in extractors):
         raise TypeError("extractors must be callables f(sim) -> dict")
 

@@ -429,6 +429,42 @@ def test_a_run_continued_with_other_extractors_is_refused_by_name(comm, shared_t
     assert len(_csv_rows(out / "pfem_diagnostics.csv")) == 3    # header and steps 1, 2
 
 
+@pytest.mark.parametrize("value, described", [
+    (np.zeros(3), r"an array of shape \(3,\)"),
+    ([1.0, 2.0], "a list of 2 entries"),
+    ("high", "a str 'high'"),
+    (None, "a NoneType"),
+])
+def test_an_extractor_column_that_is_not_a_number_is_refused_in_its_step(comm, value, described):
+    # Before, an array was accepted every step, and the run failed at its first
+    # checkpoint ("can only convert an array of size 1 to a Python scalar", from the
+    # history's JSON), naming neither the extractor nor the column.
+    def probe(sim):
+        return {"depth": np.float32(0.2), "wet": np.bool_(True), "probe": value if sim.step_count == 2 else 0.0}
+
+    sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2), extractors=[probe])
+    with pytest.raises(TypeError, match=f"extractor 0 \\(probe\\) column 'probe' is {described}; "
+                                        "a column is one number a step"):
+        sim.run(np.inf, max_steps=3, progress_every=0)
+    assert sim.step_count == 2 and len(sim.history) == 1
+
+
+def _front(sim):
+    return {"front": sim.cloud.x[:, 0].max()}
+
+
+@pytest.mark.parametrize("extractors, message", [
+    (_front, r"extractors must be a list of callables f\(sim\) -> dict, got function; "
+             r"write extractors=\[_front\]"),
+    (None, "extractors must be a list of callables .*, got NoneType; leave it out, or give"),
+    ({"front": 1.0}, "extractors must be a list of callables .*, got dict"),
+])
+def test_extractors_that_are_not_a_list_are_refused(comm, extractors, message):
+    # Before: "'function' object is not iterable", "'NoneType' object is not iterable".
+    with pytest.raises(TypeError, match=message):
+        _simulation(comm, _tank(0.05, width=0.2, depth=0.2), extractors=extractors)
+
+
 def test_a_file_that_is_not_a_fitting_checkpoint_is_a_clear_error(comm, shared_tmp):
     sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2))
     junk, other, deep = shared_tmp / "junk.npz", shared_tmp / "other.npz", shared_tmp / "3d.npz"
