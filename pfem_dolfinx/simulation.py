@@ -37,9 +37,12 @@ import hashlib
 import io as _io
 import json
 import math
+import numbers
+import os
 import pickle
 import signal
 import time
+import zipfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,7 +53,7 @@ import scipy.sparse.csgraph
 import scipy.spatial
 from mpi4py import MPI
 
-from . import cloud_health, io
+from . import checks, cloud_health, io
 from .interrupt import StopAtStepEnd, raise_for
 from .fem_mesh import create_fem_mesh
 from .fluid import INVERTED, FluidSettings, FractionalStep, StepResult
@@ -64,7 +67,7 @@ __all__ = ["TimeSettings", "Simulation", "StepInfo"]
 
 @dataclass(frozen=True)
 class TimeSettings:
-    """Time stepping (checked when made).
+    """Time stepping (checked when made: a number may be numpy's, a bool is none).
 
     Attributes:
         dt_max: largest time step [s].
@@ -91,13 +94,18 @@ class TimeSettings:
     inversion_margin: float = 0.8
 
     def __post_init__(self):
+        for name, what in (("dt_max", "a positive number"), ("courant", "a number in (0, 1]"),
+                           ("dt_min", "a number in (0, dt_max)"), ("growth", "a number above 1"),
+                           ("inversion_margin", "a number in [0, 1)")):
+            checks.real_field(self, name, what)
+        checks.integer_field(self, "retries", "a non-negative integer")
         if not (math.isfinite(self.dt_max) and self.dt_max > 0):
             raise ValueError(f"TimeSettings.dt_max must be positive, got {self.dt_max!r}")
         if not (0 < self.courant <= 1):
             raise ValueError(f"TimeSettings.courant must be in (0, 1], got {self.courant!r}")
         if not (0 < self.dt_min < self.dt_max):
             raise ValueError(f"TimeSettings.dt_min must be in (0, dt_max), got {self.dt_min!r}")
-        if not (isinstance(self.retries, int) and self.retries >= 0):
+        if self.retries < 0:
             raise ValueError(f"TimeSettings.retries must be a non-negative integer, got {self.retries!r}")
         if not (math.isfinite(self.growth) and self.growth > 1):
             raise ValueError(f"TimeSettings.growth must be a number above 1, got {self.growth!r}")
@@ -148,37 +156,31 @@ class Simulation:
         remesh: remeshing parameters (alpha shape, particle removal and insertion).
         time_settings: time stepping.
         extractors: callables ``f(sim) -> dict`` of extra diagnostics columns (a front
-            position, a probe), evaluated after every step. ``sim.flying`` is then the
-            mask of the particles that flew (were in no cell) in that step.
+            position, a probe), evaluated after every step on every rank; one that
+            raises on one rank raises on every rank. ``sim.flying`` is then the mask
+            of the particles that flew (were in no cell) in that step.
+
+    The set-up checks fail on every rank together (a cloud that is None or has a NaN
+    on one rank only is every rank's error). Every method is collective: call it on
+    every rank, with the same arguments.
     """
 
     __slots__ = ("comm", "cloud", "fluid", "remesh", "time_settings", "solver", "t",
                  "step_count", "volume0", "extractors", "history", "_series", "_csv",
                  "_out", "_output_name", "_png_every", "_vtk_every", "_previous_volume", "dt_limit",
-                 "flying", "volume_escaped")
+                 "flying", "volume_escaped", "_columns")
 
     def __init__(self, comm, cloud: ParticleCloud, fluid: FluidSettings | None = None,
                  remesh: RemeshSettings | None = None, time_settings: TimeSettings | None = None,
                  extractors=()):
-        _check_types(comm, cloud, fluid, remesh, time_settings)
+        if not isinstance(comm, MPI.Comm):     # without one, no rank can tell the others
+            raise TypeError(f"Simulation: comm must be a Comm, got {type(comm).__name__}; "
+                            f"the order is {_ORDER}")
+        _check_set_up(comm, cloud, fluid, remesh, time_settings, extractors)
         self.comm = comm
         self.fluid = fluid or FluidSettings()
         self.remesh = remesh or RemeshSettings()
         self.time_settings = time_settings or TimeSettings()
-        if cloud.gdim != self.fluid.gdim:
-            raise ValueError(f"the cloud is {cloud.gdim}-D but gravity has {self.fluid.gdim} entries")
-        cloud.check()
-        _check_same_on_every_rank(comm, cloud)
-        if not (cloud.kind == Kind.FLUID).any():
-            raise ValueError("the cloud has no fluid particles: nothing to simulate")
-        self.fluid.check_materials(cloud.kind, cloud.material)
-        _check_nothing_behind_walls(cloud)
-        _check_nothing_beside_every_wall(cloud, self.fluid.gravity)
-        if self.remesh.refines_near_walls() and cloud.gdim == 3:
-            # Measured: a 3-D tank at rest with wall_refinement=0.5 had its floor pressure
-            # at 0.45 rho g H after 20 steps, moved at 0.39 sqrt(g H) and retried 5 steps.
-            raise ValueError("RemeshSettings.wall_refinement < 1 works in 2-D only: in 3-D "
-                             "a tank at rest with it did not stay at rest")
         self.cloud = cloud.copy()
         self.solver = FractionalStep(comm, self.fluid)
         self.t = 0.0
@@ -186,10 +188,8 @@ class Simulation:
         self.dt_limit = self.time_settings.dt_max   # lowered after a step needed a smaller dt
         self.flying = np.zeros(self.cloud.n, dtype=bool)   # in no cell in the last step
         self.extractors = list(extractors)
-        if not all(callable(f) for f in self.extractors):
-            raise TypeError("extractors must be callables f(sim) -> dict")
         self.history: list[dict] = []
-        self._series = self._csv = self._out = self._output_name = None
+        self._series = self._csv = self._out = self._output_name = self._columns = None
         self._png_every = self._vtk_every = 0
         self.volume0 = self._initialise_mass()
         self.volume_escaped = 0.0   # taken out of the container by escaped particles
@@ -245,6 +245,10 @@ class Simulation:
         checkpoint are kept, those a stopped run wrote after it are dropped (they are
         computed again). A new simulation replaces the files of an earlier run of the
         same ``name`` in ``folder``. Which of the two is decided at the first step.
+
+        Collective: call it on every rank, not on rank 0 alone (rank 0 writes the
+        files; a call on one rank leaves the ranks' collectives unmatched, and the
+        next step hangs).
         """
         for label, value in (("every", every), ("png_every", png_every)):
             if not _is_count(value):
@@ -282,6 +286,7 @@ class Simulation:
         made = _attempt(prepare)
         _publish(self.comm, 0, made, share_value=False)
         self._series = made[0]
+        self._columns = None        # the CSV's header, read or written with the first row
 
     # -- the loop -----------------------------------------------------------------------
     def run(self, t_end: float, max_steps: int | None = None, progress_every: int = 10,
@@ -289,8 +294,9 @@ class Simulation:
         """Advance to ``t_end`` (or ``max_steps`` steps), printing progress on rank 0.
 
         Progress every ``progress_every`` steps (0: none); a checkpoint to
-        ``checkpoint_path`` every ``checkpoint_every`` steps (0: none) and at the end of
-        the run. A ``t_end`` at or before the present time does nothing.
+        ``checkpoint_path`` (a file, not a folder) every ``checkpoint_every`` steps (0:
+        none) and, whenever ``checkpoint_path`` is given, at the end of a run that made
+        a step. A ``t_end`` at or before the present time does nothing.
 
         Ctrl-C (SIGINT), SIGTERM or SIGUSR1 stops the run at the end of the step it is
         in, on every rank; the checkpoint is written (when ``checkpoint_path`` is given),
@@ -300,6 +306,9 @@ class Simulation:
         ends (mpirun kills its ranks 0.5-2 s after Ctrl-C) still leaves one.
         """
         _check_run_arguments(t_end, max_steps, progress_every, checkpoint_every, checkpoint_path)
+        if checkpoint_path is not None:
+            # Rank 0 writes it: a folder in the way is its error, and every rank's.
+            _run_on(self.comm, 0, lambda: _check_checkpoint_file(checkpoint_path))
         if progress_every and checkpoint_path is not None and self.comm.size > 1 and self.comm.rank == 0:
             # mpirun gives its ranks 0.5-2 s after Ctrl-C (see interrupt.py); say what waits.
             log(f"to stop with {checkpoint_path} written: Ctrl-C (a step longer than the "
@@ -328,8 +337,9 @@ class Simulation:
                 stopped = stop.requested()
                 if stopped:
                     break
-            if checkpoint_path is not None and steps and not written and (checkpoint_every or stopped):
-                # The end of the run too, so that it can be continued from where it stopped.
+            if checkpoint_path is not None and steps and not written:
+                # The end of the run too, so that it can be continued from where it
+                # stopped (before, with checkpoint_every=0 only a stopped run wrote it).
                 self._checkpoint_and_say(checkpoint_path, progress_every, log)
         if stopped:
             if self.comm.rank == 0:
@@ -345,7 +355,15 @@ class Simulation:
             log(f"step {self.step_count:5d}  t={self.t:.4f}  checkpoint written to {path}", flush=True)
 
     def step(self, t_end: float = math.inf) -> StepInfo:
-        """One PFEM step; returns its :class:`StepInfo`."""
+        """One PFEM step, at most to ``t_end``; returns its :class:`StepInfo`.
+
+        Raises:
+            ValueError: ``t_end`` is not after the present time (the step would take a
+                dt of zero or below, which ended in six failed retries).
+        """
+        if not t_end > self.t:
+            raise ValueError(f"Simulation.step: t_end ({t_end!r}) must be after the present "
+                             f"time t={self.t:.6g}; run(t_end) does nothing there instead")
         start = time.perf_counter()
         if self._out is not None and self._series is None:
             self._open_output()
@@ -564,33 +582,57 @@ class Simulation:
         info.p_max = float(cloud.p[fluid].max(initial=0.0))
         info.p_max_over_neighbours = peak
         info.p_remesh_max = float(result.remesh_pressure)
-        info.extra = {}
         self.flying = np.zeros(cloud.n, dtype=bool)
         self.flying[isolated] = True
+        # Every rank runs them: one that raises on one rank raises on every rank.
+        info.extra = _agree(self.comm, _attempt(self._extracted))
+        return info
+
+    def _extracted(self) -> dict:
+        """The columns the extractors give for this step."""
+        extra = {}
         for k, extractor in enumerate(self.extractors):
             columns = extractor(self)
+            named = f"extractor {k} ({getattr(extractor, '__name__', extractor)!s})"
             if not isinstance(columns, dict):
-                raise TypeError(f"extractor {k} ({getattr(extractor, '__name__', extractor)!s}) "
-                                f"returned {type(columns).__name__}; an extractor returns a dict "
-                                "of diagnostics columns, e.g. {'front': x_max}")
-            info.extra.update(columns)
-        return info
+                raise TypeError(f"{named} returned {type(columns).__name__}; an extractor "
+                                "returns a dict of diagnostics columns, e.g. {'front': x_max}")
+            for column, value in columns.items():
+                # Found here, in the step that made it, not at the first checkpoint
+                # (the history's JSON), possibly hundreds of steps later.
+                if not _is_number(value):
+                    raise TypeError(f"{named} column {column!r} is {_described(value)}; a column "
+                                    "is one number a step, e.g. {'probe': float(p[3])}")
+            extra.update(columns)
+        return extra
 
     def _write_row(self, info: StepInfo) -> None:
         row = info.row()
+        if self._out is not None:
+            # Rank 0 appends; its error (columns that differ from the header) is raised
+            # as the same ValueError on every rank.
+            _run_on(self.comm, 0, lambda: self._append_row(row))
         self.history.append(row)
-        if self._out is None:
-            return
 
-        def append():
-            new = not self._csv.exists()
-            with open(self._csv, "a", newline="") as f:
-                writer = csv.DictWriter(f, fieldnames=list(row))
-                if new:
-                    writer.writeheader()
-                writer.writerow(row)
+    def _append_row(self, row: dict) -> None:
+        """Append ``row`` to the diagnostics CSV under its header, by column name (rank 0).
 
-        _run_on(self.comm, 0, append, share_value=False)
+        Each row was written in its own keys' order under the first row's header, so
+        an extractor that returned its keys in another order swapped the values under
+        their names, and a column that came later gave rows longer than the header.
+        """
+        if self._columns is None:
+            self._columns = _csv_header(self._csv)     # a continued run's CSV has its own
+        new = self._columns is None
+        if not new:
+            _check_columns(self._csv, row, self._columns)
+        columns = list(row) if new else self._columns
+        with open(self._csv, "a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=columns)
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+        self._columns = columns
 
     def _write_fields(self, info: StepInfo, shape) -> None:
         if self._out is None:
@@ -609,7 +651,12 @@ class Simulation:
     # -- checkpoints ------------------------------------------------------------------------
     def checkpoint(self, path) -> None:
         """Write the whole state (cloud, time, step, initial volume, the diagnostics
-        history) atomically."""
+        history) atomically.
+
+        Collective: call it on every rank, not on rank 0 alone (rank 0 writes the file
+        and tells the others; a call on one rank leaves the ranks' collectives
+        unmatched, and the next step hangs).
+        """
         write = lambda: io.atomic_write(path, _checkpoint_bytes(self._state()))
         # Every rank returns once the file is complete, or raises if it could not be.
         _run_on(self.comm, 0, write, share_value=False)
@@ -622,30 +669,33 @@ class Simulation:
                     **{name: array.copy() for name, array in self.cloud.as_dict().items()})
 
     def restore(self, path) -> None:
-        """Continue from a checkpoint written by :meth:`checkpoint`."""
-        with _checkpoint(path) as data:
-            cloud = ParticleCloud.from_dict(data)
-            if cloud.gdim != self.fluid.gdim:
-                raise ValueError(f"{path}: the checkpoint's cloud is {cloud.gdim}-D, this "
-                                 f"simulation is {self.fluid.gdim}-D (its gravity)")
-            if not (cloud.kind == Kind.FLUID).any():
-                raise ValueError(f"{path}: the checkpoint's cloud has no fluid particles")
-            # Before any state changes: a checkpoint of other fluids leaves this one as it was.
-            self.fluid.check_materials(cloud.kind, cloud.material)
-            self.cloud = cloud
-            self.t = float(data["t"])
-            self.step_count = int(data["step"])
-            self.volume0 = float(data["volume0"])
-            self.volume_escaped = float(data["volume_escaped"]) if "volume_escaped" in data else 0.0
-            self.dt_limit = float(data["dt_limit"]) if "dt_limit" in data else self.time_settings.dt_max
-            # A diagnostic only (the remesh's share of the volume change in the next
-            # row): unknown in checkpoints written before it was kept.
-            self._previous_volume = (float(data["volume_previous"]) if "volume_previous" in data
-                                     else math.nan)
-            # The diagnostics of the steps before, so that a continued run's history is
-            # the whole run's, as an uninterrupted one's is.
-            self.history = (json.loads(zlib.decompress(data["history"].tobytes()).decode())
-                            if "history" in data else [])
+        """Continue from a checkpoint written by :meth:`checkpoint`.
+
+        Collective: call it on every rank, not on rank 0 alone (every rank holds the
+        whole cloud; restored on one rank only, the ranks hold different clouds and
+        times, and the run hangs).
+        """
+        data = _checkpoint(path)
+        cloud = ParticleCloud.from_dict(data)
+        if cloud.gdim != self.fluid.gdim:
+            raise ValueError(f"{path}: the checkpoint's cloud is {cloud.gdim}-D, this "
+                             f"simulation is {self.fluid.gdim}-D (its gravity)")
+        if not (cloud.kind == Kind.FLUID).any():
+            raise ValueError(f"{path}: the checkpoint's cloud has no fluid particles")
+        # Before any state changes: a checkpoint of other fluids leaves this one as it was.
+        self.fluid.check_materials(cloud.kind, cloud.material)
+        history = _history_of(path, data)
+        self.cloud = cloud
+        self.t = float(data["t"])
+        self.step_count = int(data["step"])
+        self.volume0 = float(data["volume0"])
+        self.volume_escaped = float(data["volume_escaped"]) if "volume_escaped" in data else 0.0
+        self.dt_limit = float(data["dt_limit"]) if "dt_limit" in data else self.time_settings.dt_max
+        # A diagnostic only (the remesh's share of the volume change in the next
+        # row): unknown in checkpoints written before it was kept.
+        self._previous_volume = (float(data["volume_previous"]) if "volume_previous" in data
+                                 else math.nan)
+        self.history = history
         self.flying = np.zeros(self.cloud.n, dtype=bool)
 
 
@@ -657,6 +707,18 @@ def _checkpoint_bytes(state: dict) -> bytes:
     buffer = _io.BytesIO()
     np.savez(buffer, **{**state, "history": _history_bytes(state["history"])})
     return buffer.getvalue()
+
+
+def _history_of(path, data: dict) -> list[dict]:
+    """The diagnostics of the steps before a checkpoint, so that a continued run's
+    history is the whole run's, as an uninterrupted one's is (none in old checkpoints)."""
+    if "history" not in data:
+        return []
+    try:
+        return json.loads(zlib.decompress(data["history"].tobytes()).decode())
+    except (zlib.error, UnicodeDecodeError, ValueError) as err:
+        raise ValueError(f"{path} is not a pfem-dolfinx checkpoint: its history could not be "
+                         f"read ({type(err).__name__}: {err}); the file is corrupt") from None
 
 
 class _LastWholeStep:
@@ -687,22 +749,37 @@ class _LastWholeStep:
             pass
 
 
-def _checkpoint(path):
-    """The arrays of a checkpoint file, or a ``ValueError`` that says it is not one."""
+# What numpy raises for a file that is not a whole .npz archive: a truncated one is a
+# BadZipFile when opened, one with a damaged array a BadZipFile (bad CRC) or a zlib,
+# EOF or reshape error when that array is read.
+_UNREADABLE = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error)
+
+
+def _checkpoint(path) -> dict:
+    """Every array of a checkpoint file, read, or a ``ValueError`` that says it is not one."""
     try:
         data = np.load(path)
     except FileNotFoundError:
         raise
-    except (OSError, ValueError, EOFError) as err:
+    except _UNREADABLE as err:
         raise ValueError(f"{path} is not a pfem-dolfinx checkpoint (numpy could not read "
                          f"it: {err})") from None
     files = getattr(data, "files", None)      # None: a .npy array, not an archive
-    missing = [key for key in _CHECKPOINT_KEYS if files is None or key not in files]
-    if missing:
-        if files is not None:
-            data.close()
-        raise ValueError(f"{path} is not a pfem-dolfinx checkpoint: it has no {missing}")
-    return data
+    if files is None:
+        raise ValueError(f"{path} is not a pfem-dolfinx checkpoint: it has no {list(_CHECKPOINT_KEYS)}")
+    with data:
+        missing = [key for key in _CHECKPOINT_KEYS if key not in files]
+        if missing:
+            raise ValueError(f"{path} is not a pfem-dolfinx checkpoint: it has no {missing}")
+        arrays = {}
+        for key in files:
+            try:
+                arrays[key] = data[key]
+            except _UNREADABLE as err:
+                raise ValueError(f"{path} is not a pfem-dolfinx checkpoint: its array {key!r} "
+                                 f"could not be read ({type(err).__name__}: {err}); the file is "
+                                 "truncated or corrupt") from None
+    return arrays
 
 
 def _attempt(compute):
@@ -737,6 +814,49 @@ def _publish(comm, root: int, attempt, share_value: bool = True):
         own = attempt[1] if comm.rank == root else None
         raise own if own is not None else error
     return value
+
+
+def _agree(comm, attempt):
+    """The value of this rank's ``attempt``; the first error of any rank raised on
+    every rank (collective).
+
+    For work that every rank does (the extractors): one rank's error alone would
+    leave the others waiting for ever in the next collective.
+    """
+    value, error = attempt
+    _raise_first(comm, comm.allgather(_portable(error)), error)
+    return value
+
+
+def _portable(error):
+    """An error as ``(type, message)`` for the other ranks (None for none): a type
+    that cannot travel goes as a RuntimeError that names it."""
+    if error is None:
+        return None
+    try:
+        pickle.dumps(type(error))
+        return type(error), str(error)
+    except Exception:  # noqa: BLE001  a class made inside a function
+        return RuntimeError, f"{type(error).__name__}: {error}"
+
+
+def _raise_first(comm, errors: list, own) -> None:
+    """Raise the error of the first rank in ``errors`` that has one, the same on
+    every rank; with the ranks that raised it when not every rank did."""
+    failed = [rank for rank, error in enumerate(errors) if error is not None]
+    if not failed:
+        return
+    kind, message = errors[failed[0]]
+    ranks = [rank for rank in failed if errors[rank] == errors[failed[0]]]
+    if len(ranks) == comm.size and own is not None:
+        raise own       # every rank's own: as on one rank, with its traceback
+    if len(ranks) < comm.size:
+        message = f"{message} (on rank(s) {ranks} of {comm.size})"
+    try:
+        shared = kind(message)
+    except Exception:  # noqa: BLE001  a type that wants more than a message
+        shared = RuntimeError(f"{kind.__name__}: {message}")
+    raise shared from own
 
 
 def _picklable(attempt):
@@ -790,6 +910,23 @@ def _peak_over_neighbours(cloud: ParticleCloud, shape) -> float:
     return float(cloud.p[top] / highest) if highest > 0 else math.inf
 
 
+def _is_number(value) -> bool:
+    """One real number or bool (numpy's too, or a 0-d array of one): a diagnostics value."""
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value[()]
+    return isinstance(value, (numbers.Real, np.bool_))
+
+
+def _described(value) -> str:
+    if isinstance(value, np.ndarray):
+        return f"an array of shape {value.shape}"
+    if isinstance(value, (str, bytes)):
+        return f"a {type(value).__name__} {value!r}"
+    if isinstance(value, (list, tuple)):
+        return f"a {type(value).__name__} of {len(value)} entries"
+    return f"a {type(value).__name__}"
+
+
 def _is_count(value) -> bool:
     """An integer >= 0 (a number of steps; not a bool, not a float)."""
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 0
@@ -805,18 +942,103 @@ def _history_bytes(history: list[dict]) -> np.ndarray:
     return np.frombuffer(zlib.compress(text.encode(), 6), dtype=np.uint8)
 
 
-def _check_types(comm, cloud, fluid, remesh, time_settings) -> None:
+_ORDER = "(comm, cloud, fluid, remesh, time_settings)"
+
+
+def _check_set_up(comm, cloud, fluid, remesh, time_settings, extractors) -> None:
+    """Every check of the arguments of :class:`Simulation`, failing on every rank together.
+
+    A check that raised on one rank only (a cloud built on rank 0 alone, a NaN in one
+    rank's copy) left the others waiting for ever in the comparison of the clouds. So
+    each rank checks its own arguments, and one ``allgather`` of the outcomes decides:
+    an argument's error first, then a cloud that differs between ranks, then the checks
+    of the cloud (then the same everywhere), each raised on every rank.
+    """
+    own = _attempt(lambda: _check_arguments(cloud, fluid, remesh, time_settings, extractors))[1]
+    digest = None if own is not None or comm.size == 1 else _cloud_digest(cloud)
+    later = None if own is not None else _attempt(
+        lambda: _check_cloud(cloud, fluid or FluidSettings(), remesh or RemeshSettings()))[1]
+    outcomes = comm.allgather((_portable(own), digest, _portable(later)))
+    _raise_first(comm, [outcome[0] for outcome in outcomes], own)
+    _check_same_on_every_rank([outcome[1] for outcome in outcomes])
+    _raise_first(comm, [outcome[2] for outcome in outcomes], later)
+
+
+def _check_arguments(cloud, fluid, remesh, time_settings, extractors) -> None:
+    """The checks of one rank's arguments of :class:`Simulation` alone."""
+    _check_types(cloud, fluid, remesh, time_settings)
+    gdim = (fluid or FluidSettings()).gdim
+    if cloud.gdim != gdim:
+        raise ValueError(f"the cloud is {cloud.gdim}-D but gravity has {gdim} entries")
+    # Arrays changed in place since the cloud was made: a NaN velocity stops the set-up.
+    cloud.check()
+    _check_extractors(extractors)
+
+
+def _check_extractors(extractors) -> None:
+    """A list (or tuple) of callables: a single one, or None, failed as "not iterable"."""
+    if not isinstance(extractors, (list, tuple)):
+        name = getattr(extractors, "__name__", "")
+        remedy = (f"write extractors=[{name if name.isidentifier() else 'f'}]" if callable(extractors)
+                  else "leave it out, or give [], for none" if extractors is None
+                  else "e.g. extractors=[front]")
+        raise TypeError(f"Simulation: extractors must be a list of callables f(sim) -> dict, "
+                        f"got {type(extractors).__name__}; {remedy}")
+    if not all(callable(f) for f in extractors):
+        raise TypeError("extractors must be callables f(sim) -> dict")
+
+
+def _check_cloud(cloud: ParticleCloud, fluid: FluidSettings, remesh: RemeshSettings) -> None:
+    """The checks of a cloud a run can start from (the same on every rank)."""
+    if not (cloud.kind == Kind.FLUID).any():
+        raise ValueError("the cloud has no fluid particles: nothing to simulate")
+    fluid.check_materials(cloud.kind, cloud.material)
+    _check_nothing_behind_walls(cloud)
+    _check_nothing_beside_every_wall(cloud, fluid.gravity)
+    if remesh.refines_near_walls() and cloud.gdim == 3:
+        # Measured: a 3-D tank at rest with wall_refinement=0.5 had its floor pressure
+        # at 0.45 rho g H after 20 steps, moved at 0.39 sqrt(g H) and retried 5 steps.
+        raise ValueError("RemeshSettings.wall_refinement < 1 works in 2-D only: in 3-D "
+                         "a tank at rest with it did not stay at rest")
+
+
+def _check_types(cloud, fluid, remesh, time_settings) -> None:
     """A ``TypeError`` that names the argument of :class:`Simulation` given in the
     wrong place (settings passed positionally in another order, a list for a cloud):
     otherwise it fails later as an attribute error deep in the set-up."""
-    expected = (("comm", comm, MPI.Comm, False), ("cloud", cloud, ParticleCloud, False),
+    if cloud is None:
+        raise TypeError("Simulation: cloud must be a ParticleCloud, got NoneType; build it on "
+                        "every rank, or on rank 0 and broadcast it: cloud = comm.bcast(cloud, "
+                        "root=0)")
+    expected = (("cloud", cloud, ParticleCloud, False),
                 ("fluid", fluid, FluidSettings, True), ("remesh", remesh, RemeshSettings, True),
                 ("time_settings", time_settings, TimeSettings, True))
     for name, value, kind, optional in expected:
         if not (isinstance(value, kind) or (optional and value is None)):
             raise TypeError(f"Simulation: {name} must be a {kind.__name__}"
                             f"{' or None' if optional else ''}, got {type(value).__name__}; the "
-                            "order is (comm, cloud, fluid, remesh, time_settings)")
+                            f"order is {_ORDER}")
+
+
+def _csv_header(path: Path) -> list[str] | None:
+    """The column names of a diagnostics CSV, None when it is absent or empty."""
+    if not path.exists():
+        return None
+    with open(path, newline="") as f:
+        return next(csv.reader(f), None)
+
+
+def _check_columns(path: Path, row: dict, columns: list[str]) -> None:
+    """Raise a ``ValueError`` naming the columns of ``row`` that the CSV's header lacks
+    and those it has that ``row`` lacks; nothing is written then."""
+    new = [name for name in row if name not in columns]
+    missing = [name for name in columns if name not in row]
+    if new or missing:
+        raise ValueError(
+            f"step {row.get('step')}: the diagnostics columns differ from the header of "
+            f"{path}: new {new}, missing {missing}; every step must give the same columns "
+            "(each extractor the same keys, and a run continued from a checkpoint the "
+            "extractors of the run that wrote the CSV), or write to another folder or name")
 
 
 def _keep_rows_up_to(path: Path, step: int) -> None:
@@ -849,6 +1071,21 @@ def _check_run_arguments(t_end, max_steps, progress_every, checkpoint_every,
     if checkpoint_every and checkpoint_path is None:
         # Otherwise the checkpoints the user asked for would silently not be written.
         raise ValueError(f"Simulation.run: checkpoint_every={checkpoint_every} needs a checkpoint_path")
+    # The first checkpoint is written after a step at the earliest: a bad path must
+    # not wait for it.
+    if checkpoint_path is not None and not isinstance(checkpoint_path, (str, os.PathLike)):
+        raise ValueError(f"Simulation.run: checkpoint_path must be a str or a path, got "
+                         f"{checkpoint_path!r} ({type(checkpoint_path).__name__})")
+    if checkpoint_path is not None and not os.fspath(checkpoint_path):
+        raise ValueError("Simulation.run: checkpoint_path is empty; give the file to write, "
+                         "e.g. 'run.npz'")
+
+
+def _check_checkpoint_file(path) -> None:
+    """Raise when ``path`` is an existing folder (the rename into it failed after step 1)."""
+    if Path(path).is_dir():
+        raise ValueError(f"Simulation.run: checkpoint_path {str(path)!r} is a folder; give the "
+                         f"file to write, e.g. {str(Path(path) / 'run.npz')!r}")
 
 
 def _nearest_distance(cloud: ParticleCloud, nodes: np.ndarray) -> np.ndarray:
@@ -886,20 +1123,22 @@ def _slip_normals(cloud: ParticleCloud, shape):
     return normals if normals.any() else None
 
 
-def _check_same_on_every_rank(comm, cloud: ParticleCloud) -> None:
-    """Raise on every rank when the replicated cloud differs between ranks.
+def _cloud_digest(cloud: ParticleCloud) -> str:
+    digest = hashlib.sha1()
+    for name, array in cloud.as_dict().items():
+        digest.update(name.encode())
+        digest.update(np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()
+
+
+def _check_same_on_every_rank(digests: list) -> None:
+    """Raise on every rank when the replicated cloud differs between ranks (given every
+    rank's digest of it).
 
     Rank 0 triangulates its copy and every rank hands its share of the coordinates
     to dolfinx, so clouds that differ (a jitter drawn without a fixed seed) would give
     a mesh of mixed coordinates, not an error.
     """
-    if comm.size == 1:
-        return
-    digest = hashlib.sha1()
-    for name, array in cloud.as_dict().items():
-        digest.update(name.encode())
-        digest.update(np.ascontiguousarray(array).tobytes())
-    digests = comm.allgather(digest.hexdigest())
     differ = [rank for rank, d in enumerate(digests) if d != digests[0]]
     if differ:
         raise ValueError(

@@ -288,6 +288,32 @@ def test_a_run_that_asks_for_checkpoints_ends_with_one(comm, shared_tmp):
         assert hint == ([lines[0]] if comm.size > 1 else [])
 
 
+def test_a_run_with_a_checkpoint_path_ends_with_a_checkpoint(comm, shared_tmp):
+    # Before, with checkpoint_every=0 only a stopped run wrote it, though the
+    # docstring said "and at the end of the run".
+    path = shared_tmp / "only_at_the_end.npz"
+    sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2))
+    sim.run(np.inf, max_steps=2, progress_every=0, checkpoint_path=path)
+    comm.barrier()
+    with np.load(path) as data:
+        assert int(data["step"]) == 2 and float(data["t"]) == sim.t
+
+
+@pytest.mark.parametrize("where, message", [
+    ("folder", r"checkpoint_path '.*' is a folder; give the file to write, e.g. '.*run.npz'"),
+    ("empty", "checkpoint_path is empty"),
+    ("number", r"checkpoint_path must be a str or a path, got 5 \(int\)"),
+])
+def test_a_bad_checkpoint_path_is_refused_before_the_first_step(comm, shared_tmp, where, message):
+    # Before: IsADirectoryError on the temporary file's rename, "PosixPath('.') has an
+    # empty name" or a TypeError, each after step 1 (or hundreds of steps later).
+    path = {"folder": shared_tmp, "empty": "", "number": 5}[where]
+    sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2))
+    with pytest.raises(ValueError, match=message):
+        sim.run(np.inf, max_steps=2, progress_every=0, checkpoint_every=1, checkpoint_path=path)
+    assert sim.step_count == 0
+
+
 def test_a_cloud_that_differs_between_ranks_is_a_clear_error(comm):
     cloud = _tank(0.05, width=0.2, depth=0.2)
     _simulation(comm, cloud)                 # the same everywhere: accepted
@@ -299,6 +325,44 @@ def test_a_cloud_that_differs_between_ranks_is_a_clear_error(comm):
         _simulation(comm, cloud)
 
 
+@pytest.mark.parametrize("mistake", ["no cloud", "nan"])
+def test_a_set_up_error_on_one_rank_is_every_ranks_error(comm, no_hang, mistake):
+    # Before, under mpirun: the cloud built on rank 0 alone (no bcast) or a NaN in one
+    # rank's copy raised on that rank, and the others waited for ever in the
+    # comparison of the clouds.
+    last = comm.size - 1
+    cloud = _tank(0.05, width=0.2, depth=0.2)
+    if comm.rank == last:
+        if mistake == "no cloud":
+            cloud = None
+        else:
+            cloud.x[3, 0] = np.nan
+    error, message = {"no cloud": (TypeError, r"cloud must be a ParticleCloud, got NoneType; "
+                                              r"build it on every rank, .*comm.bcast\(cloud"),
+                      "nan": (ValueError, r"x has 1 non-finite .* particle\(s\) \[3\]")}[mistake]
+    with pytest.raises(error, match=message) as raised:
+        _simulation(comm, cloud)
+    if comm.size > 1:    # the same error everywhere, which says where it came from
+        assert str(raised.value).endswith(f"(on rank(s) [{last}] of {comm.size})")
+        assert comm.allgather(str(raised.value)) == [str(raised.value)] * comm.size
+
+
+def test_an_extractor_that_raises_on_one_rank_raises_on_every_rank(comm, no_hang):
+    # Before, the error reached rank 0 only, and the other ranks waited for ever.
+    def probe(sim):
+        if sim.comm.rank == 0 and sim.step_count == 2:
+            raise ValueError("probe failed here")
+        return {"probe": 1.0}
+
+    sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2), extractors=[probe])
+    with pytest.raises(ValueError, match="probe failed here"):
+        sim.run(np.inf, max_steps=3, progress_every=0)
+    assert sim.step_count == 2
+    sim.extractors = []              # the ranks are still in step: the run goes on
+    sim.run(np.inf, max_steps=1, progress_every=0)
+    assert sim.step_count == 3
+
+
 def test_an_extractor_that_returns_no_dict_is_named(comm):
     def front(sim):
         return sim.cloud.x[:, 0].max()      # a number, not {"front": ...}
@@ -307,6 +371,98 @@ def test_an_extractor_that_returns_no_dict_is_named(comm):
         _run(comm, _tank(0.05, width=0.2, depth=0.2), 1, extractors=[front])
     with pytest.raises(TypeError, match="extractors must be callables"):
         _simulation(comm, _tank(0.05, width=0.2, depth=0.2), extractors=[{"front": 1.0}])
+
+
+def _csv_rows(path):
+    import csv
+
+    with open(path, newline="") as f:
+        return list(csv.reader(f))
+
+
+def test_diagnostics_columns_are_written_by_name(comm, shared_tmp):
+    # Before, every row was written in its own keys' order under the first row's
+    # header: the values of a and b were swapped from the second row on.
+    def swapping(sim):
+        return {"a": 1.0, "b": 2.0} if sim.step_count == 1 else {"b": 2.0, "a": 1.0}
+
+    sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2), extractors=[swapping])
+    sim.output(shared_tmp / "by_name")
+    sim.run(np.inf, max_steps=3, progress_every=0)
+    comm.barrier()
+    header, *rows = _csv_rows(shared_tmp / "by_name" / "pfem_diagnostics.csv")
+    a, b = header.index("a"), header.index("b")
+    assert len(rows) == 3 and all((r[a], r[b]) == ("1.0", "2.0") for r in rows)
+    assert all(len(r) == len(header) for r in rows)
+
+
+def test_diagnostics_columns_that_change_are_refused_by_name(comm, shared_tmp):
+    # Before: a column that came later gave rows one field longer than the header.
+    def late(sim):
+        return {} if sim.step_count == 1 else {"front": 0.1}
+
+    sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2), extractors=[late])
+    sim.output(shared_tmp / "late")
+    with pytest.raises(ValueError, match=r"step 2: the diagnostics columns differ from the "
+                                         r"header of .*: new \['front'\], missing \[\]"):
+        sim.run(np.inf, max_steps=3, progress_every=0)
+    comm.barrier()
+    header, *rows = _csv_rows(shared_tmp / "late" / "pfem_diagnostics.csv")
+    assert len(rows) == 1 and "front" not in header     # the row was not written
+    assert len(sim.history) == 1
+
+
+def test_a_run_continued_with_other_extractors_is_refused_by_name(comm, shared_tmp):
+    # Before: the continued rows had a column more than the header of the CSV they went on.
+    front = lambda sim: {"front": 0.1}
+    depth = lambda sim: {"depth": 0.2}
+    path, out = shared_tmp / "continued.npz", shared_tmp / "continued"
+    first = _simulation(comm, _tank(0.05, width=0.2, depth=0.2), extractors=[front])
+    first.output(out)
+    first.run(np.inf, max_steps=2, progress_every=0, checkpoint_path=path)
+    again = _simulation(comm, _tank(0.05, width=0.2, depth=0.2), extractors=[front, depth])
+    again.restore(path)
+    again.output(out)
+    with pytest.raises(ValueError, match=r"step 3: .*new \['depth'\], missing \[\]"):
+        again.run(np.inf, max_steps=1, progress_every=0)
+    comm.barrier()
+    assert len(_csv_rows(out / "pfem_diagnostics.csv")) == 3    # header and steps 1, 2
+
+
+@pytest.mark.parametrize("value, described", [
+    (np.zeros(3), r"an array of shape \(3,\)"),
+    ([1.0, 2.0], "a list of 2 entries"),
+    ("high", "a str 'high'"),
+    (None, "a NoneType"),
+])
+def test_an_extractor_column_that_is_not_a_number_is_refused_in_its_step(comm, value, described):
+    # Before, an array was accepted every step, and the run failed at its first
+    # checkpoint ("can only convert an array of size 1 to a Python scalar", from the
+    # history's JSON), naming neither the extractor nor the column.
+    def probe(sim):
+        return {"depth": np.float32(0.2), "wet": np.bool_(True), "probe": value if sim.step_count == 2 else 0.0}
+
+    sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2), extractors=[probe])
+    with pytest.raises(TypeError, match=f"extractor 0 \\(probe\\) column 'probe' is {described}; "
+                                        "a column is one number a step"):
+        sim.run(np.inf, max_steps=3, progress_every=0)
+    assert sim.step_count == 2 and len(sim.history) == 1
+
+
+def _front(sim):
+    return {"front": sim.cloud.x[:, 0].max()}
+
+
+@pytest.mark.parametrize("extractors, message", [
+    (_front, r"extractors must be a list of callables f\(sim\) -> dict, got function; "
+             r"write extractors=\[_front\]"),
+    (None, "extractors must be a list of callables .*, got NoneType; leave it out, or give"),
+    ({"front": 1.0}, "extractors must be a list of callables .*, got dict"),
+])
+def test_extractors_that_are_not_a_list_are_refused(comm, extractors, message):
+    # Before: "'function' object is not iterable", "'NoneType' object is not iterable".
+    with pytest.raises(TypeError, match=message):
+        _simulation(comm, _tank(0.05, width=0.2, depth=0.2), extractors=extractors)
 
 
 def test_a_file_that_is_not_a_fitting_checkpoint_is_a_clear_error(comm, shared_tmp):
@@ -327,6 +483,35 @@ def test_a_file_that_is_not_a_fitting_checkpoint_is_a_clear_error(comm, shared_t
     with pytest.raises(FileNotFoundError):
         sim.restore(shared_tmp / "missing.npz")
     assert sim.step_count == 0 and sim.t == 0.0     # nothing changed
+
+
+@pytest.mark.parametrize("damage", ["truncated", "bad array", "bad history"])
+def test_a_truncated_or_corrupt_checkpoint_is_a_clear_error(comm, shared_tmp, damage):
+    # Before: zipfile.BadZipFile ("File is not a zip file") from np.load, or "Bad CRC-32
+    # for file 'v.npy'" later, from reading the array.
+    import zipfile
+
+    sim = _run(comm, _tank(0.05, width=0.2, depth=0.2), 1)
+    path = shared_tmp / f"{damage.replace(' ', '_')}.npz"
+    sim.checkpoint(path)
+    comm.barrier()
+    if comm.rank == 0:
+        data = bytearray(path.read_bytes())
+        if damage == "truncated":
+            del data[len(data) // 2:]
+        else:       # the last byte of one array's data: the archive itself is whole
+            members = zipfile.ZipFile(path).infolist()
+            k = [m.filename for m in members].index("v.npy" if damage == "bad array" else "history.npy")
+            data[members[k + 1].header_offset - 1] ^= 0xFF
+        path.write_bytes(bytes(data))
+    comm.barrier()
+    fresh = _simulation(comm, _tank(0.05, width=0.2, depth=0.2))
+    message = {"truncated": "is not a pfem-dolfinx checkpoint .numpy could not read it",
+               "bad array": "is not a pfem-dolfinx checkpoint: its array 'v' could not be read",
+               "bad history": "is not a pfem-dolfinx checkpoint: its array 'history' could not"}
+    with pytest.raises(ValueError, match=message[damage]):
+        fresh.restore(path)
+    assert fresh.step_count == 0 and fresh.t == 0.0     # nothing changed
 
 
 @pytest.mark.parametrize("kwargs, message", [
@@ -389,6 +574,58 @@ def test_bad_time_settings_name_the_problem(kwargs, message):
 def test_bad_cloud_health_settings_name_the_problem(kwargs, message):
     with pytest.raises(ValueError, match=message):
         RemeshSettings(**kwargs)
+
+
+def test_settings_take_numpy_numbers_as_numbers():
+    # Before: "rho must be a positive number, got 1000.0" for np.float32(1000), and the
+    # same for np.int64 in the integer fields. They are kept as Python numbers.
+    from pfem_dolfinx.fluid import Fluid
+
+    fluid = FluidSettings(rho=np.float32(1000), mu=np.float64(1e-3), max_iterations=np.int64(20),
+                          tolerance=np.float32(1e-4), gravity=np.array([0.0, -G]))
+    assert (fluid.rho, fluid.max_iterations, fluid.gravity) == (1000.0, 20, (0.0, -G))
+    assert type(fluid.rho) is float and type(fluid.max_iterations) is int
+    assert FluidSettings(fluids=[Fluid(np.float32(800), np.int64(1))]).fluids[0] == Fluid(800.0, 1.0)
+    assert RemeshSettings(alpha=np.int64(2), keep_dry_wall_cells=np.bool_(True)).alpha == 2.0
+    assert RemeshSettings(alpha=np.float32(1.4)).alpha == pytest.approx(1.4)
+    times = TimeSettings(dt_max=np.float32(4e-3), retries=np.int64(3))
+    assert type(times.dt_max) is float and times.retries == 3
+
+
+@pytest.mark.parametrize("make, kwargs, message", [
+    (TimeSettings, dict(dt_max="5e-3"), r"TimeSettings.dt_max must be a positive number, got '5e-3' \(str\)"),
+    (TimeSettings, dict(dt_max=None), r"TimeSettings.dt_max must be a positive number, got None"),
+    (TimeSettings, dict(dt_max=True), r"TimeSettings.dt_max must be a positive number, got True \(bool\)"),
+    (TimeSettings, dict(courant="0.5"), "TimeSettings.courant must be a number in"),
+    (TimeSettings, dict(growth=None), "TimeSettings.growth must be a number above 1"),
+    (TimeSettings, dict(inversion_margin="0.8"), "TimeSettings.inversion_margin must be"),
+    (TimeSettings, dict(retries=True), "TimeSettings.retries must be a non-negative integer, got True"),
+    (FluidSettings, dict(rho=True), r"FluidSettings.rho must be a positive number, got True \(bool\)"),
+    (FluidSettings, dict(tolerance="1e-4"), "FluidSettings.tolerance must be a number in"),
+    (FluidSettings, dict(tolerance=None), "FluidSettings.tolerance must be a number in"),
+    (FluidSettings, dict(max_iterations=True), "FluidSettings.max_iterations must be an integer"),
+    (FluidSettings, dict(pressure_tolerance="1e-3"), "FluidSettings.pressure_tolerance must be"),
+    (FluidSettings, dict(gravity=None), "FluidSettings.gravity must be a tuple of 2 or 3"),
+    (FluidSettings, dict(gravity=-G), "FluidSettings.gravity must be a tuple of 2 or 3"),
+    (FluidSettings, dict(gravity=("0", "-9.81")), "FluidSettings.gravity must be a tuple of 2 or 3"),
+    (FluidSettings, dict(fluids=None), "FluidSettings.fluids must be a tuple or list of Fluid"),
+    (FluidSettings, dict(free_surface_pressure="no"), "free_surface_pressure must be True or False"),
+    (FluidSettings, dict(reuse_operator="no"), "reuse_operator must be True or False"),
+    (FluidSettings, dict(reuse_preconditioner=1), "reuse_preconditioner must be True or False"),
+    (FluidSettings, dict(petsc_options=None), "FluidSettings.petsc_options must be a dict"),
+    (FluidSettings, dict(petsc_options=[("ksp_type", "cg")]), "petsc_options must be a dict"),
+    (FluidSettings, dict(petsc_prefix=3), "FluidSettings.petsc_prefix must be a str"),
+    (RemeshSettings, dict(alpha=True), "RemeshSettings.alpha must be a positive number, got True"),
+    (RemeshSettings, dict(insert_factor=False), "RemeshSettings.insert_factor must be"),
+    (RemeshSettings, dict(volume_recovery_offset=True), "volume_recovery_offset must be"),
+    (RemeshSettings, dict(wall_distance="0.5"), "RemeshSettings.wall_distance must be a number"),
+    (RemeshSettings, dict(keep_dry_wall_cells="no"), "keep_dry_wall_cells must be True or False"),
+], ids=lambda v: v.__name__ if isinstance(v, type) else None)
+def test_settings_of_the_wrong_type_name_the_field(make, kwargs, message):
+    # Before: TypeErrors that named no field ("must be real number, not str"), bools
+    # taken as 1 and 0, and keep_dry_wall_cells="no" taken as True.
+    with pytest.raises(ValueError, match=message):
+        make(**kwargs)
 
 
 def test_pressure_tolerance_defaults_depend_on_the_dimension_and_a_given_one_wins():
@@ -676,6 +913,18 @@ def test_bad_run_arguments_name_the_problem_before_any_step(comm, kwargs, messag
     with pytest.raises(ValueError, match=message):
         sim.run(**kwargs)
     assert sim.step_count == 0
+
+
+def test_a_step_to_a_time_not_ahead_is_a_clear_error(comm):
+    # Before: six retries at dt = 0 (or dt = -1, "a cell turned inside out"), then
+    # "did not converge even with dt=0".
+    sim = _run(comm, _tank(0.05, width=0.2, depth=0.2), 1)
+    for t_end in (sim.t, 0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match=r"step: t_end \(.*\) must be after the present time"):
+            sim.step(t_end)
+    assert sim.step_count == 1
+    sim.step(sim.t + 1e-3)
+    assert sim.step_count == 2
 
 
 @pytest.mark.parametrize("kwargs, message", [
