@@ -10,12 +10,13 @@ or ``SystemExit`` (the others). A second signal stops at once, as without this.
 
 Under ``mpirun``, Ctrl-C reaches the ranks as SIGTERM and mpirun kills them soon after
 (Open MPI 4.1: SIGTERM after its ``odls_base_sigkill_timeout`` of 1 s and SIGKILL 1 s
-later; Open MPI 5.0: SIGTERM at once and SIGKILL 0.5 s later, both measured), and a
+later; Open MPI 5.0: SIGTERM at once and SIGKILL 0.5 s later, both measured; Open MPI
+6.0.0rc2 kills them at once, with nothing to catch), and a
 batch system's SIGTERM is followed by SIGKILL too. So the first signal also calls
 ``on_signal`` at once, in the handler: the run gives one that writes the checkpoint of
 the last whole step, which a step longer than the grace time would otherwise lose. A
 step that ends in time then writes its own. SIGUSR1 is why the third signal is caught:
-mpirun forwards it to every rank and kills nothing (Open MPI 4.1 and 5.0 alike), so
+mpirun forwards it to every rank and kills nothing (Open MPI 4.1, 5.0 and 6.0 alike), so
 ``kill -USR1 <mpirun's pid>`` stops a run at the end of its step however long the
 step is.
 """

@@ -311,9 +311,9 @@ class Simulation:
             _run_on(self.comm, 0, lambda: _check_checkpoint_file(checkpoint_path))
         if progress_every and checkpoint_path is not None and self.comm.size > 1 and self.comm.rank == 0:
             # mpirun gives its ranks 0.5-2 s after Ctrl-C (see interrupt.py); say what waits.
-            log(f"to stop with {checkpoint_path} written: Ctrl-C (a step longer than the "
-                f"0.5-2 s mpirun then gives is done again after the restart), or "
-                f"kill -USR1 <pid of mpirun> (at the end of the step)", flush=True)
+            log(f"to stop with {checkpoint_path} written: kill -USR1 <pid of mpirun> (at the "
+                f"end of the step), or Ctrl-C (the step before it when the step outlasts "
+                f"mpirun's grace; Open MPI 6 gives none)", flush=True)
         steps, stopped, written = 0, 0, False
         last = None
         if checkpoint_path is not None and self.comm.rank == 0:

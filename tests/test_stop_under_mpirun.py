@@ -7,6 +7,7 @@ not something every MPI allows).
 """
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -38,6 +39,12 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
+def _open_mpi_major() -> int:
+    """Open MPI's major version, 0 for another MPI."""
+    found = re.search(r"Open MPI\)? (\d+)\.", cli._mpirun_version())
+    return int(found.group(1)) if found else 0
+
+
 @pytest.mark.skipif(shutil.which("mpirun") is None, reason="no mpirun on PATH")
 @pytest.mark.parametrize("signum", [signal.SIGUSR1, signal.SIGINT])
 def test_a_signal_to_mpirun_leaves_the_checkpoint_of_a_whole_step(comm, tmp_path, signum):
@@ -46,6 +53,10 @@ def test_a_signal_to_mpirun_leaves_the_checkpoint_of_a_whole_step(comm, tmp_path
     that of the step before, written when the SIGTERM came."""
     if comm.size > 1:
         pytest.skip("starts mpirun itself: run from the 1-rank pytest")
+    if signum == signal.SIGINT and _open_mpi_major() >= 6:
+        # Measured with 6.0.0rc2 (Debian sid): on SIGINT or SIGTERM to mpirun the ranks
+        # die at once, with no signal a handler sees, so nothing can be written.
+        pytest.skip("Open MPI 6 kills its ranks on Ctrl-C without a SIGTERM first")
     script, path = tmp_path / "slow_run.py", tmp_path / "run.npz"
     script.write_text(SCRIPT)
     # os.environ is the environment this process started with: MPI's singleton start
