@@ -885,6 +885,19 @@ def test_fluid_beside_every_wall_is_a_clear_error_and_fluid_above_the_tank_is_no
         Simulation(comm, cloud)
 
 
+def test_fluid_that_starts_against_a_wall_is_a_clear_error(comm):
+    # The first step's cloud health would remove it with its water: a box a quarter
+    # spacing off the floor lost 11 of 36 particles, 4.5 % of its volume.
+    h = 0.04
+    tank = geometry.tank([0.5, 0.4], h, layers=2)
+    low = ParticleCloud.concatenate([geometry.box([h, 0.25 * h], [0.2, 0.2], h), tank])
+    with pytest.raises(ValueError, match=r"fluid particle\(s\) start closer to a wall than "
+                                         r"wall_distance = 0.5 h, e.g. particle 0"):
+        Simulation(comm, low)
+    # Past half a spacing the first step keeps it (a lattice h off is the usual start).
+    Simulation(comm, ParticleCloud.concatenate([geometry.box([h, 0.6 * h], [0.2, 0.2], h), tank]))
+
+
 @pytest.mark.parametrize("where", ["between the layers", "beyond the wall", "below the floor"])
 def test_fluid_that_starts_behind_a_wall_is_a_clear_error(comm, where):
     # During a run such particles escaped and are removed; at the start they are a
