@@ -361,8 +361,8 @@ class Simulation:
             ValueError: ``t_end`` is not after the present time (the step would take a
                 dt of zero or below, which ended in six failed retries).
         """
-        if not t_end > self.t:
-            raise ValueError(f"Simulation.step: t_end ({t_end!r}) must be after the present "
+        if not (checks.is_real(t_end) and t_end > self.t):
+            raise ValueError(f"Simulation.step: t_end ({t_end!r}) must be a time after the present "
                              f"time t={self.t:.6g}; run(t_end) does nothing there instead")
         start = time.perf_counter()
         if self._out is not None and self._series is None:

@@ -932,8 +932,8 @@ def test_a_step_to_a_time_not_ahead_is_a_clear_error(comm):
     # Before: six retries at dt = 0 (or dt = -1, "a cell turned inside out"), then
     # "did not converge even with dt=0".
     sim = _run(comm, _tank(0.05, width=0.2, depth=0.2), 1)
-    for t_end in (sim.t, 0.0, -1.0, float("nan")):
-        with pytest.raises(ValueError, match=r"step: t_end \(.*\) must be after the present time"):
+    for t_end in (sim.t, 0.0, -1.0, float("nan"), "1", None):
+        with pytest.raises(ValueError, match=r"step: t_end \(.*\) must be a time after the present"):
             sim.step(t_end)
     assert sim.step_count == 1
     sim.step(sim.t + 1e-3)
