@@ -50,6 +50,18 @@ def _signal_at(step: int, signum, times: int = 1, ranks=(0,)):
     return send
 
 
+def _continued_and_whole(comm, path, more: int, total: int):
+    """The run continued from ``path`` for ``more`` steps, and one of ``total`` steps
+    never stopped, checked to be at the same time with the same particles."""
+    whole = _simulation(comm)
+    whole.run(np.inf, max_steps=total, progress_every=0)
+    again = _simulation(comm)
+    again.restore(path)
+    again.run(np.inf, max_steps=more, progress_every=0)
+    assert again.t == whole.t and np.array_equal(again.cloud.x, whole.cloud.x)
+    return again, whole
+
+
 @pytest.mark.parametrize("signum, raised", [(signal.SIGINT, KeyboardInterrupt),
                                             (signal.SIGTERM, SystemExit),
                                             (signal.SIGUSR1, SystemExit)])
@@ -76,12 +88,7 @@ def test_a_signal_stops_every_rank_at_the_end_of_the_step_with_a_checkpoint(
     assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
     assert signal.getsignal(signal.SIGUSR1) == signal.SIG_DFL
     # And the run continues from the checkpoint as if it had not stopped.
-    whole = _simulation(comm)
-    whole.run(np.inf, max_steps=6, progress_every=0)
-    again = _simulation(comm)
-    again.restore(path)
-    again.run(np.inf, max_steps=3, progress_every=0)
-    assert again.t == whole.t and np.array_equal(again.cloud.x, whole.cloud.x)
+    again, whole = _continued_and_whole(comm, path, 3, 6)
     # Its history is the whole run's: the checkpoint holds the rows before it.
     untimed = [[{k: v for k, v in r.items() if k not in TIMING} for r in sim_.history]
                for sim_ in (again, whole)]
@@ -132,12 +139,7 @@ def test_a_signal_writes_the_last_whole_step_at_once_in_case_the_step_cannot_end
         assert int(data["step"]) == 3 and float(data["t"]) == sim.t
     assert not list(shared_tmp.glob(".at_once.npz.tmp*"))
     # What it held is the run after step 2: continued, it is the run never stopped.
-    whole = _simulation(comm)
-    whole.run(np.inf, max_steps=5, progress_every=0)
-    again = _simulation(comm)
-    again.restore(early)
-    again.run(np.inf, max_steps=3, progress_every=0)
-    assert again.t == whole.t and np.array_equal(again.cloud.x, whole.cloud.x)
+    _continued_and_whole(comm, early, 3, 5)
 
 
 def test_an_ignored_signal_stays_ignored(comm, handlers):
