@@ -42,6 +42,7 @@ import os
 import pickle
 import signal
 import time
+import warnings
 import zipfile
 import zlib
 from dataclasses import dataclass
@@ -62,7 +63,11 @@ from .particles import Kind, ParticleCloud
 from .volume import facet_normals, recover_volume, signed_measure, time_to_inversion
 from .walls import behind_wall, beside_every_wall, slip_normals
 
-__all__ = ["TimeSettings", "Simulation", "StepInfo"]
+__all__ = ["TimeSettings", "Simulation", "StepInfo", "SparseFluidWarning"]
+
+
+class SparseFluidWarning(UserWarning):
+    """The starting fluid is much sparser than its h: it starts as spray."""
 
 
 @dataclass(frozen=True)
@@ -996,6 +1001,7 @@ def _check_cloud(cloud: ParticleCloud, fluid: FluidSettings, remesh: RemeshSetti
     _check_nothing_behind_walls(cloud)
     _check_nothing_beside_every_wall(cloud, fluid.gravity)
     _check_nothing_against_walls(cloud, remesh)
+    _check_spacing_is_h(cloud, remesh)
     if remesh.refines_near_walls() and cloud.gdim == 3:
         # Measured: a 3-D tank at rest with wall_refinement=0.5 had its floor pressure
         # at 0.45 rho g H after 20 steps, moved at 0.39 sqrt(g H) and retried 5 steps.
@@ -1194,6 +1200,32 @@ def _check_nothing_against_walls(cloud: ParticleCloud, remesh: RemeshSettings) -
                   "the first step would remove them with their water; start the fluid at "
                   "least that far from the walls (a lattice h from them, as geometry.box "
                   "and geometry.tank make it)")
+
+
+def _check_spacing_is_h(cloud: ParticleCloud, remesh: RemeshSettings) -> None:
+    """Raise when the fluid's spacing is far from its h (a unit slip, h of another cloud).
+
+    h sets every distance of the method. Ten times too large, the first step merges
+    the fluid away and says only that no fluid is left: an error. Ten times too small,
+    no simplex passes the alpha shape and the water falls as loose particles with
+    p = 0: a warning, as a spray of droplets is a state a run may start from. The
+    bounds are wide, for gross mistakes only: the median nearest distance within
+    [remove_distance / 2, 2 alpha] times h (a lattice at spacing h gives 1).
+    """
+    fluid = np.flatnonzero(cloud.kind == Kind.FLUID)
+    if fluid.size <= cloud.gdim:      # a droplet of a few particles has no spacing to judge
+        return
+    distance = scipy.spatial.cKDTree(cloud.x).query(cloud.x[fluid], k=2)[0][:, 1]
+    ratio = float(np.median(distance / cloud.h[fluid]))
+    low, high = 0.5 * remesh.cloud_health(cloud.gdim)[0], 2.0 * remesh.alpha
+    said = (f"the fluid particles' median nearest distance is {ratio:.3g} times their h "
+            f"(h = {np.median(cloud.h[fluid]):.4g}), outside [{low:g}, {high:g}]: h is the "
+            "particle spacing (geometry.box(..., h) makes both)")
+    if ratio < low:
+        raise ValueError(said + "; with this h the first step would merge most of them")
+    if ratio > high:
+        warnings.warn(said + "; with this h no cell passes the alpha shape and the fluid "
+                      "flies as spray", SparseFluidWarning, stacklevel=4)
 
 
 def _refuse_fluid(cloud: ParticleCloud, mask: np.ndarray, where: str, remedy: str) -> None:

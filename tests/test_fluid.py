@@ -6,7 +6,7 @@ from mpi4py import MPI
 
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry
 from pfem_dolfinx.fluid import FluidSettings
-from pfem_dolfinx.simulation import Simulation, TimeSettings
+from pfem_dolfinx.simulation import SparseFluidWarning, Simulation, TimeSettings
 
 from conftest import lattice_tank_3d
 
@@ -137,8 +137,10 @@ def test_a_spray_with_no_mesh_flies_and_a_cloud_with_no_fluid_left_stops(comm):
     h, dt = 0.02, 5e-3
     start = np.array([[0.1 + 4 * h * i, 0.2 + 4 * h * j] for i in range(3) for j in range(2)])
     spray = ParticleCloud(start, h, v=np.tile([0.3, 0.0], (6, 1)))
-    sim = _simulation(comm, ParticleCloud.concatenate([spray, geometry.tank([0.6, 0.4], h,
-                                                                          layers=2)]), dt=dt)
+    # Far sparser than h: said, as h may be wrong, but a spray is a state to start from.
+    with pytest.warns(SparseFluidWarning, match="median nearest distance is 4 times their h"):
+        sim = _simulation(comm, ParticleCloud.concatenate([spray, geometry.tank([0.6, 0.4], h,
+                                                                              layers=2)]), dt=dt)
     sim.run(np.inf, max_steps=20, progress_every=0)
     n = sim.step_count
     assert n == 20 and all(row["iterations"] == 0 for row in sim.history)
@@ -883,6 +885,17 @@ def test_fluid_beside_every_wall_is_a_clear_error_and_fluid_above_the_tank_is_no
     cloud.x[5] = [5.0, 5.0]
     with pytest.raises(ValueError, match=r"1 fluid particle\(s\) start beside every wall, e.g. particle 5"):
         Simulation(comm, cloud)
+
+
+def test_fluid_far_denser_than_its_h_is_a_clear_error(comm):
+    # h ten times the spacing (a unit slip): the first step merged the fluid away and
+    # said only "no fluid particle is left".
+    h = 0.04
+    tank = geometry.tank([0.5, 0.4], h, layers=2)
+    dense = geometry.box([h, h], [0.2, 0.2], h / 10)
+    dense.h[:] = h
+    with pytest.raises(ValueError, match=r"median nearest distance is 0.1 times their h"):
+        Simulation(comm, ParticleCloud.concatenate([dense, tank]))
 
 
 def test_fluid_that_starts_against_a_wall_is_a_clear_error(comm):
