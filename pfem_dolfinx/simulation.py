@@ -45,7 +45,7 @@ import time
 import warnings
 import zipfile
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -1183,19 +1183,15 @@ def _check_nothing_beside_every_wall(cloud: ParticleCloud, gravity) -> None:
 def _check_nothing_against_walls(cloud: ParticleCloud, remesh: RemeshSettings) -> None:
     """Raise when fluid starts nearer a wall than the cloud's health lets it stay.
 
-    The first step would remove it (:func:`cloud_health.removals`, the same distance
-    rule), and with it the water the user placed there: a box of fluid started a
-    quarter spacing off the floor lost 11 of its 36 particles, 4.5 % of its volume.
+    The first step would remove it, and with it the water the user placed there: a box
+    of fluid started a quarter spacing off the floor lost 11 of its 36 particles, 4.5 %
+    of its volume. Asked of :func:`cloud_health.removals` itself, with the merging of
+    fluid pairs off, so that the rule is the one the step applies.
     """
-    solid = cloud.kind != Kind.FLUID
-    fluid = np.flatnonzero(~solid)
-    if not solid.any():
-        return
-    wall_distance = remesh.cloud_health(cloud.gdim)[1]
-    distance, nearest = scipy.spatial.cKDTree(cloud.x[solid]).query(cloud.x[fluid])
-    limit = wall_distance * np.minimum(cloud.h[fluid], cloud.h[solid][nearest])
+    walls_only = replace(remesh, remove_distance=0.0)
     near = np.zeros(cloud.n, dtype=bool)
-    near[fluid[distance < limit]] = True
+    near[cloud_health.removals(cloud, walls_only, np.zeros(cloud.n, dtype=bool))] = True
+    wall_distance = remesh.cloud_health(cloud.gdim)[1]
     _refuse_fluid(cloud, near, f"closer to a wall than wall_distance = {wall_distance:g} h",
                   "the first step would remove them with their water; start the fluid at "
                   "least that far from the walls (a lattice h from them, as geometry.box "
