@@ -162,7 +162,7 @@ def create_fem_mesh(comm, cloud: ParticleCloud, shape: AlphaShape | None,
     mesh = compat.create_mesh(comm, local_cells, cloud.x[chunks[comm.rank]], domain, destinations)
     clock.lap("create_mesh")
     V = compat.functionspace(mesh, 1)
-    W = compat.functionspace(mesh, 1, (gdim,))
+    W = compat.blocked_functionspace(V, (gdim,))
     clock.lap("spaces")
 
     node_particle = input_particle[np.asarray(mesh.geometry.input_global_indices, dtype=np.int64)]

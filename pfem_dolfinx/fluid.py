@@ -594,7 +594,7 @@ class _Step:
         tic = time.perf_counter()
         mesh, V, W = fem.mesh, fem.V, fem.W
         self.bs = bs = mesh.geometry.dim
-        P = compat.functionspace(mesh, 1, (2 * bs,))
+        P = compat.blocked_functionspace(V, (2 * bs,))
         if not np.array_equal(compat.dofmap_list(P), compat.dofmap_list(V)):
             raise RuntimeError("the pair space numbers its nodes unlike the pressure space")
         consts = {F.dt: dolfinx.fem.Constant(mesh, float(dt)),

@@ -173,6 +173,27 @@ def test_a_compiled_form_bound_to_a_mesh_assembles_what_dolfinx_assembles(comm):
         vec.destroy()
 
 
+@pytest.mark.parametrize("shape", [(2,), (4,)])
+def test_a_blocked_space_is_the_scalar_one_blocked(comm, shape):
+    # Made from V's dofmap on 0.5: the same node at every block index, and Functions
+    # and forms on it as on a space of its own.
+    cloud = geometry.box([0, 0], [1, 1], 0.1, jitter=0.1, seed=5)
+    fm = create_fem_mesh(comm, cloud, rank0_shape(comm, cloud))
+    blocked = compat.blocked_functionspace(fm.V, shape)
+    own = compat.functionspace(fm.mesh, 1, shape)
+    assert np.array_equal(compat.dofmap_list(blocked), compat.dofmap_list(fm.V))
+    assert blocked.dofmap.bs == shape[0]
+    for space in (blocked, own):
+        u = dolfinx.fem.Function(space)
+        u.interpolate(lambda x: np.vstack([x[0] + 2 * x[1]] + [x[1]] * (shape[0] - 1)))
+        # div of the first two components: 1 + 1 over the unit square's mesh measure
+        value = comm.allreduce(dolfinx.fem.assemble_scalar(compat.form(
+            (u[0].dx(0) + u[1].dx(1)) * ufl.dx)), op=MPI.SUM)
+        area = comm.allreduce(dolfinx.fem.assemble_scalar(compat.form(
+            dolfinx.fem.Constant(fm.mesh, 1.0) * ufl.dx(domain=fm.mesh))), op=MPI.SUM)
+        assert value == pytest.approx(2 * area, rel=1e-12)
+
+
 def test_spaces_made_twice_are_alike(comm):
     # The elements are made once and shared (compat's cache): the spaces of two calls
     # must still number their dofs alike and have the shape asked for.
