@@ -132,6 +132,12 @@ class FluidSettings:
             where slivers move far within a step, keeping it regardless cost
             iterations and retries, hence the contraction test. False assembles it
             every iteration.
+        inexact_increments: solve the pressure increments after a step's first to a
+            relative tolerance of :meth:`pressure_stop` (unless the KSP's own is
+            looser), not :meth:`pressure_ksp_rtol`: each is a correction that the
+            stop measures against that tolerance, so its own error is that much
+            smaller again. The converged state agrees to the KSP tolerance. False
+            solves every increment to the KSP's rtol.
         remesh_projection: before Step 1, correct v^n so that it meets the continuity
             equation of the new mesh (assembled at x^n, where the last step left those
             terms in balance on the old cells): the divergence that new cells bring
@@ -163,6 +169,7 @@ class FluidSettings:
     projection: str = "implicit"
     reuse_preconditioner: bool = True
     reuse_operator: bool = True
+    inexact_increments: bool = True
     remesh_projection: bool = False
     max_iterations: int = 20
     tolerance: float = 1e-4
@@ -181,7 +188,7 @@ class FluidSettings:
             raise ValueError(f"FluidSettings.tau must be one of {_TAU}, got {self.tau!r}")
         _check_positive(self, "tau_inertia", optional=True)
         for name in ("free_surface_pressure", "reuse_preconditioner", "reuse_operator",
-                     "remesh_projection"):
+                     "inexact_increments", "remesh_projection"):
             checks.flag_field(self, name)
         checks.integer_field(self, "max_iterations", "an integer >= 1")
         checks.real_field(self, "tolerance", "a number in (0, 1)")
@@ -735,6 +742,15 @@ class _Step:
         b = self._continuity(self.v_star)
         self._prepare_operator(minv, keep=not rebuild, reuse_pc=reuse_pc)
         self.timings["assembly"] += time.perf_counter() - tic
+        if reuse_pc and self.settings.inexact_increments:
+            # A later increment is a correction that the stop compares with
+            # pressure_stop: solved to that relative residual, its own error is
+            # pressure_stop times smaller still. To the first solve's rtol, two orders
+            # below, those solves took a fifth more CG iterations. (An absolute
+            # tolerance from the first solve instead let an increment take no
+            # iteration, dp = 0, which the stop took for convergence.)
+            rtol, atol, divtol, max_it = self.ksp.getTolerances()
+            self.ksp.setTolerances(rtol=max(rtol, self.settings.pressure_stop()))
         return self._solve(b)
 
     def remesh_projection(self) -> float:

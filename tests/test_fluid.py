@@ -5,7 +5,7 @@ import pytest
 from mpi4py import MPI
 
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry
-from pfem_dolfinx.fluid import FluidSettings
+from pfem_dolfinx.fluid import FluidSettings, FractionalStep
 from pfem_dolfinx.simulation import SparseFluidWarning, Simulation, TimeSettings
 
 from conftest import lattice_tank_3d
@@ -227,6 +227,27 @@ def test_kept_operator_converges_to_the_same_solution(comm):
     assert np.abs(kept.cloud.p - fresh.cloud.p).max() < 1e-5 * 1000 * G * 0.3
     assert kept.history[-1]["total_volume"] == pytest.approx(fresh.history[-1]["total_volume"],
                                                              rel=1e-7)
+
+
+def test_inexact_increments_reach_the_same_state_in_fewer_cg_iterations(comm, monkeypatch):
+    # Later increments solved to the pressure tolerance, not two orders below it: the
+    # same state to the KSP tolerance, for fewer CG iterations.
+    cg = {True: 0, False: 0}
+    solve = FractionalStep.solve
+
+    def counted(self, *args, **kwargs):
+        x, v, p, result = solve(self, *args, **kwargs)
+        cg[self.settings.inexact_increments] += result.ksp_iterations
+        return x, v, p, result
+
+    monkeypatch.setattr(FractionalStep, "solve", counted)
+    cloud = _column_collapse()
+    inexact, each = (_run(comm, cloud, 8, FluidSettings(inexact_increments=flag), dt=4e-3)
+                     for flag in (True, False))
+    assert [r["iterations"] for r in inexact.history] == [r["iterations"] for r in each.history]
+    assert np.abs(inexact.cloud.x - each.cloud.x).max() < 1e-6 * 0.3
+    assert np.abs(inexact.cloud.p - each.cloud.p).max() < 1e-4 * 1000 * G * 0.3
+    assert cg[True] < 0.9 * cg[False]   # 125 against 164 measured (0.76)
 
 
 @pytest.mark.parametrize("remesh", [RemeshSettings(), RemeshSettings(wall_refinement=0.5)],
@@ -614,6 +635,7 @@ def test_settings_take_numpy_numbers_as_numbers():
     (FluidSettings, dict(free_surface_pressure="no"), "free_surface_pressure must be True or False"),
     (FluidSettings, dict(reuse_operator="no"), "reuse_operator must be True or False"),
     (FluidSettings, dict(reuse_preconditioner=1), "reuse_preconditioner must be True or False"),
+    (FluidSettings, dict(inexact_increments=None), "inexact_increments must be True or False"),
     (FluidSettings, dict(petsc_options=None), "FluidSettings.petsc_options must be a dict"),
     (FluidSettings, dict(petsc_options=[("ksp_type", "cg")]), "petsc_options must be a dict"),
     (FluidSettings, dict(petsc_prefix=3), "FluidSettings.petsc_prefix must be a str"),
