@@ -49,10 +49,11 @@ def positive_int(text: str) -> int:
 
 
 def fraction(text: str) -> float:
-    """A number in [0, 1) (a jitter as a fraction of the spacing)."""
+    """A number in [0, 0.5) (a jitter as a fraction of the spacing, as ``geometry.box``
+    takes it: at half the spacing two neighbours may land on one point)."""
     value = _number(text)
-    if not 0 <= value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 0 and below 1, got {text!r}")
+    if not 0 <= value < 0.5:
+        raise argparse.ArgumentTypeError(f"must be at least 0 and below 0.5, got {text!r}")
     return value
 
 

@@ -12,18 +12,86 @@ the normalised average of the normals of the faces that meet there and are never
 
 from __future__ import annotations
 
+import math
+import os
+
 import numpy as np
 
+from .checks import is_real
 from .particles import Kind, ParticleCloud
 
 __all__ = ["box", "polygon", "wall", "tank", "gmsh_nodes", "from_gmsh"]
 
+# Qhull (scipy's Delaunay) and Triangle number the points of a triangulation with
+# int32: a cloud of more points cannot be meshed at all.
+_MOST_PARTICLES = 2**31 - 1
+
+
+def _number(value):
+    """``value`` as a Python float when it is one real number (numpy's too), else None."""
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value[()]
+    return float(value) if is_real(value) else None
+
 
 def _spacing_check(h: float) -> float:
-    h = float(h)
-    if not (np.isfinite(h) and h > 0):
-        raise ValueError(f"particle spacing h must be positive, got {h!r}")
-    return h
+    number = _number(h)
+    if number is None:
+        raise ValueError(f"particle spacing h must be a positive number, got {h!r} "
+                         f"({type(h).__name__})")
+    if not (np.isfinite(number) and number > 0):
+        raise ValueError(f"particle spacing h must be positive, got {number!r}")
+    return number
+
+
+def _layers_check(what: str, layers) -> int:
+    """``layers`` as an int: a whole number >= 1 (1.5 was cut to 1, True taken as 1)."""
+    number = _number(layers)
+    if number is None or not (math.isfinite(number) and number == int(number) and number >= 1):
+        raise ValueError(f"{what} needs a whole number of layers >= 1, got {layers!r}")
+    return int(number)
+
+
+def _jitter_check(jitter) -> float:
+    """``jitter`` as a float in [0, 0.5): at half the spacing two neighbours, each moved
+    towards the other, may land on one point (a duplicate the mesher refuses)."""
+    number = _number(jitter)
+    if number is None or not 0 <= number < 0.5:
+        raise ValueError(f"box jitter must be a number in [0, 0.5) (a fraction of h), got "
+                         f"{jitter!r}")
+    return number
+
+
+def _memory_bytes():
+    """The machine's physical memory in bytes, None where the system does not say."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def _count_check(what: str, count, h: float, gdim: int) -> None:
+    """Refuse a shape of more particles than can be meshed or held, before any array of
+    them is made (a box of 1e14 lattice points failed in numpy, or the system killed
+    the process).
+
+    Args:
+        count: how many particles (or lattice points) the shape would make; a float
+            when it is too large to say exactly.
+    """
+    said = f"{count:,}" if isinstance(count, int) else "over 1e308"
+    if count > _MOST_PARTICLES:
+        raise ValueError(f"{what} at h = {h:g} would make {said} particles, more than the "
+                         f"{_MOST_PARTICLES:,} that Qhull and Triangle can number (int32): "
+                         "take a larger h or a smaller shape")
+    # The cloud's own arrays: x, v and normal of gdim floats, p, h, mass and work,
+    # kind and slip of a byte, body and material of four.
+    need = count * (8 * (3 * gdim + 4) + 10)
+    memory = _memory_bytes()
+    if memory is not None and need > memory:
+        raise ValueError(f"{what} at h = {h:g} would make {said} particles, whose arrays "
+                         f"alone take {need / 1e9:.3g} GB, more than this machine's "
+                         f"{memory / 1e9:.3g} GB of memory: take a larger h or a smaller shape")
 
 
 def _vertices_check(what: str, vertices, closed: bool, least: int) -> np.ndarray:
@@ -84,11 +152,19 @@ def _self_crossing(vertices: np.ndarray):
     return tuple(int(k) for k in pairs[0]) if len(pairs) else None
 
 
-def _lattice(lower, upper, h) -> np.ndarray:
-    """Points of a lattice that fits the box exactly, spacing as close to h as it can."""
+def _lattice(lower, upper, h, what: str = "box") -> np.ndarray:
+    """Points of a lattice that fits the box exactly, spacing as close to h as it can.
+
+    ``what`` names the shape in the error of a lattice too large to make.
+    """
+    with np.errstate(over="ignore"):
+        steps = (np.asarray(upper, dtype=float) - lower) / h
+    if not np.isfinite(steps).all():        # a span over h beyond the floats
+        _count_check(what, math.inf, h, len(steps))
+    counts = [max(int(round(s)), 1) + 1 for s in steps]
+    _count_check(what, math.prod(counts), h, len(counts))
     axes = []
-    for lo, hi in zip(lower, upper):
-        count = max(int(round((hi - lo) / h)), 1) + 1
+    for lo, hi, count in zip(lower, upper, counts):
         axes.append(np.linspace(lo, hi, count))
     grids = np.meshgrid(*axes, indexing="ij")
     return np.column_stack([g.ravel() for g in grids])
@@ -109,18 +185,34 @@ def box(lower, upper, h, kind=Kind.FLUID, body=-1, jitter=0.0, seed=0,
         lower, upper: opposite corners.
         h: particle spacing.
         kind, body: what the particles are (fluid by default).
-        jitter: random displacement as a fraction of h (0 for a clean lattice); a
-            jittered cloud has no cospherical points, as in a real flow.
+        jitter: random displacement as a fraction of h, in [0, 0.5) (0 for a clean
+            lattice); a jittered cloud has no cospherical points, as in a real flow.
         seed: random seed of the jitter.
         material: the fluid the particles are (an index into ``FluidSettings.fluids``).
     """
     h = _spacing_check(h)
+    jitter = _jitter_check(jitter)
     lower = np.asarray(lower, dtype=float)
     upper = np.asarray(upper, dtype=float)
-    if lower.shape != upper.shape or lower.size not in (2, 3) or not (upper > lower).all():
+    if lower.shape != upper.shape or lower.ndim != 1 or lower.size not in (2, 3):
+        raise ValueError(f"box needs lower < upper in 2-D or 3-D, got {lower} and {upper}")
+    if not (np.isfinite(lower).all() and np.isfinite(upper).all()):
+        raise ValueError(f"box corners must be finite, got lower {lower.tolist()} and upper "
+                         f"{upper.tolist()}")
+    if not (upper > lower).all():
         raise ValueError(f"box needs lower < upper in 2-D or 3-D, got {lower} and {upper}")
     x = _jittered(_lattice(lower, upper, h), h, jitter, seed)
     return ParticleCloud(x, h, kind=kind, body=body, material=material)
+
+
+def _polyline_count(vertices: np.ndarray, h: float, closed: bool):
+    """How many points :func:`_polyline_points` makes (a float when beyond the floats)."""
+    ends = np.vstack([vertices, vertices[:1]]) if closed else vertices
+    with np.errstate(over="ignore"):
+        steps = np.linalg.norm(np.diff(ends, axis=0), axis=1) / h
+    if not np.isfinite(steps).all():
+        return math.inf
+    return sum(max(int(round(s)), 1) for s in steps) + (0 if closed else 1)
 
 
 def _polyline_points(vertices: np.ndarray, h: float, closed: bool) -> np.ndarray:
@@ -144,8 +236,9 @@ def polygon(vertices, h, kind=Kind.FLUID, body=-1, material=0) -> ParticleCloud:
 
     h = _spacing_check(h)
     vertices = _vertices_check("polygon", vertices, closed=True, least=3)
+    _count_check("polygon", _polyline_count(vertices, h, closed=True), h, 2)
     edge = _polyline_points(vertices, h, closed=True)
-    inner = _lattice(vertices.min(axis=0), vertices.max(axis=0), h)
+    inner = _lattice(vertices.min(axis=0), vertices.max(axis=0), h, "polygon")
     inner = inner[Path(vertices).contains_points(inner)]
     if inner.size:
         import scipy.spatial
@@ -219,10 +312,11 @@ def wall(points, h, layers=1, body=0, kind=Kind.WALL, slip=False,
         raise ValueError("a closed wall gives each vertex once: its last point repeats the first")
     points = _vertices_check("closed wall" if closed else "wall", points, closed,
                              3 if closed else 2)
-    if int(layers) < 1:
-        raise ValueError(f"wall needs at least one layer, got {layers}")
+    layers = _layers_check("wall", layers)
+    # Every layer is about as long as the first: refused before any is made.
+    _count_check("wall", _polyline_count(points, h, closed) * layers, h, 2)
     if closed:
-        return _closed_wall(points, h, int(layers), body, kind, bool(slip))
+        return _closed_wall(points, h, layers, body, kind, bool(slip))
     line = _polyline_points(points, h, closed=False)
     normal, corner = _polyline_normals(points, h)
     # The layers are offset along the central-difference direction (at a corner it
@@ -230,7 +324,6 @@ def wall(points, h, layers=1, body=0, kind=Kind.WALL, slip=False,
     tangent = np.gradient(line, axis=0)
     tangent /= np.linalg.norm(tangent, axis=1)[:, None]
     right = np.column_stack([tangent[:, 1], -tangent[:, 0]])
-    layers = int(layers)
     x = np.vstack([line + k * h * right for k in range(layers)])
     return ParticleCloud(x, h, kind=kind, body=body, normal=np.tile(normal, (layers, 1)),
                          slip=np.tile(bool(slip) & ~corner, layers))
@@ -281,17 +374,18 @@ def tank(size, h, layers=1, body=0, slip=False) -> ParticleCloud:
         # A negative length would turn the walls inside out: their normals would point
         # out of the tank and every fluid particle would start behind them.
         raise ValueError(f"tank size must be finite and positive, got {size.tolist()}")
-    if int(layers) != layers or int(layers) < 1:
-        raise ValueError(f"tank needs a whole number of layers >= 1, got {layers!r}")
+    layers = _layers_check("tank", layers)
     if size.size == 2:
         length, height = size
-        return wall([[0, height], [0, 0], [length, 0], [length, height]], h, layers, body,
-                    slip=slip)
+        outline = np.array([[0, height], [0, 0], [length, 0], [length, height]])
+        _count_check("tank", _polyline_count(outline, h, closed=False) * layers, h, 2)
+        return wall(outline, h, layers, body, slip=slip)
     points, normals, faces = [], [], []
-    for k in range(int(layers)):
+    for k in range(layers):
         lower = -k * h * np.ones(3)
         upper = size + k * h * np.array([1, 1, 0])
-        shell = _lattice(lower, upper, h)
+        # Each layer is cut from the whole lattice of its box, so that is what must fit.
+        shell = _lattice(lower, upper, h, "tank (cut from the lattice of its box)")
         # Each face a point lies on adds its inward unit normal; there is no lid.
         at_lower = np.isclose(shell, lower)
         at_upper = np.isclose(shell, upper)

@@ -60,7 +60,7 @@ def test_draw_options_give_one_lattice_run_one_jittered_run_or_n_draws():
     assert draw_seeds(parser.parse_args([])) == (0.0, [None])
     assert draw_seeds(parser.parse_args(["--jitter", "0.1"])) == (0.1, [1])
     assert draw_seeds(parser.parse_args(["--seeds", "3"])) == (0.02, [1, 2, 3])
-    for bad in (["--seeds", "0"], ["--jitter", "1"], ["--jitter", "-0.1"]):
+    for bad in (["--seeds", "0"], ["--jitter", "1"], ["--jitter", "0.5"], ["--jitter", "-0.1"]):
         with pytest.raises(SystemExit):
             parser.parse_args(bad)
 

@@ -207,3 +207,56 @@ def test_closed_wall_is_an_obstacle_with_outward_normals(layers):
 def test_bad_closed_walls_name_the_problem(points, layers, message):
     with pytest.raises(ValueError, match=message):
         geometry.wall(points, 0.02, layers=layers, closed=True)
+
+
+# -- bad sizes, spacings, jitters and layers ------------------------------------------------
+@pytest.mark.parametrize("build, message", [
+    # Before: OverflowError "cannot convert float infinity to integer".
+    (lambda: geometry.box([0, 0], [np.inf, 1], 0.1),
+     r"box corners must be finite, got lower \[0.0, 0.0\] and upper \[inf, 1.0\]"),
+    (lambda: geometry.box([0, np.nan], [1, 1], 0.1), "box corners must be finite"),
+    (lambda: geometry.box([1, 0], [0, 1], 0.1), "box needs lower < upper"),
+    # Before: OverflowError "high - low range exceeds valid bounds", and 0.6 was taken.
+    (lambda: geometry.box([0, 0], [1, 1], 0.1, jitter=np.nan),
+     r"box jitter must be a number in \[0, 0.5\) .*got nan"),
+    (lambda: geometry.box([0, 0], [1, 1], 0.1, jitter=-0.1), r"box jitter .*got -0.1"),
+    (lambda: geometry.box([0, 0], [1, 1], 0.1, jitter=0.5), r"box jitter .*got 0.5"),
+    (lambda: geometry.box([0, 0], [1, 1], 0.1, jitter="0.1"), r"box jitter .*got '0.1'"),
+    (lambda: geometry.box([0, 0], [1, 1], "0.1"),
+     r"spacing h must be a positive number, got '0.1' \(str\)"),
+    (lambda: geometry.box([0, 0], [1, 1], None), r"spacing h must be a positive number, got None"),
+    (lambda: geometry.tank([1, 1], 0.1, layers=np.nan), "tank needs a whole number of layers >= 1, got nan"),
+    (lambda: geometry.tank([1, 1], 0.1, layers=True), "tank needs a whole number of layers >= 1, got True"),
+    # Before: 1.5 layers were cut to 1.
+    (lambda: geometry.wall([[0, 0], [1, 0]], 0.1, layers=1.5), "wall needs a whole number of layers >= 1, got 1.5"),
+    (lambda: geometry.wall([[0, 0], [1, 0]], 0.1, layers=0), "wall needs a whole number of layers >= 1, got 0"),
+])
+def test_bad_shapes_name_the_argument_and_its_value(build, message):
+    with pytest.raises(ValueError, match=message):
+        build()
+
+
+@pytest.mark.parametrize("build, message", [
+    # 1e14 lattice points: before, numpy tried to allocate 728 TiB.
+    (lambda: geometry.box([0, 0], [1e3, 1e3], 1e-4), r"box at h = 0.0001 would make "
+     r"100,000,020,000,001 particles, more than the 2,147,483,647 that Qhull and Triangle"),
+    (lambda: geometry.box([0, 0], [1e300, 1], 1e-300), "box at h = 1e-300 would make over 1e308"),
+    (lambda: geometry.polygon([[0, 0], [1e3, 0], [0, 1e3]], 1e-4), "polygon at h = 0.0001 would make"),
+    (lambda: geometry.wall([[0, 0], [1e6, 0]], 1e-6), "wall at h = 1e-06 would make 1,000,000,000,001"),
+    (lambda: geometry.tank([1.0, 1.0], 0.1, layers=10**12), "tank at h = 0.1 would make 31,000,000,000,000"),
+    (lambda: geometry.tank([1e2, 1e2, 1e2], 1e-4), r"tank \(cut from the lattice of its box\) at h"),
+])
+def test_a_shape_of_too_many_particles_is_refused_before_it_is_made(build, message):
+    with pytest.raises(ValueError, match=message):
+        build()
+
+
+def test_a_shape_larger_than_the_memory_is_refused(monkeypatch):
+    # Below the int32 limit but beyond the memory (the system killed a 2-D tank of
+    # 3e8 wall particles): the machine's memory set small here, so the test does not
+    # depend on it.
+    monkeypatch.setattr(geometry, "_memory_bytes", lambda: 5 * 10**5)
+    with pytest.raises(ValueError, match=r"box at h = 0.01 would make 10,201 particles, whose "
+                                         r"arrays alone take 0.000918 GB, more than this machine.s 0.0005 GB"):
+        geometry.box([0, 0], [1, 1], 0.01)
+    assert geometry.box([0, 0], [1, 1], 0.1).n == 121
