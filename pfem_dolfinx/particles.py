@@ -66,6 +66,34 @@ def _kinds(value) -> np.ndarray:
     return kind.astype(np.int8)
 
 
+def _reals(name: str, value) -> np.ndarray:
+    """``value`` as float64, or a ``ValueError`` naming the field: a string was a numpy
+    conversion error, None a NaN, a bool is not a number here."""
+    array = np.asarray(value)
+    if array.dtype.kind not in "iuf":
+        raise ValueError(f"{name} must be real numbers, got {array.dtype} values "
+                         f"{np.ravel(array)[:5].tolist()}")
+    return array.astype(np.float64, copy=False)
+
+
+def _flags(value) -> np.ndarray:
+    """``value`` as bools: True or False (or 1 and 0), not any number (0.5 was True)."""
+    array = np.asarray(value)
+    if array.dtype.kind != "b" and not (array.dtype.kind in "iuf" and np.isin(array, (0, 1)).all()):
+        raise ValueError(f"slip must be True or False, got {array.dtype} values "
+                         f"{np.ravel(array)[:5].tolist()}")
+    return array.astype(np.bool_, copy=False)
+
+
+# Each field as its array: its values converted and checked, whatever its shape.
+_TYPED = {name: (lambda value, name=name: _reals(name, value))
+          for name in ("x", "v", "p", "h", "mass", "work", "normal")}
+_TYPED.update(kind=_kinds, body=lambda value: _integers("body", value),
+              material=lambda value: _integers("material", value), slip=_flags)
+_VECTORS = ("x", "v", "normal")
+_ZERO_BY_DEFAULT = ("v", "p", "mass", "work", "normal")
+
+
 def _finite(name: str, array: np.ndarray) -> None:
     bad = ~np.isfinite(array)
     if bad.any():
@@ -74,6 +102,32 @@ def _finite(name: str, array: np.ndarray) -> None:
             f"{name} has {rows.size} non-finite (NaN or infinite) entries, "
             f"first at particle(s) {rows[:5].tolist()}"
         )
+
+
+def _check_values(name: str, array: np.ndarray) -> None:
+    """Raise a ``ValueError`` naming the first bad entry of one field (its shape and
+    type are right); what needs two fields, slip and normal, is :meth:`ParticleCloud.check`'s."""
+    if array.dtype.kind == "f":
+        _finite(name, array)
+    if name == "h" and array.size and not (array > 0).all():
+        bad = np.nonzero(~(array > 0))[0]
+        raise ValueError(f"h must be positive, got {array[bad[0]]} at particle {bad[0]}")
+    if name == "kind":
+        _check_kinds(array)
+    if name == "mass" and (array < 0).any():
+        raise ValueError("mass must be non-negative")
+    if name == "material" and (array < 0).any():
+        i = int(np.flatnonzero(array < 0)[0])
+        raise ValueError(f"material must be >= 0, got {array[i]} at particle {i}")
+    if name == "normal":
+        length = np.linalg.norm(array, axis=1)
+        bad = array.any(axis=1) & (np.abs(length - 1.0) > _UNIT_TOLERANCE)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"normal of particle {i} has length {length[i]:.9g}; a normal must be zero "
+                f"(unknown) or of unit length (within {_UNIT_TOLERANCE:g})"
+            )
 
 
 class ParticleCloud:
@@ -101,48 +155,65 @@ class ParticleCloud:
         material: which fluid a fluid particle is, an integer >= 0 per particle or one
             for all (0 by default): ``FluidSettings.fluids[material]`` gives its density
             and viscosity. Walls and bodies carry the field but the solver ignores it.
+
+    Assigning a field converts and checks it as the constructor does: ``cloud.v = 0.0``
+    (or one row, ``cloud.v = [1.0, 0.0]``) is every particle's, a wrong shape, type or
+    a NaN is a ``ValueError`` that names the field, and ``x`` takes one position per
+    particle only (``add``, ``remove`` and ``subset`` change their number).
     """
 
     __slots__ = _FIELDS
 
     def __init__(self, x, h, v=None, p=None, kind=Kind.FLUID, body=-1, mass=None, work=None,
                  normal=None, slip=False, material=0):
-        x = np.array(x, dtype=np.float64, ndmin=2)
+        x = np.array(_reals("x", x), dtype=np.float64, ndmin=2)
         if x.ndim != 2 or x.shape[1] not in (2, 3):
             raise ValueError(f"x must have shape (n, 2) or (n, 3), got {x.shape}")
-        n, gdim = x.shape
-        self.x = x
-        self.v = self._vector("v", v, n, gdim)
-        self.p = self._scalar("p", p, n, 0.0, np.float64)
-        self.h = self._scalar("h", h, n, None, np.float64)
-        self.mass = self._scalar("mass", mass, n, 0.0, np.float64)
-        self.work = self._scalar("work", work, n, 0.0, np.float64)
-        self.kind = self._scalar("kind", _kinds(kind), n, None, np.int8)
-        self.body = self._scalar("body", _integers("body", body), n, None, np.int32)
-        self.normal = self._vector("normal", normal, n, gdim)
-        self.slip = self._scalar("slip", slip, n, None, np.bool_)
-        self.material = self._scalar("material", _integers("material", material), n, None, np.int32)
+        object.__setattr__(self, "x", x)
+        given = dict(v=v, p=p, h=h, mass=mass, work=work, kind=kind, body=body,
+                     normal=normal, slip=slip, material=material)
+        for name, value in given.items():
+            if value is None and name in _ZERO_BY_DEFAULT:
+                value = 0.0
+            # Copied: the cloud never shares an array with its caller.
+            setattr(self, name, np.array(value))
         self.check()
 
-    @staticmethod
-    def _vector(name, value, n, gdim):
-        if value is None:
-            return np.zeros((n, gdim))
-        value = np.array(value, dtype=np.float64, ndmin=2)
-        if value.shape != (n, gdim):
-            raise ValueError(f"{name} has shape {value.shape}, expected {(n, gdim)} like x")
-        return value
+    def __setattr__(self, name, value):
+        """A field is always an array of its own shape and type: a scalar (or one row of
+        a vector field) is given to every particle, as ``cloud.v[:] = 0.0`` would; a
+        wrong shape or type is a ``ValueError`` naming the field (``cloud.v = 0.0``
+        stored a float, which failed later as an ``AttributeError``)."""
+        if name in _TYPED:
+            value = self._field(name, value)
+        object.__setattr__(self, name, value)
 
-    @staticmethod
-    def _scalar(name, value, n, default, dtype):
-        if value is None:
-            value = default
-        value = np.asarray(value)
-        if value.ndim == 0:
-            return np.full(n, value, dtype=dtype)
-        if value.shape != (n,):
-            raise ValueError(f"{name} has shape {value.shape}, expected ({n},) like x")
-        return value.astype(dtype, copy=True)
+    def _field(self, name: str, value) -> np.ndarray:
+        """``value`` as field ``name`` of this cloud, converted, shaped and checked."""
+        n, gdim = self.x.shape
+        shape = (n, gdim) if name in _VECTORS else (n,)
+        array = _TYPED[name](value)
+        if array.shape != shape:
+            if name == "x":     # a position for all would stack every particle on one point
+                raise ValueError(f"x has shape {array.shape}, expected {shape}: one position "
+                                 f"per particle (add, remove and subset change their number)")
+            try:
+                array = np.broadcast_to(array, shape).copy()
+            except ValueError:
+                every = "one value or one row" if name in _VECTORS else "one value"
+                raise ValueError(f"{name} has shape {array.shape}, expected {shape} like x "
+                                 f"(or {every} for every particle)") from None
+        _check_values(name, array)
+        return array
+
+    def __getstate__(self):
+        return {name: getattr(self, name) for name in _FIELDS}
+
+    def __setstate__(self, state):
+        # Unpickled as it was pickled (a broadcast or a copy from another rank): the
+        # fields one by one would be checked against an x not yet set.
+        for name, value in state.items():
+            object.__setattr__(self, name, value)
 
     def check(self) -> None:
         """Raise a ``ValueError`` naming the first bad entry; the constructor ends with it.
@@ -154,37 +225,19 @@ class ParticleCloud:
         if self.x.ndim != 2 or self.x.shape[1] not in (2, 3):
             raise ValueError(f"x must have shape (n, 2) or (n, 3), got {self.x.shape}")
         n, gdim = self.x.shape
-        _finite("x", self.x)
+        _check_values("x", self.x)
         for name in ("v", "normal"):
             if getattr(self, name).shape != (n, gdim):
                 raise ValueError(f"{name} has shape {getattr(self, name).shape}, expected {(n, gdim)} like x")
         for name in ("p", "h", "mass", "work", "kind", "body", "slip", "material"):
             if getattr(self, name).shape != (n,):
                 raise ValueError(f"{name} has shape {getattr(self, name).shape}, expected ({n},) like x")
-        for name in ("v", "p", "h", "mass", "work"):
-            _finite(name, getattr(self, name))
-        if self.h.size and not (self.h > 0).all():
-            bad = np.nonzero(~(self.h > 0))[0]
-            raise ValueError(f"h must be positive, got {self.h[bad[0]]} at particle {bad[0]}")
-        _check_kinds(self.kind)
-        if (self.mass < 0).any():
-            raise ValueError("mass must be non-negative")
-        if (self.material < 0).any():
-            i = int(np.flatnonzero(self.material < 0)[0])
-            raise ValueError(f"material must be >= 0, got {self.material[i]} at particle {i}")
+        for name in ("v", "p", "h", "mass", "work", "kind", "material", "normal"):
+            _check_values(name, getattr(self, name))
         self._check_normals()
 
     def _check_normals(self) -> None:
-        _finite("normal", self.normal)
-        length = np.linalg.norm(self.normal, axis=1)
         unknown = ~self.normal.any(axis=1)
-        bad = ~unknown & (np.abs(length - 1.0) > _UNIT_TOLERANCE)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise ValueError(
-                f"normal of particle {i} has length {length[i]:.9g}; a normal must be zero "
-                f"(unknown) or of unit length (within {_UNIT_TOLERANCE:g})"
-            )
         orphan = self.slip & unknown
         if orphan.any():
             i = int(np.flatnonzero(orphan)[0])
@@ -233,7 +286,7 @@ class ParticleCloud:
         indices = np.asarray(indices)
         new = object.__new__(ParticleCloud)
         for name in _FIELDS:
-            setattr(new, name, getattr(self, name)[indices].copy())
+            object.__setattr__(new, name, getattr(self, name)[indices].copy())
         return new
 
     def add(self, other: "ParticleCloud") -> np.ndarray:
@@ -241,8 +294,8 @@ class ParticleCloud:
         if other.gdim != self.gdim:
             raise ValueError(f"cannot add {other.gdim}-D particles to a {self.gdim}-D cloud")
         start = self.n
-        for name in _FIELDS:
-            setattr(self, name, np.concatenate([getattr(self, name), getattr(other, name)]))
+        for name in _FIELDS:   # the particle count changes: every field at once
+            object.__setattr__(self, name, np.concatenate([getattr(self, name), getattr(other, name)]))
         return np.arange(start, self.n)
 
     def remove(self, indices) -> np.ndarray:
@@ -250,7 +303,7 @@ class ParticleCloud:
         keep = np.ones(self.n, dtype=bool)
         keep[np.asarray(indices)] = False
         for name in _FIELDS:
-            setattr(self, name, getattr(self, name)[keep])
+            object.__setattr__(self, name, getattr(self, name)[keep])
         old_to_new = np.full(keep.size, -1, dtype=np.int64)
         old_to_new[keep] = np.arange(int(keep.sum()))
         return old_to_new

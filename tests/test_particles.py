@@ -128,3 +128,84 @@ def test_fluid_particles_do_not_slip():
     cloud.kind[0] = Kind.FLUID          # changed in place: the check the Simulation runs
     with pytest.raises(ValueError, match="slip is set on fluid particle 0"):
         cloud.check()
+
+
+_NAMES = ("x", "v", "p", "kind", "body", "h", "mass", "work", "normal", "slip", "material")
+
+
+@pytest.mark.parametrize("name, value, expected", [
+    ("v", 0.0, np.zeros((3, 2))),
+    ("v", [1.0, -2.0], [[1.0, -2.0]] * 3),          # one row for every particle
+    ("p", 5, [5.0] * 3),
+    ("h", 0.2, [0.2] * 3),
+    ("mass", 2.0, [2.0] * 3),
+    ("work", np.float32(1.5), [1.5] * 3),
+    ("kind", Kind.WALL, [Kind.WALL] * 3),
+    ("kind", 1.0, [Kind.WALL] * 3),
+    ("body", 4, [4] * 3),
+    ("material", 2, [2] * 3),
+    ("slip", False, [False] * 3),
+    ("normal", [0.0, 1.0], [[0.0, 1.0]] * 3),
+])
+def test_a_scalar_assigned_to_a_field_is_every_particles(name, value, expected):
+    # Before: cloud.v = 0.0 stored a float, and check() or copy() failed on it with
+    # "'float' object has no attribute 'shape'".
+    cloud = ParticleCloud([[0, 0], [1, 0], [2, 0]], 0.1)
+    dtype = getattr(cloud, name).dtype
+    setattr(cloud, name, value)
+    array = getattr(cloud, name)
+    assert isinstance(array, np.ndarray) and array.dtype == dtype
+    assert np.array_equal(array, expected)
+    cloud.check()
+    assert np.array_equal(getattr(cloud.copy(), name), expected)
+
+
+@pytest.mark.parametrize("name", _NAMES)
+@pytest.mark.parametrize("value, message", [
+    ("a", "must be (real numbers|integers|True or False), got <U1 values \\['a'\\]"),
+    (None, "must be (real numbers|integers|True or False), got object values \\[None\\]"),
+    (np.zeros(5), r"has shape \(5,\), expected \(3,( 2)?\)"),
+])
+def test_a_field_of_the_wrong_type_or_shape_is_refused_by_name(name, value, message):
+    cloud = ParticleCloud([[0, 0], [1, 0], [2, 0]], 0.1)
+    before = getattr(cloud, name).copy()
+    with pytest.raises(ValueError, match=f"^{name} {message}"):
+        setattr(cloud, name, value)
+    assert np.array_equal(getattr(cloud, name), before)        # left as it was
+
+
+@pytest.mark.parametrize("name, value, message", [
+    ("x", 1.0, r"x has shape \(\), expected \(3, 2\): one position per particle"),
+    ("x", np.zeros((4, 2)), r"x has shape \(4, 2\), expected \(3, 2\)"),
+    ("x", [[0, 0], [1, np.nan], [2, 0]], r"x has 1 non-finite .* particle\(s\) \[1\]"),
+    ("v", np.nan, r"v has 3 non-finite"),
+    ("v", [[0, 0], [np.inf, 0], [0, 0]], r"v has 1 non-finite .* particle\(s\) \[1\]"),
+    ("v", np.zeros((3, 3)), r"v has shape \(3, 3\), expected \(3, 2\) like x \(or one value or one row"),
+    ("p", True, "p must be real numbers, got bool"),
+    ("h", 0.0, "h must be positive, got 0.0 at particle 0"),
+    ("mass", -1.0, "mass must be non-negative"),
+    ("kind", 1.5, "kind must be integers"),
+    ("kind", 9, "unknown particle kind 9"),
+    ("body", 2**40, "body must be in"),
+    ("material", -1, "material must be >= 0"),
+    ("slip", 0.5, r"slip must be True or False, got float64 values \[0.5\]"),
+    ("normal", 1.0, "normal of particle 0 has length 1.41421356"),
+])
+def test_a_bad_value_assigned_to_a_field_is_refused(name, value, message):
+    cloud = ParticleCloud([[0, 0], [1, 0], [2, 0]], 0.1)
+    with pytest.raises(ValueError, match=message):
+        setattr(cloud, name, value)
+
+
+def test_a_cloud_travels_between_ranks_and_copies_as_it_was():
+    import copy
+    import pickle
+
+    cloud = ParticleCloud([[0, 0], [1, 0], [2, 0]], 0.1, kind=Kind.WALL, normal=[0.0, 1.0], slip=True)
+    for other in (pickle.loads(pickle.dumps(cloud)), copy.deepcopy(cloud)):
+        for name in _NAMES:
+            assert np.array_equal(getattr(other, name), getattr(cloud, name)), name
+    v = np.ones((3, 2))
+    made = ParticleCloud([[0, 0], [1, 0], [2, 0]], 0.1, v=v)
+    v[0] = 5.0
+    assert made.v[0].tolist() == [1.0, 1.0]             # the constructor copies
