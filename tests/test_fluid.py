@@ -154,6 +154,31 @@ def test_a_spray_with_no_mesh_flies_and_a_cloud_with_no_fluid_left_stops(comm):
     assert 0.18 < sim.t < 0.4
 
 
+@pytest.mark.parametrize("gdim, count", [(2, 1), (2, 2), (3, 1), (3, 3)])
+def test_a_fluid_too_small_for_a_cell_flies_under_gravity(comm, gdim, count):
+    # Fewer fluid particles than a simplex has nodes (gdim + 1): no fluid cell can be
+    # made, so every step is a ballistic one, as for the paper's isolated particles,
+    # and each particle keeps the volume h^d it started with.
+    h, dt = (0.05, 5e-3) if gdim == 2 else (0.1, 5e-3)
+    # At least 3 h from every wall: no cell with the wall's particles either.
+    start = np.array([[0.3 + h * k] + [0.4] * (gdim - 2) + [0.4] for k in range(count)])
+    drops = ParticleCloud(start, h, v=np.tile([0.5] + [0.0] * (gdim - 1), (count, 1)))
+    tank = (geometry.tank([0.6, 0.6], h, layers=2) if gdim == 2
+            else geometry.tank([0.8, 0.8, 0.6], h))
+    gravity = (0.0,) * (gdim - 1) + (-G,)
+    sim = _simulation(comm, ParticleCloud.concatenate([drops, tank]), FluidSettings(gravity=gravity), dt=dt)
+    assert sim.volume0 == pytest.approx(count * h**gdim, rel=1e-12)
+    sim.run(np.inf, max_steps=20, progress_every=0)
+    n = sim.step_count
+    assert all(row["isolated"] == count and row["iterations"] == 0 for row in sim.history)
+    expected = start.copy()
+    expected[:, 0] += 0.5 * n * dt
+    expected[:, -1] -= G * dt**2 * n * (n + 1) / 2       # the time loop's symplectic Euler
+    assert sim.cloud.x[:count] == pytest.approx(expected, abs=1e-12)
+    assert sim.cloud.v[:count, -1] == pytest.approx([-G * n * dt] * count, rel=1e-12)
+    assert abs(sim.history[-1]["volume_drift"]) < 1e-12
+
+
 def test_water_thrown_out_of_the_tank_is_accounted_for_and_not_made_again(comm, shared_tmp):
     # Two droplets thrown high over the rims of a tank of water at rest fly (they
     # touch nothing) until they are below every wall, escape and are removed. The
