@@ -681,7 +681,8 @@ class Simulation:
         times, and the run hangs).
         """
         data = _checkpoint(path)
-        cloud = ParticleCloud.from_dict(data)
+        state = _checkpoint_scalars(path, data)
+        cloud = _checkpoint_cloud(path, data)
         if cloud.gdim != self.fluid.gdim:
             raise ValueError(f"{path}: the checkpoint's cloud is {cloud.gdim}-D, this "
                              f"simulation is {self.fluid.gdim}-D (its gravity)")
@@ -691,21 +692,66 @@ class Simulation:
         self.fluid.check_materials(cloud.kind, cloud.material)
         history = _history_of(path, data)
         self.cloud = cloud
-        self.t = float(data["t"])
-        self.step_count = int(data["step"])
-        self.volume0 = float(data["volume0"])
-        self.volume_escaped = float(data["volume_escaped"]) if "volume_escaped" in data else 0.0
-        self.dt_limit = float(data["dt_limit"]) if "dt_limit" in data else self.time_settings.dt_max
+        self.t = state["t"]
+        self.step_count = int(state["step"])
+        self.volume0 = state["volume0"]
+        self.volume_escaped = state.get("volume_escaped", 0.0)
+        self.dt_limit = state.get("dt_limit", self.time_settings.dt_max)
         # A diagnostic only (the remesh's share of the volume change in the next
         # row): unknown in checkpoints written before it was kept.
-        self._previous_volume = (float(data["volume_previous"]) if "volume_previous" in data
-                                 else math.nan)
+        self._previous_volume = state.get("volume_previous", math.nan)
         self.history = history
         self.flying = np.zeros(self.cloud.n, dtype=bool)
 
 
 # -- helpers -------------------------------------------------------------------------------
-_CHECKPOINT_KEYS = ("x", "t", "step", "volume0")
+_CHECKPOINT_KEYS = ("x", "t", "step", "volume0", "v", "p", "kind", "body", "h", "mass", "work")
+
+# The numbers of a checkpoint besides the cloud, what each must be and the test of it
+# (the last three are absent from older checkpoints). The time loop took them as they
+# were: a hand-edited t = NaN or step = -1 ran on, dt_limit = -1e-3 stepped back in
+# time, volume0 = 0 was a ZeroDivisionError in the first step.
+_CHECKPOINT_SCALARS = (
+    ("t", "a time >= 0", lambda value: math.isfinite(value) and value >= 0),
+    ("step", "a step count, a whole number >= 0",
+     lambda value: math.isfinite(value) and value == int(value) and value >= 0),
+    ("volume0", "a volume > 0", lambda value: math.isfinite(value) and value > 0),
+    ("volume_escaped", "a volume >= 0", lambda value: math.isfinite(value) and value >= 0),
+    ("dt_limit", "a time step > 0", lambda value: math.isfinite(value) and value > 0),
+    ("volume_previous", "a volume (NaN when unknown)", lambda value: not math.isinf(value)),
+)
+
+# The number of axes of each array of the cloud in a checkpoint.
+_CHECKPOINT_AXES = {"x": 2, "v": 2, "normal": 2, "p": 1, "kind": 1, "body": 1, "h": 1,
+                    "mass": 1, "work": 1, "slip": 1, "material": 1}
+
+
+def _checkpoint_scalars(path, data: dict) -> dict:
+    """The numbers of a checkpoint as floats, or a ``ValueError`` that names the key."""
+    state = {}
+    for key, what, good in _CHECKPOINT_SCALARS:
+        if key not in data:
+            continue
+        array = np.asarray(data[key])
+        value = float(array) if array.ndim == 0 and array.dtype.kind in "iuf" else None
+        if value is None or not good(value):
+            shown = repr(array[()]) if array.ndim == 0 else f"an array of shape {array.shape}"
+            raise ValueError(f"{path}: the checkpoint's {key!r} must be {what}, got {shown}")
+        state[key] = value
+    return state
+
+
+def _checkpoint_cloud(path, data: dict) -> ParticleCloud:
+    """The cloud of a checkpoint, or a ``ValueError`` that names the array and the file."""
+    for key, axes in _CHECKPOINT_AXES.items():
+        if key in data and np.ndim(data[key]) != axes:
+            raise ValueError(f"{path}: the checkpoint's {key!r} has shape "
+                             f"{np.shape(data[key])}; it must have {axes} "
+                             f"ax{'is' if axes == 1 else 'es'}, one row per particle")
+    try:
+        return ParticleCloud.from_dict(data)
+    except ValueError as err:     # a length, a NaN, a kind: named by the cloud's checks
+        raise ValueError(f"{path}: the checkpoint's {err}") from None
 
 
 def _checkpoint_bytes(state: dict) -> bytes:
@@ -720,10 +766,15 @@ def _history_of(path, data: dict) -> list[dict]:
     if "history" not in data:
         return []
     try:
-        return json.loads(zlib.decompress(data["history"].tobytes()).decode())
+        history = json.loads(zlib.decompress(data["history"].tobytes()).decode())
     except (zlib.error, UnicodeDecodeError, ValueError) as err:
         raise ValueError(f"{path} is not a pfem-dolfinx checkpoint: its history could not be "
                          f"read ({type(err).__name__}: {err}); the file is corrupt") from None
+    if not (isinstance(history, list) and all(isinstance(row, dict) for row in history)):
+        # Read as JSON, but not what a run writes: the first step failed to append to it.
+        raise ValueError(f"{path}: the checkpoint's 'history' must be a list of diagnostics "
+                         f"rows (dicts), got {type(history).__name__}")
+    return history
 
 
 class _LastWholeStep:

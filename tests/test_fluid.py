@@ -541,6 +541,71 @@ def test_a_truncated_or_corrupt_checkpoint_is_a_clear_error(comm, shared_tmp, da
     assert fresh.step_count == 0 and fresh.t == 0.0     # nothing changed
 
 
+def _edited(data: dict) -> dict:
+    """Hand edits of a checkpoint, each by what it breaks."""
+    n = len(data["x"])
+    nan_at_3 = np.arange(n)[:, None] == 3
+    return {
+        "v short": dict(v=data["v"][:-1]),
+        "kind short": dict(kind=data["kind"][:-1]),
+        "x flat": dict(x=data["x"][:, 0]),
+        "x nan": dict(x=np.where(nan_at_3, np.nan, data["x"])),
+        "v nan": dict(v=np.where(nan_at_3, np.nan, data["v"])),
+        "t negative": dict(t=np.array(-1.0)),
+        "t nan": dict(t=np.array(np.nan)),
+        "t two": dict(t=np.array([1.0, 2.0])),
+        "step fraction": dict(step=np.array(2.5)),
+        "dt negative": dict(dt_limit=np.array(-1e-3)),
+        "volume0 zero": dict(volume0=np.array(0.0)),
+        "history dict": dict(history=np.frombuffer(__import__("zlib").compress(b'{"a": 1}'), np.uint8)),
+        "no v": dict(v=None),
+        "no kind": dict(kind=None),
+    }
+
+
+_EDIT_MESSAGES = {
+    "v short": r"the checkpoint's v has shape \(\d+, 2\), expected \(\d+, 2\) like x",
+    "kind short": r"the checkpoint's kind has shape",
+    "x flat": r"the checkpoint's 'x' has shape \(\d+,\); it must have 2 axes",
+    "x nan": r"the checkpoint's x has 1 non-finite .* particle\(s\) \[3\]",
+    "v nan": r"the checkpoint's v has 1 non-finite .* particle\(s\) \[3\]",
+    "t negative": r"the checkpoint's 't' must be a time >= 0, got -1.0",
+    "t nan": r"the checkpoint's 't' must be a time >= 0, got nan",
+    "t two": r"the checkpoint's 't' must be a time >= 0, got an array of shape \(2,\)",
+    "step fraction": r"the checkpoint's 'step' must be a step count, a whole number >= 0, got 2.5",
+    "dt negative": r"the checkpoint's 'dt_limit' must be a time step > 0, got -0.001",
+    "volume0 zero": r"the checkpoint's 'volume0' must be a volume > 0, got 0.0",
+    "history dict": r"the checkpoint's 'history' must be a list of diagnostics rows \(dicts\), got dict",
+    "no v": r"is not a pfem-dolfinx checkpoint: it has no \['v'\]",
+    "no kind": r"is not a pfem-dolfinx checkpoint: it has no \['kind'\]",
+}
+
+
+def test_a_hand_edited_checkpoint_is_refused_by_key(comm, shared_tmp):
+    # Before: t = NaN, step = -3 and dt_limit = -1e-3 ran on (the last stepped back in
+    # time), volume0 = 0 was a ZeroDivisionError in the first step, a history of a dict
+    # an AttributeError there, a missing 'v' a KeyError, and the cloud's errors did not
+    # say they came from the file.
+    sim = _run(comm, _tank(0.05, width=0.2, depth=0.2), 2)
+    path = shared_tmp / "good.npz"
+    sim.checkpoint(path)
+    comm.barrier()
+    with np.load(path) as data:
+        good = {key: data[key] for key in data.files}
+    fresh = _simulation(comm, _tank(0.05, width=0.2, depth=0.2))
+    for label, change in _edited(good).items():
+        edited = {key: value for key, value in {**good, **change}.items() if value is not None}
+        bad = shared_tmp / f"{label.replace(' ', '_')}.npz"
+        if comm.rank == 0:
+            np.savez(bad, **edited)
+        comm.barrier()
+        with pytest.raises(ValueError, match=_EDIT_MESSAGES[label]):
+            fresh.restore(bad)
+        assert fresh.step_count == 0 and fresh.t == 0.0, label     # nothing changed
+    fresh.restore(path)                      # the checkpoint as written still restores
+    assert fresh.step_count == 2 and fresh.t == sim.t
+
+
 @pytest.mark.parametrize("kwargs, message", [
     (dict(rho=0.0), "rho must be a positive"),
     (dict(mu=-1e-3), "mu must be a positive"),
