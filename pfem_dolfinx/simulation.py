@@ -45,7 +45,7 @@ import time
 import warnings
 import zipfile
 import zlib
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -166,8 +166,8 @@ class Simulation:
             of the particles that flew (were in no cell) in that step.
 
     The set-up checks fail on every rank together (a cloud that is None or has a NaN
-    on one rank only is every rank's error). Every method is collective: call it on
-    every rank, with the same arguments.
+    on one rank only is every rank's error, and so are settings that differ between
+    ranks). Every method is collective: call it on every rank, with the same arguments.
     """
 
     __slots__ = ("comm", "cloud", "fluid", "remesh", "time_settings", "solver", "t",
@@ -1007,17 +1007,54 @@ def _check_set_up(comm, cloud, fluid, remesh, time_settings, extractors) -> None
     A check that raised on one rank only (a cloud built on rank 0 alone, a NaN in one
     rank's copy) left the others waiting for ever in the comparison of the clouds. So
     each rank checks its own arguments, and one ``allgather`` of the outcomes decides:
-    an argument's error first, then a cloud that differs between ranks, then the checks
-    of the cloud (then the same everywhere), each raised on every rank.
+    an argument's error first, then settings or a cloud that differ between ranks, then
+    the checks of the cloud (then the same everywhere), each raised on every rank.
     """
     own = _attempt(lambda: _check_arguments(cloud, fluid, remesh, time_settings, extractors))[1]
-    digest = None if own is not None or comm.size == 1 else _cloud_digest(cloud)
+    several = own is None and comm.size > 1
+    digest = _cloud_digest(cloud) if several else None
+    settings = _settings_fields(fluid, remesh, time_settings) if several else None
     later = None if own is not None else _attempt(
         lambda: _check_cloud(cloud, fluid or FluidSettings(), remesh or RemeshSettings()))[1]
-    outcomes = comm.allgather((_portable(own), digest, _portable(later)))
+    outcomes = comm.allgather((_portable(own), digest, settings, _portable(later)))
     _raise_first(comm, [outcome[0] for outcome in outcomes], own)
+    _check_settings_agree([outcome[2] for outcome in outcomes])
     _check_same_on_every_rank([outcome[1] for outcome in outcomes])
-    _raise_first(comm, [outcome[2] for outcome in outcomes], later)
+    _raise_first(comm, [outcome[3] for outcome in outcomes], later)
+
+
+def _settings_fields(fluid, remesh, time_settings) -> tuple:
+    """Each settings object (its default for None) as ``(class name, ((field, repr),
+    ...))``: what the ranks compare, exact for floats (repr round-trips)."""
+    def shown(value):       # a dict's order is not a setting
+        return repr(dict(sorted(value.items(), key=str)) if isinstance(value, dict) else value)
+
+    return tuple((type(settings).__name__,
+                  tuple((f.name, shown(getattr(settings, f.name))) for f in fields(settings)))
+                 for settings in (fluid or FluidSettings(), remesh or RemeshSettings(),
+                                  time_settings or TimeSettings()))
+
+
+def _check_settings_agree(every_rank: list) -> None:
+    """Raise on every rank when a settings object differs between ranks (given every
+    rank's :func:`_settings_fields`; None on one rank).
+
+    Each rank runs its own settings: a density computed from the rank (or from a file
+    only rank 0 read) gave each rank its own matrices, and the solves hung or gave
+    nonsense.
+    """
+    if every_rank[0] is None:
+        return
+    for k, (name, first) in enumerate(every_rank[0]):
+        ranks = [rank for rank, settings in enumerate(every_rank) if settings[k][1] != first]
+        if not ranks:
+            continue
+        other = dict(every_rank[ranks[0]][k][1])
+        field, value = next((f, v) for f, v in first if other[f] != v)
+        raise ValueError(
+            f"{name} differs between ranks: {field} is {other[field]} on rank(s) {ranks} and "
+            f"{value} on rank 0; every rank must make the same settings (compute a value on "
+            f"rank 0 and broadcast it: comm.bcast(value, root=0))")
 
 
 def _check_arguments(cloud, fluid, remesh, time_settings, extractors) -> None:

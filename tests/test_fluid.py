@@ -352,6 +352,38 @@ def test_a_cloud_that_differs_between_ranks_is_a_clear_error(comm):
         _simulation(comm, cloud)
 
 
+@pytest.mark.parametrize("made, message", [
+    (lambda rank: dict(fluid=FluidSettings(rho=1000.0 + rank)),
+     r"FluidSettings differs between ranks: rho is 1001.0 on rank\(s\) \[1\] and 1000.0 on rank 0"),
+    (lambda rank: dict(fluid=FluidSettings(petsc_options={"ksp_type": "cg", "ksp_rtol": 10.0 ** -(5 + rank)})),
+     r"FluidSettings differs between ranks: petsc_options is .*1e-06.* on rank\(s\) \[1\]"),
+    (lambda rank: dict(remesh=RemeshSettings(alpha=1.4 if rank == 0 else 1.3)),
+     r"RemeshSettings differs between ranks: alpha is 1.3 on rank\(s\) \[1\] and 1.4 on rank 0"),
+    # None on one rank is the defaults: the same as them on the other, or not.
+    (lambda rank: dict(time_settings=None if rank == 0 else TimeSettings(dt_max=1e-3)),
+     r"TimeSettings differs between ranks: dt_max is 0.001 on rank\(s\) \[1\] and 0.005 on rank 0"),
+], ids=["rho", "petsc_options", "alpha", "dt_max"])
+def test_settings_that_differ_between_ranks_are_an_error_on_every_rank(comm, no_hang, made, message):
+    # Before, each rank ran its own settings: the ranks' matrices disagreed, and the
+    # solves hung or gave nonsense.
+    cloud = _tank(0.05, width=0.2, depth=0.2)
+    if comm.size == 1:      # one rank agrees with itself: accepted
+        Simulation(comm, cloud, **made(0))
+        return
+    with pytest.raises(ValueError, match=message):
+        Simulation(comm, cloud, **made(min(comm.rank, 1)))
+
+
+def test_settings_the_same_on_every_rank_are_accepted(comm):
+    # The same values made apart on each rank, a dict in another order, and None for
+    # the defaults beside the defaults.
+    order = ({"ksp_type": "cg", "pc_type": "jacobi"}, {"pc_type": "jacobi", "ksp_type": "cg"})
+    fluid = FluidSettings(rho=np.float32(1000.0), petsc_options=order[comm.rank % 2])
+    sim = Simulation(comm, _tank(0.05, width=0.2, depth=0.2), fluid,
+                     None if comm.rank == 0 else RemeshSettings(), TimeSettings())
+    assert sim.fluid.rho == 1000.0
+
+
 @pytest.mark.parametrize("mistake", ["no cloud", "nan"])
 def test_a_set_up_error_on_one_rank_is_every_ranks_error(comm, no_hang, mistake):
     # Before, under mpirun: the cloud built on rank 0 alone (no bcast) or a NaN in one
