@@ -154,6 +154,31 @@ def test_a_spray_with_no_mesh_flies_and_a_cloud_with_no_fluid_left_stops(comm):
     assert 0.18 < sim.t < 0.4
 
 
+@pytest.mark.parametrize("gdim, count", [(2, 1), (2, 2), (3, 1), (3, 3)])
+def test_a_fluid_too_small_for_a_cell_flies_under_gravity(comm, gdim, count):
+    # Fewer fluid particles than a simplex has nodes (gdim + 1): no fluid cell can be
+    # made, so every step is a ballistic one, as for the paper's isolated particles,
+    # and each particle keeps the volume h^d it started with.
+    h, dt = (0.05, 5e-3) if gdim == 2 else (0.1, 5e-3)
+    # At least 3 h from every wall: no cell with the wall's particles either.
+    start = np.array([[0.3 + h * k] + [0.4] * (gdim - 2) + [0.4] for k in range(count)])
+    drops = ParticleCloud(start, h, v=np.tile([0.5] + [0.0] * (gdim - 1), (count, 1)))
+    tank = (geometry.tank([0.6, 0.6], h, layers=2) if gdim == 2
+            else geometry.tank([0.8, 0.8, 0.6], h))
+    gravity = (0.0,) * (gdim - 1) + (-G,)
+    sim = _simulation(comm, ParticleCloud.concatenate([drops, tank]), FluidSettings(gravity=gravity), dt=dt)
+    assert sim.volume0 == pytest.approx(count * h**gdim, rel=1e-12)
+    sim.run(np.inf, max_steps=20, progress_every=0)
+    n = sim.step_count
+    assert all(row["isolated"] == count and row["iterations"] == 0 for row in sim.history)
+    expected = start.copy()
+    expected[:, 0] += 0.5 * n * dt
+    expected[:, -1] -= G * dt**2 * n * (n + 1) / 2       # the time loop's symplectic Euler
+    assert sim.cloud.x[:count] == pytest.approx(expected, abs=1e-12)
+    assert sim.cloud.v[:count, -1] == pytest.approx([-G * n * dt] * count, rel=1e-12)
+    assert abs(sim.history[-1]["volume_drift"]) < 1e-12
+
+
 def test_water_thrown_out_of_the_tank_is_accounted_for_and_not_made_again(comm, shared_tmp):
     # Two droplets thrown high over the rims of a tank of water at rest fly (they
     # touch nothing) until they are below every wall, escape and are removed. The
@@ -348,6 +373,38 @@ def test_a_cloud_that_differs_between_ranks_is_a_clear_error(comm):
         _simulation(comm, cloud)
 
 
+@pytest.mark.parametrize("made, message", [
+    (lambda rank: dict(fluid=FluidSettings(rho=1000.0 + rank)),
+     r"FluidSettings differs between ranks: rho is 1001.0 on rank\(s\) \[1\] and 1000.0 on rank 0"),
+    (lambda rank: dict(fluid=FluidSettings(petsc_options={"ksp_type": "cg", "ksp_rtol": 10.0 ** -(5 + rank)})),
+     r"FluidSettings differs between ranks: petsc_options is .*1e-06.* on rank\(s\) \[1\]"),
+    (lambda rank: dict(remesh=RemeshSettings(alpha=1.4 if rank == 0 else 1.3)),
+     r"RemeshSettings differs between ranks: alpha is 1.3 on rank\(s\) \[1\] and 1.4 on rank 0"),
+    # None on one rank is the defaults: the same as them on the other, or not.
+    (lambda rank: dict(time_settings=None if rank == 0 else TimeSettings(dt_max=1e-3)),
+     r"TimeSettings differs between ranks: dt_max is 0.001 on rank\(s\) \[1\] and 0.005 on rank 0"),
+], ids=["rho", "petsc_options", "alpha", "dt_max"])
+def test_settings_that_differ_between_ranks_are_an_error_on_every_rank(comm, no_hang, made, message):
+    # Before, each rank ran its own settings: the ranks' matrices disagreed, and the
+    # solves hung or gave nonsense.
+    cloud = _tank(0.05, width=0.2, depth=0.2)
+    if comm.size == 1:      # one rank agrees with itself: accepted
+        Simulation(comm, cloud, **made(0))
+        return
+    with pytest.raises(ValueError, match=message):
+        Simulation(comm, cloud, **made(min(comm.rank, 1)))
+
+
+def test_settings_the_same_on_every_rank_are_accepted(comm):
+    # The same values made apart on each rank, a dict in another order, and None for
+    # the defaults beside the defaults.
+    order = ({"ksp_type": "cg", "pc_type": "jacobi"}, {"pc_type": "jacobi", "ksp_type": "cg"})
+    fluid = FluidSettings(rho=np.float32(1000.0), petsc_options=order[comm.rank % 2])
+    sim = Simulation(comm, _tank(0.05, width=0.2, depth=0.2), fluid,
+                     None if comm.rank == 0 else RemeshSettings(), TimeSettings())
+    assert sim.fluid.rho == 1000.0
+
+
 @pytest.mark.parametrize("mistake", ["no cloud", "nan"])
 def test_a_set_up_error_on_one_rank_is_every_ranks_error(comm, no_hang, mistake):
     # Before, under mpirun: the cloud built on rank 0 alone (no bcast) or a NaN in one
@@ -535,6 +592,71 @@ def test_a_truncated_or_corrupt_checkpoint_is_a_clear_error(comm, shared_tmp, da
     with pytest.raises(ValueError, match=message[damage]):
         fresh.restore(path)
     assert fresh.step_count == 0 and fresh.t == 0.0     # nothing changed
+
+
+def _edited(data: dict) -> dict:
+    """Hand edits of a checkpoint, each by what it breaks."""
+    n = len(data["x"])
+    nan_at_3 = np.arange(n)[:, None] == 3
+    return {
+        "v short": dict(v=data["v"][:-1]),
+        "kind short": dict(kind=data["kind"][:-1]),
+        "x flat": dict(x=data["x"][:, 0]),
+        "x nan": dict(x=np.where(nan_at_3, np.nan, data["x"])),
+        "v nan": dict(v=np.where(nan_at_3, np.nan, data["v"])),
+        "t negative": dict(t=np.array(-1.0)),
+        "t nan": dict(t=np.array(np.nan)),
+        "t two": dict(t=np.array([1.0, 2.0])),
+        "step fraction": dict(step=np.array(2.5)),
+        "dt negative": dict(dt_limit=np.array(-1e-3)),
+        "volume0 zero": dict(volume0=np.array(0.0)),
+        "history dict": dict(history=np.frombuffer(__import__("zlib").compress(b'{"a": 1}'), np.uint8)),
+        "no v": dict(v=None),
+        "no kind": dict(kind=None),
+    }
+
+
+_EDIT_MESSAGES = {
+    "v short": r"the checkpoint's v has shape \(\d+, 2\), expected \(\d+, 2\) like x",
+    "kind short": r"the checkpoint's kind has shape",
+    "x flat": r"the checkpoint's 'x' has shape \(\d+,\); it must have 2 axes",
+    "x nan": r"the checkpoint's x has 1 non-finite .* particle\(s\) \[3\]",
+    "v nan": r"the checkpoint's v has 1 non-finite .* particle\(s\) \[3\]",
+    "t negative": r"the checkpoint's 't' must be a time >= 0, got -1.0",
+    "t nan": r"the checkpoint's 't' must be a time >= 0, got nan",
+    "t two": r"the checkpoint's 't' must be a time >= 0, got an array of shape \(2,\)",
+    "step fraction": r"the checkpoint's 'step' must be a step count, a whole number >= 0, got 2.5",
+    "dt negative": r"the checkpoint's 'dt_limit' must be a time step > 0, got -0.001",
+    "volume0 zero": r"the checkpoint's 'volume0' must be a volume > 0, got 0.0",
+    "history dict": r"the checkpoint's 'history' must be a list of diagnostics rows \(dicts\), got dict",
+    "no v": r"is not a pfem-dolfinx checkpoint: it has no \['v'\]",
+    "no kind": r"is not a pfem-dolfinx checkpoint: it has no \['kind'\]",
+}
+
+
+def test_a_hand_edited_checkpoint_is_refused_by_key(comm, shared_tmp):
+    # Before: t = NaN, step = -3 and dt_limit = -1e-3 ran on (the last stepped back in
+    # time), volume0 = 0 was a ZeroDivisionError in the first step, a history of a dict
+    # an AttributeError there, a missing 'v' a KeyError, and the cloud's errors did not
+    # say they came from the file.
+    sim = _run(comm, _tank(0.05, width=0.2, depth=0.2), 2)
+    path = shared_tmp / "good.npz"
+    sim.checkpoint(path)
+    comm.barrier()
+    with np.load(path) as data:
+        good = {key: data[key] for key in data.files}
+    fresh = _simulation(comm, _tank(0.05, width=0.2, depth=0.2))
+    for label, change in _edited(good).items():
+        edited = {key: value for key, value in {**good, **change}.items() if value is not None}
+        bad = shared_tmp / f"{label.replace(' ', '_')}.npz"
+        if comm.rank == 0:
+            np.savez(bad, **edited)
+        comm.barrier()
+        with pytest.raises(ValueError, match=_EDIT_MESSAGES[label]):
+            fresh.restore(bad)
+        assert fresh.step_count == 0 and fresh.t == 0.0, label     # nothing changed
+    fresh.restore(path)                      # the checkpoint as written still restores
+    assert fresh.step_count == 2 and fresh.t == sim.t
 
 
 @pytest.mark.parametrize("kwargs, message", [
