@@ -310,7 +310,8 @@ class Simulation:
         checkpoint of the last whole step at once, so that a run killed before its step
         ends (mpirun kills its ranks 0.5-2 s after Ctrl-C) still leaves one.
         """
-        _check_run_arguments(t_end, max_steps, progress_every, checkpoint_every, checkpoint_path)
+        _check_run_agrees(self.comm, t_end, max_steps, progress_every, checkpoint_every,
+                          checkpoint_path)
         if checkpoint_path is not None:
             # Rank 0 writes it: a folder in the way is its error, and every rank's.
             _run_on(self.comm, 0, lambda: _check_checkpoint_file(checkpoint_path))
@@ -1149,6 +1150,33 @@ def _keep_rows_up_to(path: Path, step: int) -> None:
         buffer = _io.StringIO()
         csv.writer(buffer, lineterminator="\r\n").writerows(kept)
         io.atomic_write(path, buffer.getvalue().encode())
+
+
+def _check_run_agrees(comm, t_end, max_steps, progress_every, checkpoint_every,
+                      checkpoint_path) -> None:
+    """:func:`_check_run_arguments` on every rank, and the arguments that decide how
+    many steps and checkpoints the ranks make the same on every rank, with one
+    ``allgather``: a t_end computed on each rank (or wrong on one) had the ranks run
+    different numbers of steps, and the others waited for ever in the next one."""
+    own = _attempt(lambda: _check_run_arguments(t_end, max_steps, progress_every,
+                                                checkpoint_every, checkpoint_path))[1]
+    if comm.size == 1:
+        if own is not None:
+            raise own
+        return
+    decides = {"t_end": t_end, "max_steps": max_steps, "checkpoint_every": checkpoint_every,
+               "checkpoint_path": None if checkpoint_path is None else os.fspath(checkpoint_path)}
+    outcomes = comm.allgather((_portable(own), None if own is not None else
+                               {k: repr(v) for k, v in decides.items()}))
+    _raise_first(comm, [outcome[0] for outcome in outcomes], own)
+    first = outcomes[0][1]
+    for name in decides:
+        ranks = [rank for rank, (_, given) in enumerate(outcomes) if given[name] != first[name]]
+        if ranks:
+            raise ValueError(
+                f"Simulation.run: {name} differs between ranks: {outcomes[ranks[0]][1][name]} "
+                f"on rank(s) {ranks} and {first[name]} on rank 0; call run with the same "
+                f"arguments on every rank")
 
 
 def _check_run_arguments(t_end, max_steps, progress_every, checkpoint_every,

@@ -395,6 +395,28 @@ def test_settings_that_differ_between_ranks_are_an_error_on_every_rank(comm, no_
         Simulation(comm, cloud, **made(min(comm.rank, 1)))
 
 
+@pytest.mark.parametrize("given, message", [
+    (lambda rank: dict(t_end=0.01 * (1 + rank)),
+     r"run: t_end differs between ranks: 0.02 on rank\(s\) \[1\] and 0.01 on rank 0"),
+    (lambda rank: dict(t_end=0.01, max_steps=2 + rank),
+     r"run: max_steps differs between ranks: 3 on rank\(s\) \[1\] and 2 on rank 0"),
+    (lambda rank: dict(t_end=0.01 if rank == 0 else float("nan")),
+     r"run: t_end must be a number, got nan \(on rank\(s\) \[1\] of"),
+], ids=["t_end", "max_steps", "nan on one rank"])
+def test_run_arguments_that_differ_between_ranks_are_an_error_on_every_rank(comm, no_hang, given,
+                                                                             message):
+    # Before, the ranks ran different numbers of steps and the others waited for ever
+    # in the next one's collectives.
+    sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2))
+    if comm.size == 1:      # one rank agrees with itself
+        sim.run(progress_every=0, **given(0))
+        assert sim.step_count >= 1
+        return
+    with pytest.raises(ValueError, match=message):
+        sim.run(progress_every=0, **given(min(comm.rank, 1)))
+    assert sim.step_count == 0
+
+
 def test_settings_the_same_on_every_rank_are_accepted(comm):
     # The same values made apart on each rank, a dict in another order, and None for
     # the defaults beside the defaults.
