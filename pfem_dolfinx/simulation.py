@@ -1164,13 +1164,14 @@ def _check_run_agrees(comm, t_end, max_steps, progress_every, checkpoint_every,
         if own is not None:
             raise own
         return
-    decides = {"t_end": t_end, "max_steps": max_steps, "checkpoint_every": checkpoint_every,
-               "checkpoint_path": None if checkpoint_path is None else os.fspath(checkpoint_path)}
-    outcomes = comm.allgather((_portable(own), None if own is not None else
-                               {k: repr(v) for k, v in decides.items()}))
+    decides = None if own is not None else {
+        name: repr(value) for name, value in (
+            ("t_end", t_end), ("max_steps", max_steps), ("checkpoint_every", checkpoint_every),
+            ("checkpoint_path", None if checkpoint_path is None else os.fspath(checkpoint_path)))}
+    outcomes = comm.allgather((_portable(own), decides))
     _raise_first(comm, [outcome[0] for outcome in outcomes], own)
     first = outcomes[0][1]
-    for name in decides:
+    for name in first:
         ranks = [rank for rank, (_, given) in enumerate(outcomes) if given[name] != first[name]]
         if ranks:
             raise ValueError(
