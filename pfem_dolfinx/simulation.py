@@ -736,7 +736,8 @@ def _checkpoint_scalars(path, data: dict) -> dict:
         array = np.asarray(data[key])
         value = float(array) if array.ndim == 0 and array.dtype.kind in "iuf" else None
         if value is None or not good(value):
-            shown = repr(array[()]) if array.ndim == 0 else f"an array of shape {array.shape}"
+            # The Python value: numpy 2 writes np.float64(-1.0) for a numpy scalar.
+            shown = repr(array.item()) if array.ndim == 0 else f"an array of shape {array.shape}"
             raise ValueError(f"{path}: the checkpoint's {key!r} must be {what}, got {shown}")
         state[key] = value
     return state
@@ -1165,8 +1166,10 @@ def _check_run_agrees(comm, t_end, max_steps, progress_every, checkpoint_every,
             raise own
         return
     decides = None if own is not None else {
+        # As Python numbers: numpy 2's repr tells np.float64(0.3) from 0.3.
         name: repr(value) for name, value in (
-            ("t_end", t_end), ("max_steps", max_steps), ("checkpoint_every", checkpoint_every),
+            ("t_end", float(t_end)), ("max_steps", None if max_steps is None else int(max_steps)),
+            ("checkpoint_every", int(checkpoint_every)),
             ("checkpoint_path", None if checkpoint_path is None else os.fspath(checkpoint_path)))}
     outcomes = comm.allgather((_portable(own), decides))
     _raise_first(comm, [outcome[0] for outcome in outcomes], own)
