@@ -171,6 +171,12 @@ def _lattice(lower, upper, h, what: str = "box") -> np.ndarray:
 
 
 def _jittered(x, h, jitter, seed):
+    if not (seed is None or (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool)
+                             and seed >= 0)):
+        # numpy's own error ("expected non-negative integer", or a TypeError) did not
+        # name the argument.
+        raise ValueError(f"box: seed must be an integer >= 0 (or None, a fresh draw on each "
+                         f"call and rank), got {seed!r}")
     if jitter:
         rng = np.random.default_rng(seed)
         x = x + rng.uniform(-jitter * h, jitter * h, size=x.shape)

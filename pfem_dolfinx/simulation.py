@@ -690,7 +690,10 @@ class Simulation:
         if not (cloud.kind == Kind.FLUID).any():
             raise ValueError(f"{path}: the checkpoint's cloud has no fluid particles")
         # Before any state changes: a checkpoint of other fluids leaves this one as it was.
-        self.fluid.check_materials(cloud.kind, cloud.material)
+        try:
+            self.fluid.check_materials(cloud.kind, cloud.material)
+        except ValueError as err:
+            raise ValueError(f"{path}: {err}") from None
         history = _history_of(path, data)
         self.cloud = cloud
         self.t = state["t"]

@@ -222,6 +222,11 @@ def test_bad_closed_walls_name_the_problem(points, layers, message):
     (lambda: geometry.box([0, 0], [1, 1], 0.1, jitter=-0.1), r"box jitter .*got -0.1"),
     (lambda: geometry.box([0, 0], [1, 1], 0.1, jitter=0.5), r"box jitter .*got 0.5"),
     (lambda: geometry.box([0, 0], [1, 1], 0.1, jitter="0.1"), r"box jitter .*got '0.1'"),
+    # Before: numpy's "expected non-negative integer" or a TypeError, naming no argument.
+    (lambda: geometry.box([0, 0], [1, 1], 0.1, jitter=0.1, seed=-1),
+     r"box: seed must be an integer >= 0 .*got -1"),
+    (lambda: geometry.box([0, 0], [1, 1], 0.1, jitter=0.1, seed=1.5), r"box: seed .*got 1.5"),
+    (lambda: geometry.box([0, 0], [1, 1], 0.1, jitter=0.1, seed="7"), r"box: seed .*got '7'"),
     (lambda: geometry.box([0, 0], [1, 1], "0.1"),
      r"spacing h must be a positive number, got '0.1' \(str\)"),
     (lambda: geometry.box([0, 0], [1, 1], None), r"spacing h must be a positive number, got None"),

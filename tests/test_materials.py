@@ -289,7 +289,7 @@ def test_checkpoint_keeps_the_material_and_restarts_exactly(comm, shared_tmp):
     # A run of one fluid cannot continue a checkpoint of two.
     single = Simulation(comm, _tank(0, width=0.16, depth=0.24))
     t = single.t
-    with pytest.raises(ValueError, match=r"material 1 \(\d+ fluid particles\)"):
+    with pytest.raises(ValueError, match=r"materials.npz: .*material 1 \(\d+ fluid particles\)"):
         single.restore(path)
     assert single.t == t and not (single.cloud.material == 1).any()
 
