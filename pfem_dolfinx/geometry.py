@@ -211,21 +211,29 @@ def box(lower, upper, h, kind=Kind.FLUID, body=-1, jitter=0.0, seed=0,
     return ParticleCloud(x, h, kind=kind, body=body, material=material)
 
 
-def _polyline_count(vertices: np.ndarray, h: float, closed: bool):
-    """How many points :func:`_polyline_points` makes (a float when beyond the floats)."""
+def _segment_counts(vertices: np.ndarray, h: float, closed: bool) -> np.ndarray:
+    """The points each segment of a polyline gets, its end left to the next: its length
+    over h, rounded, at least 1 (floats, inf for a span beyond the floats). The one
+    count of :func:`_polyline_points`, :func:`_polyline_normals` and the size checks."""
     ends = np.vstack([vertices, vertices[:1]]) if closed else vertices
     with np.errstate(over="ignore"):
         steps = np.linalg.norm(np.diff(ends, axis=0), axis=1) / h
-    if not np.isfinite(steps).all():
+    return np.maximum(np.round(steps), 1.0)
+
+
+def _polyline_count(vertices: np.ndarray, h: float, closed: bool):
+    """How many points :func:`_polyline_points` makes (a float when beyond the floats)."""
+    counts = _segment_counts(vertices, h, closed)
+    if not np.isfinite(counts).all():
         return math.inf
-    return sum(max(int(round(s)), 1) for s in steps) + (0 if closed else 1)
+    return sum(int(c) for c in counts) + (0 if closed else 1)
 
 
 def _polyline_points(vertices: np.ndarray, h: float, closed: bool) -> np.ndarray:
     ends = np.vstack([vertices, vertices[:1]]) if closed else vertices
     pieces = []
-    for a, b in zip(ends[:-1], ends[1:]):
-        count = max(int(round(np.linalg.norm(b - a) / h)), 1)
+    counts = _segment_counts(vertices, h, closed).astype(int)
+    for a, b, count in zip(ends[:-1], ends[1:], counts):
         pieces.append(a + np.outer(np.arange(count) / count, b - a))
     if not closed:
         pieces.append(ends[-1:])
@@ -270,7 +278,7 @@ def _polyline_normals(vertices: np.ndarray, h: float, closed: bool = False):
     tangent = step / length[:, None]
     left = np.column_stack([-tangent[:, 1], tangent[:, 0]])
     # Same point counts as _polyline_points, so the arrays line up point for point.
-    counts = np.maximum(np.round(length / h).astype(int), 1)
+    counts = _segment_counts(vertices, h, closed).astype(int)
     normal = np.repeat(left, counts, axis=0)
     if not closed:
         normal = np.vstack([normal, left[-1:]])
