@@ -1050,16 +1050,24 @@ def _check_settings_agree(every_rank: list) -> None:
     """
     if every_rank[0] is None:
         return
-    for k, (name, first) in enumerate(every_rank[0]):
-        ranks = [rank for rank, settings in enumerate(every_rank) if settings[k][1] != first]
-        if not ranks:
-            continue
-        other = dict(every_rank[ranks[0]][k][1])
-        field, value = next((f, v) for f, v in first if other[f] != v)
-        raise ValueError(
-            f"{name} differs between ranks: {field} is {other[field]} on rank(s) {ranks} and "
-            f"{value} on rank 0; every rank must make the same settings (compute a value on "
-            f"rank 0 and broadcast it: comm.bcast(value, root=0))")
+    for k, (name, _) in enumerate(every_rank[0]):
+        differs = _first_difference([dict(settings[k][1]) for settings in every_rank])
+        if differs:
+            field, ranks, other, value = differs
+            raise ValueError(
+                f"{name} differs between ranks: {field} is {other} on rank(s) {ranks} and "
+                f"{value} on rank 0; every rank must make the same settings (compute a value "
+                f"on rank 0 and broadcast it: comm.bcast(value, root=0))")
+
+
+def _first_difference(every_rank: list[dict]):
+    """``(name, ranks, their value, rank 0's)`` of the first entry of rank 0's dict that
+    another rank's differs in (the ranks where it does), or None when all agree."""
+    for name, value in every_rank[0].items():
+        ranks = [rank for rank, given in enumerate(every_rank) if given[name] != value]
+        if ranks:
+            return name, ranks, every_rank[ranks[0]][name], value
+    return None
 
 
 def _check_arguments(cloud, fluid, remesh, time_settings, extractors) -> None:
@@ -1164,10 +1172,6 @@ def _check_run_agrees(comm, t_end, max_steps, progress_every, checkpoint_every,
     different numbers of steps, and the others waited for ever in the next one."""
     own = _attempt(lambda: _check_run_arguments(t_end, max_steps, progress_every,
                                                 checkpoint_every, checkpoint_path))[1]
-    if comm.size == 1:
-        if own is not None:
-            raise own
-        return
     decides = None if own is not None else {
         # As Python numbers: numpy 2's repr tells np.float64(0.3) from 0.3.
         name: repr(value) for name, value in (
@@ -1176,14 +1180,12 @@ def _check_run_agrees(comm, t_end, max_steps, progress_every, checkpoint_every,
             ("checkpoint_path", None if checkpoint_path is None else os.fspath(checkpoint_path)))}
     outcomes = comm.allgather((_portable(own), decides))
     _raise_first(comm, [outcome[0] for outcome in outcomes], own)
-    first = outcomes[0][1]
-    for name in first:
-        ranks = [rank for rank, (_, given) in enumerate(outcomes) if given[name] != first[name]]
-        if ranks:
-            raise ValueError(
-                f"Simulation.run: {name} differs between ranks: {outcomes[ranks[0]][1][name]} "
-                f"on rank(s) {ranks} and {first[name]} on rank 0; call run with the same "
-                f"arguments on every rank")
+    differs = _first_difference([outcome[1] for outcome in outcomes])
+    if differs:
+        name, ranks, other, value = differs
+        raise ValueError(f"Simulation.run: {name} differs between ranks: {other} on rank(s) "
+                         f"{ranks} and {value} on rank 0; call run with the same arguments "
+                         f"on every rank")
 
 
 def _check_run_arguments(t_end, max_steps, progress_every, checkpoint_every,
