@@ -546,7 +546,7 @@ class FractionalStep:
                 rebuild = it == 1 or not (s.reuse_operator and _contracting(history))
                 minv = step.assemble(first=it == 1, matrices=rebuild)   # on the configuration x^j
                 step.predict_velocity(minv)                    # Step 1
-                dp = step.pressure_increment(minv, rebuild, reuse_pc=it > 1)  # Step 2
+                dp = step.pressure_increment(minv, rebuild, later=it > 1)  # Step 2
                 p_new = step.p_j.x.array + dp
                 p_new[step.p_zero] = 0.0
                 v_new = step.correct_velocity(minv)            # Step 3
@@ -735,21 +735,22 @@ class _Step:
         if self.slip is not None:
             self.slip.prescribe_normal(self.v_star.x.array, self.v_fixed)
 
-    def pressure_increment(self, minv: np.ndarray, rebuild: bool, reuse_pc: bool) -> np.ndarray:
+    def pressure_increment(self, minv: np.ndarray, rebuild: bool, later: bool) -> np.ndarray:
         """Step 2: (L + dt S) dp = -(G^T v* + Q pi^j + L p^j), dp = 0 where p = 0; the
-        operator is assembled afresh if ``rebuild`` (the matrices must then be too)."""
+        operator is assembled afresh if ``rebuild`` (the matrices must then be too).
+        ``later``: not the step's first increment (the first's preconditioner serves it)."""
         tic = time.perf_counter()
         b = self._continuity(self.v_star)
-        self._prepare_operator(minv, keep=not rebuild, reuse_pc=reuse_pc)
+        self._prepare_operator(minv, keep=not rebuild, reuse_pc=later)
         self.timings["assembly"] += time.perf_counter() - tic
-        if reuse_pc and self.settings.inexact_increments:
+        if later and self.settings.inexact_increments:
             # A later increment is a correction that the stop compares with
             # pressure_stop: solved to that relative residual, its own error is
             # pressure_stop times smaller still. To the first solve's rtol, two orders
             # below, those solves took a fifth more CG iterations. (An absolute
             # tolerance from the first solve instead let an increment take no
             # iteration, dp = 0, which the stop took for convergence.)
-            rtol, atol, divtol, max_it = self.ksp.getTolerances()
+            rtol = self.ksp.getTolerances()[0]
             self.ksp.setTolerances(rtol=max(rtol, self.settings.pressure_stop()))
         return self._solve(b)
 
