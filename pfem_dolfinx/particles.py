@@ -169,6 +169,7 @@ class ParticleCloud:
         x = np.array(_reals("x", x), dtype=np.float64, ndmin=2)
         if x.ndim != 2 or x.shape[1] not in (2, 3):
             raise ValueError(f"x must have shape (n, 2) or (n, 3), got {x.shape}")
+        _check_values("x", x)
         object.__setattr__(self, "x", x)
         given = dict(v=v, p=p, h=h, mass=mass, work=work, kind=kind, body=body,
                      normal=normal, slip=slip, material=material)
@@ -177,7 +178,8 @@ class ParticleCloud:
                 value = 0.0
             # Copied: the cloud never shares an array with its caller.
             setattr(self, name, np.array(value))
-        self.check()
+        # Each field was shaped and checked as it was set; what is left needs two of them.
+        self._check_normals()
 
     def __setattr__(self, name, value):
         """A field is always an array of its own shape and type: a scalar (or one row of
@@ -216,7 +218,8 @@ class ParticleCloud:
             object.__setattr__(self, name, value)
 
     def check(self) -> None:
-        """Raise a ``ValueError`` naming the first bad entry; the constructor ends with it.
+        """Raise a ``ValueError`` naming the first bad entry (what the constructor and
+        the field assignments check, again).
 
         Also for a cloud whose arrays were changed in place after it was made, e.g.
         ``cloud.v[:] = ...``: :class:`~pfem_dolfinx.simulation.Simulation` checks its
