@@ -36,8 +36,8 @@ single Newtonian fluid, unchanged.
 The stabilisation parameter of Eq. (15), ``tau = 3 h^2 / (8 mu)``, is about 10^4 times
 ``dt / rho`` for water at h = 1 cm: L then swamps dt S and the pressure collapses. The
 default bounds it with an inertial term, ``1/tau = 8 mu / (3 h^2) + c rho / dt``, with
-c = 1 in 2-D as in Kratos' PFEM fluid elements (``1/tau = rho |v| / h + rho / dt +
-8 mu / h^2``) and c = 2 in 3-D (``FluidSettings.tau_inertia``, measured in
+c = 0.8 in 2-D, a little below Kratos' PFEM fluid elements' 1 (``1/tau = rho |v| / h +
+rho / dt + 8 mu / h^2``), and c = 2 in 3-D (``FluidSettings.tau_inertia``, measured in
 :meth:`FluidSettings.tau_inertia_factor`); ``tau="paper"`` keeps Eq. (15). h is
 ``V_e^(1/d)`` as in the paper.
 """
@@ -111,7 +111,11 @@ class FluidSettings:
         gravity: body acceleration [m/s^2], one entry per dimension.
         tau: ``"bounded"`` (default) or ``"paper"`` (Eq. 15), see the module doc.
         tau_inertia: c in the bounded ``1/tau = 8 mu / (3 h^2) + c rho / dt``. None:
-            1 in 2-D, 2 in 3-D (:meth:`tau_inertia_factor`).
+            0.75 in 2-D, 2 in 3-D (:meth:`tau_inertia_factor`).
+        retry_tau_inertia: the c with which the simulation first retries a step that
+            did not converge, at the same dt, when it is larger than the c in use: the
+            iterations contract faster with it (by about 1/(1 + c)). None: no such
+            retry, straight to the lagged projection and then half the dt.
         pressure_operator: ``"schur"`` for ``S = G^T M_d^-1 G`` (Eq. 29b) or
             ``"laplacian"`` for the Laplacian approximation.
         free_surface_pressure: impose p = 0 (atmospheric) on free-surface nodes.
@@ -164,6 +168,7 @@ class FluidSettings:
     gravity: tuple = (0.0, -9.81)
     tau: str = "bounded"
     tau_inertia: float | None = None
+    retry_tau_inertia: float | None = 2.0
     pressure_operator: str = "schur"
     free_surface_pressure: bool = True
     projection: str = "implicit"
@@ -187,6 +192,7 @@ class FluidSettings:
         if self.tau not in _TAU:
             raise ValueError(f"FluidSettings.tau must be one of {_TAU}, got {self.tau!r}")
         _check_positive(self, "tau_inertia", optional=True)
+        _check_positive(self, "retry_tau_inertia", optional=True)
         for name in ("free_surface_pressure", "reuse_preconditioner", "reuse_operator",
                      "inexact_increments", "remesh_projection"):
             checks.flag_field(self, name)
@@ -233,23 +239,24 @@ class FluidSettings:
         object.__setattr__(self, "gravity", tuple(float(g) for g in gravity))
 
     def tau_inertia_factor(self) -> float:
-        """The c of the bounded tau in use: ``tau_inertia``, or its default: 1 in 2-D,
-        2 in 3-D.
+        """The c of the bounded tau in use: ``tau_inertia``, or its default: 0.8 in
+        2-D, 2 in 3-D.
 
-        c = 1 is the inertial term of Kratos' PFEM fluid elements (``rho / dt``, beside
-        ``rho |v| / h`` and ``8 mu / h^2``). Against the first prototype's c = 2, the
-        larger tau lets L spread the divergence a new cell brings over the patch
-        instead of one node: the falling square at h = 0.01 m had 19.7 steps with a
-        single-node pressure peak over three jittered draws (13-27) against 48.7
-        (43-57), with the same largest drift (0.10 against 0.09 %), the same
-        first-step pressure of the dam break (1026.4 against 1026.7 Pa at the corner)
-        and 1-3 % more iterations. Less is not better: c = 0.5 did not converge
-        where the square lands. In 3-D the column's drift grew from 0.3 to 1.7 % with
-        c = 1, so 3-D keeps c = 2.
+        A smaller c is a larger tau: L then spreads the divergence a new cell brings
+        (a splash merging with the pool) over the patch instead of one node's
+        pressure taking it, since the P1 G has a zero diagonal. The falling square at
+        h = 0.01 m, three jittered draws, has 12.0 steps with a single-node pressure
+        peak (6-18) with c = 0.8, 19.0 (17-22) with Kratos' PFEM fluid elements' c = 1
+        and 48.7 (43-57) with the first prototype's c = 2, with the same largest drift
+        (0.11, 0.12, 0.09 %). Not less: with 0.75 the dam break's surge nose lifted
+        off the no-slip floor in 3 of 8 starts (none with 0.8), and below that the
+        iterations contract too slowly where the square lands (c = 0.6 did not
+        converge there even at dt = 8.8e-6 s), hence ``retry_tau_inertia``. In 3-D
+        the column's drift grew from 0.3 to 1.7 % with c = 1, so 3-D keeps c = 2.
         """
         if self.tau_inertia is not None:
             return float(self.tau_inertia)
-        return 1.0 if self.gdim == 2 else 2.0
+        return 0.8 if self.gdim == 2 else 2.0
 
     def pressure_stop(self) -> float:
         """The pressure tolerance in use: ``pressure_tolerance``, or its default.
@@ -343,7 +350,7 @@ class _Forms:
     weighted product. The lumped M_d and M^ are one vector in the same way.
     """
 
-    __slots__ = ("v_j", "dt", "rho", "mu", "excess", "g", "p_c", "pair_c", "momentum",
+    __slots__ = ("v_j", "inertia", "rho", "mu", "excess", "g", "p_c", "pair_c", "momentum",
                  "gradients", "masses", "stabilised_laplacian", "plain_laplacian",
                  "projected_weight", "stabilised_weight", "gradients_of", "continuity_of")
 
@@ -351,7 +358,9 @@ class _Forms:
         gdim = settings.gdim
         domain, Vs, Ws, Ps = compat.abstract_spaces(gdim, 2 * gdim)
         self.v_j = compat.coefficient(Ws, 0)
-        self.dt = ufl.Constant(domain)
+        # c / dt of the bounded tau, a constant of each step's forms: a retried step
+        # may take a larger c (Simulation) without compiling the forms again.
+        self.inertia = ufl.Constant(domain)
         # Cell-wise, so that fluids of different rho and mu share one mesh; a cell's
         # value is set from its nodes' materials on every mesh (_cell_properties).
         cellwise = compat.abstract_cellwise_space(domain)
@@ -378,7 +387,7 @@ class _Forms:
         if settings.tau == "paper":
             tau = 3 * h**2 / (8 * self.mu)
         else:
-            tau = 1.0 / (8 * self.mu / (3 * h**2) + settings.tau_inertia_factor() * self.rho / self.dt)
+            tau = 1.0 / (8 * self.mu / (3 * h**2) + self.rho * self.inertia)
 
         def eps(u):
             return ufl.sym(ufl.grad(u))
@@ -481,7 +490,7 @@ class FractionalStep:
     def solve(self, fem: FemMesh, x_n: np.ndarray, v_n: np.ndarray, p_n: np.ndarray,
               fixed: np.ndarray, free_surface: np.ndarray, dt: float, projection=None,
               slip_normals: np.ndarray | None = None, material: np.ndarray | None = None,
-              balanced: bool = True):
+              balanced: bool = True, tau_inertia: float | None = None):
         """One time step of Steps 1-6 on the mesh ``fem``.
 
         Args:
@@ -508,6 +517,9 @@ class FractionalStep:
                 the first step of a run, whose p = 0 holds nothing): only then does the
                 remesh projection run, since it takes what is out of balance on the new
                 mesh for what the new cells brought.
+            tau_inertia: overrides the c of the bounded tau for this step (the
+                simulation retries a step that did not converge with a larger one,
+                see :meth:`FluidSettings.tau_inertia_factor`).
 
         Returns:
             ``(x, v, p, result)``: per-particle arrays at t_n + dt for the mesh particles
@@ -517,17 +529,17 @@ class FractionalStep:
         # when the first solve sets the preconditioner up.
         with self._options():
             return self._solve_step(fem, x_n, v_n, p_n, fixed, free_surface, dt, projection,
-                                    slip_normals, material, balanced)
+                                    slip_normals, material, balanced, tau_inertia)
 
     def _solve_step(self, fem, x_n, v_n, p_n, fixed, free_surface, dt, projection,
-                    slip_normals, material, balanced):
+                    slip_normals, material, balanced, tau_inertia):
         s = self.settings
         start = time.perf_counter()
         slipping = (np.zeros(len(fixed), bool) if slip_normals is None
                     else np.asarray(slip_normals).any(axis=1))
         step = _Step(self, fem, x_n, v_n, p_n, fixed & ~slipping, free_surface, dt,
                      projection or s.projection, slip_normals if slipping.any() else None,
-                     material)
+                     material, s.tau_inertia_factor() if tau_inertia is None else tau_inertia)
         static = fixed | slipping
         x_start = x_n[fem.node_particle].copy()
         node_fixed = static[fem.node_particle][:, None]
@@ -594,7 +606,8 @@ class _Step:
     """
 
     def __init__(self, solver: FractionalStep, fem: FemMesh, x_n, v_n, p_n, fixed, free_surface,
-                 dt: float, projection: str, slip_normals=None, material=None):
+                 dt: float, projection: str, slip_normals=None, material=None,
+                 tau_inertia: float = 1.0):
         s, F = solver.settings, solver.forms
         self.settings, self.dt, self.comm = s, dt, solver.comm
         self.timings = {"assembly": 0.0, "solve": 0.0}
@@ -604,7 +617,7 @@ class _Step:
         P = compat.blocked_functionspace(V, (2 * bs,))
         if not np.array_equal(compat.dofmap_list(P), compat.dofmap_list(V)):
             raise RuntimeError("the pair space numbers its nodes unlike the pressure space")
-        consts = {F.dt: dolfinx.fem.Constant(mesh, float(dt)),
+        consts = {F.inertia: dolfinx.fem.Constant(mesh, float(tau_inertia) / float(dt)),
                   F.g: dolfinx.fem.Constant(mesh, np.asarray(s.gravity, dtype=float))}
         fn = dolfinx.fem.Function
         Q = compat.cellwise_functionspace(mesh)

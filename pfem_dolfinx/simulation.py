@@ -14,8 +14,9 @@ One step of :class:`Simulation`:
    distances are found on rank 1 when there is one, while rank 0 works on its alpha
    shape; an error on either is raised on every rank);
 3. the fractional step of Section 3.4; a step that does not converge is retried, first
-   with the paper's lagged projection, then with half the time step, and logged (one
-   whose cells turned inside out goes straight to half the time step); after a cut
+   with the larger c in tau of ``FluidSettings.retry_tau_inertia``, then with the
+   paper's lagged projection, then with half the time step, and logged (one whose
+   cells turned inside out goes straight to half the time step); after a cut
    the time step grows back by ``TimeSettings.growth`` a step;
 4. isolated ("flying") particles move ballistically under gravity; they rejoin the
    fluid when the alpha shape takes them back. Their mass is counted while they fly,
@@ -417,7 +418,7 @@ class Simulation:
         fixed = self.cloud.kind != Kind.FLUID
         surface = np.zeros(self.cloud.n, dtype=bool)
         surface[atmospheric] = True
-        retries, projection, cut = 0, None, False
+        retries, projection, tau_inertia, cut = 0, None, None, False
         solver_time = {"assembly": 0.0, "solve": 0.0, "total": 0.0}
         if fem is None:     # every fluid particle flies: nothing to solve
             x, v, p = self.cloud.x.copy(), self.cloud.v.copy(), self.cloud.p.copy()
@@ -425,7 +426,8 @@ class Simulation:
         while fem is not None:
             x, v, p, result = self.solver.solve(fem, self.cloud.x, self.cloud.v, self.cloud.p,
                                                 fixed, surface, dt, projection, slip_normals,
-                                                self._materials(), balanced=self.step_count > 0)
+                                                self._materials(), balanced=self.step_count > 0,
+                                                tau_inertia=tau_inertia)
             for key in solver_time:
                 solver_time[key] += result.timings[key]
             if result.converged:
@@ -436,9 +438,14 @@ class Simulation:
                     f"({result.failure}) even with dt={dt:.3g}")
             fem.move_geometry(self.cloud.x)
             retries += 1
-            if (projection is None and self.fluid.projection == "implicit"
+            stiffer = self.fluid.retry_tau_inertia
+            if (tau_inertia is None and result.failure != INVERTED and stiffer is not None
+                    and stiffer > self.fluid.tau_inertia_factor()):
+                tau_inertia = stiffer   # first a smaller tau, same dt: faster iterations
+                change = f"with c = {stiffer:g} in tau"
+            elif (projection is None and self.fluid.projection == "implicit"
                     and result.failure != INVERTED):
-                projection = "lagged"   # first the paper's own Step 2, same dt
+                projection = "lagged"   # then the paper's own Step 2, same dt
                 change = "with the lagged projection"
             else:
                 dt /= 2

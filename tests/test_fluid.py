@@ -689,6 +689,8 @@ def test_a_hand_edited_checkpoint_is_refused_by_key(comm, shared_tmp):
     (dict(tau="kratos"), "tau must be one of"),
     (dict(tau_inertia=0.0), "tau_inertia must be a positive"),
     (dict(tau_inertia=float("nan")), "tau_inertia must be a positive"),
+    (dict(retry_tau_inertia=0.0), "retry_tau_inertia must be a positive"),
+    (dict(retry_tau_inertia="2"), "retry_tau_inertia must be a positive"),
     (dict(pressure_operator="exact"), "pressure_operator must be one of"),
     (dict(max_iterations=0), "max_iterations must be an integer"),
     (dict(tolerance=2.0), "tolerance must be in"),
@@ -704,12 +706,55 @@ def test_bad_fluid_settings_name_the_problem(kwargs, message):
         FluidSettings(**kwargs)
 
 
-def test_the_bounded_tau_takes_kratos_inertial_term_in_2d_and_twice_it_in_3d():
-    # 1/tau = 8 mu/(3 h^2) + c rho/dt: c = 1 as Kratos' PFEM fluid elements in 2-D
-    # (fewer single-node peaks, docs/measured.md), 2 in 3-D (the column's drift).
-    assert FluidSettings(gravity=(0.0, -9.81)).tau_inertia_factor() == 1.0
+def test_the_bounded_tau_takes_0_8_of_kratos_inertial_term_in_2d_and_2_in_3d():
+    # 1/tau = 8 mu/(3 h^2) + c rho/dt: c = 0.8 in 2-D, below Kratos' PFEM fluid
+    # elements' 1 (fewer single-node peaks, docs/measured.md), 2 in 3-D (the column's
+    # drift); a step that does not converge is retried with c = 2 first.
+    assert FluidSettings(gravity=(0.0, -9.81)).tau_inertia_factor() == 0.8
     assert FluidSettings(gravity=(0.0, 0.0, -9.81)).tau_inertia_factor() == 2.0
     assert FluidSettings(tau_inertia=2).tau_inertia_factor() == 2.0
+    assert FluidSettings().retry_tau_inertia == 2.0
+
+
+def test_a_step_solved_with_another_c_equals_the_settings_with_that_c(comm, monkeypatch):
+    # The retry's c is a constant of the compiled forms: the same step with the
+    # override and with settings that carry that c gives the same state.
+    cloud = _column_collapse()
+    solve, states = FractionalStep.solve, []
+    for settings, override in [(FluidSettings(tau_inertia=2.0), None), (FluidSettings(), 2.0),
+                               (FluidSettings(), None)]:
+        monkeypatch.setattr(FractionalStep, "solve", lambda self, *args, tau_inertia=None, **kw:
+                            solve(self, *args, tau_inertia=override or tau_inertia, **kw))
+        sim = _run(comm, cloud, 2, settings)
+        states.append((sim.cloud.x.copy(), sim.cloud.p.copy()))
+    (x2, p2), (x_override, p_override), (x_default, p_default) = states
+    assert np.allclose(x_override, x2, rtol=0, atol=1e-12)
+    assert np.allclose(p_override, p2, rtol=0, atol=1e-6 * np.abs(p2).max())
+    # and c matters: the default 0.8 is another tau
+    assert np.abs(p_default - p2).max() > 1e-4 * np.abs(p2).max()
+
+
+@pytest.mark.parametrize("stiffer, expected", [(2.0, [None, 2.0]), (None, [None, None])],
+                         ids=["retry_with_c_2", "no_such_retry"])
+def test_a_step_that_does_not_converge_is_first_retried_with_a_larger_c(comm, monkeypatch,
+                                                                        stiffer, expected):
+    # The first attempt is made to fail; the retry keeps the dt and takes the larger
+    # c (faster iterations), or, without retry_tau_inertia, the lagged projection.
+    solve, calls = FractionalStep.solve, []
+
+    def failing_once(self, *args, tau_inertia=None, **kw):
+        calls.append((tau_inertia, args[6], args[7]))
+        x, v, p, result = solve(self, *args, tau_inertia=tau_inertia, **kw)
+        if len(calls) == 1:
+            result.converged, result.failure = False, "not converged in 20 iterations"
+        return x, v, p, result
+
+    monkeypatch.setattr(FractionalStep, "solve", failing_once)
+    sim = _run(comm, _column_collapse(), 1, FluidSettings(retry_tau_inertia=stiffer))
+    assert [c for c, _, _ in calls] == expected
+    assert calls[0][1] == calls[1][1]     # the same dt
+    assert calls[1][2] == (None if stiffer else "lagged")
+    assert sim.history[0]["retries"] == 1
 
 
 @pytest.mark.parametrize("kwargs, message", [
