@@ -157,17 +157,22 @@ def _lattice(lower, upper, h, what: str = "box") -> np.ndarray:
 
     ``what`` names the shape in the error of a lattice too large to make.
     """
-    with np.errstate(over="ignore"):
-        steps = (np.asarray(upper, dtype=float) - lower) / h
-    if not np.isfinite(steps).all():        # a span over h beyond the floats
-        _count_check(what, math.inf, h, len(steps))
-    counts = [max(int(round(s)), 1) + 1 for s in steps]
+    counts = _lattice_counts(lower, upper, h, what)
     _count_check(what, math.prod(counts), h, len(counts))
     axes = []
     for lo, hi, count in zip(lower, upper, counts):
         axes.append(np.linspace(lo, hi, count))
     grids = np.meshgrid(*axes, indexing="ij")
     return np.column_stack([g.ravel() for g in grids])
+
+
+def _lattice_counts(lower, upper, h, what: str) -> list[int]:
+    """Points per axis of the lattice of :func:`_lattice`, at least 2."""
+    with np.errstate(over="ignore"):
+        steps = (np.asarray(upper, dtype=float) - lower) / h
+    if not np.isfinite(steps).all():        # a span over h beyond the floats
+        _count_check(what, math.inf, h, len(steps))
+    return [max(int(round(s)), 1) + 1 for s in steps]
 
 
 def _jittered(x, h, jitter, seed):
@@ -394,26 +399,50 @@ def tank(size, h, layers=1, body=0, slip=False) -> ParticleCloud:
         outline = np.array([[0, height], [0, 0], [length, 0], [length, height]])
         _count_check("tank", _polyline_count(outline, h, closed=False) * layers, h, 2)
         return wall(outline, h, layers, body, slip=slip)
+    boxes = [(-k * h * np.ones(3), size + k * h * np.array([1, 1, 0])) for k in range(layers)]
+    layer_counts = [_lattice_counts(lower, upper, h, "tank") for lower, upper in boxes]
+    _count_check("tank", sum(_shell_size(counts) for counts in layer_counts), h, 3)
     points, normals, faces = [], [], []
-    for k in range(layers):
-        lower = -k * h * np.ones(3)
-        upper = size + k * h * np.array([1, 1, 0])
-        # Each layer is cut from the whole lattice of its box, so that is what must fit.
-        shell = _lattice(lower, upper, h, "tank (cut from the lattice of its box)")
-        # Each face a point lies on adds its inward unit normal; there is no lid.
-        at_lower = np.isclose(shell, lower)
-        at_upper = np.isclose(shell, upper)
-        at_upper[:, 2] = False
-        inward = at_lower.astype(float) - at_upper
-        on_wall = inward.any(axis=1)
-        points.append(shell[on_wall])
-        normals.append(inward[on_wall])
-        faces.append((at_lower | at_upper)[on_wall].sum(axis=1))
+    for (lower, upper), counts in zip(boxes, layer_counts):
+        shell, at_lower, at_upper = _open_box_shell(lower, upper, counts)
+        # Each face a point lies on adds its inward unit normal.
+        points.append(shell)
+        normals.append(at_lower.astype(float) - at_upper)
+        faces.append((at_lower | at_upper).sum(axis=1))
     x, first = np.unique(np.vstack(points), axis=0, return_index=True)
     normal = np.vstack(normals)[first]
     normal /= np.linalg.norm(normal, axis=1)[:, None]
     flat = np.concatenate(faces)[first] == 1
     return ParticleCloud(x, h, kind=Kind.WALL, body=body, normal=normal, slip=bool(slip) & flat)
+
+
+def _shell_size(counts) -> int:
+    """Points of an open-topped box lattice's shell: the floor and the side rings above it."""
+    nx, ny, nz = counts
+    return nx * ny + (nz - 1) * (nx * ny - max(nx - 2, 0) * max(ny - 2, 0))
+
+
+def _open_box_shell(lower, upper, counts):
+    """The points of the box lattice on its floor and four sides (no lid), without
+    making the lattice inside: a 3-D tank's layer has n^2 of its n^3 points.
+
+    Returns:
+        ``(points, at_lower, at_upper)``: the points, and per point and axis whether
+        it lies on the face at ``lower`` or at ``upper`` (never at the top).
+    """
+    axes = [np.linspace(lo, hi, n) for lo, hi, n in zip(lower, upper, counts)]
+    i, j = np.meshgrid(np.arange(counts[0]), np.arange(counts[1]), indexing="ij")
+    i, j = i.ravel(), j.ravel()
+    ring = (i == 0) | (i == counts[0] - 1) | (j == 0) | (j == counts[1] - 1)
+    # The floor's whole plane, then the ring of the sides at each height above it.
+    index = np.vstack([np.column_stack([i, j, np.zeros_like(i)])]
+                      + [np.column_stack([i[ring], j[ring], np.full(ring.sum(), level)])
+                         for level in range(1, counts[2])])
+    points = np.column_stack([axes[d][index[:, d]] for d in range(3)])
+    at_lower = index == 0
+    at_upper = index == np.array(counts) - 1
+    at_upper[:, 2] = False
+    return points, at_lower, at_upper
 
 
 def _gmsh_initialized(gmsh) -> bool:

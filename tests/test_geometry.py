@@ -249,11 +249,49 @@ def test_bad_shapes_name_the_argument_and_its_value(build, message):
     (lambda: geometry.polygon([[0, 0], [1e3, 0], [0, 1e3]], 1e-4), "polygon at h = 0.0001 would make"),
     (lambda: geometry.wall([[0, 0], [1e6, 0]], 1e-6), "wall at h = 1e-06 would make 1,000,000,000,001"),
     (lambda: geometry.tank([1.0, 1.0], 0.1, layers=10**12), "tank at h = 0.1 would make 31,000,000,000,000"),
-    (lambda: geometry.tank([1e2, 1e2, 1e2], 1e-4), r"tank \(cut from the lattice of its box\) at h"),
+    # The shells of a 3-D tank's layers are counted, not the lattices of their boxes.
+    (lambda: geometry.tank([1e2, 1e2, 1e2], 1e-4), r"tank at h = 0.0001 would make 5,000,002,000,001 particles"),
 ])
 def test_a_shape_of_too_many_particles_is_refused_before_it_is_made(build, message):
     with pytest.raises(ValueError, match=message):
         build()
+
+
+def _tank_cut_from_its_box_lattice(size, h, layers):
+    """The 3-D tank as the lattice of each layer's box with its inside and lid left out:
+    the reference for geometry.tank, which makes the shells alone."""
+    points, normals = [], []
+    for k in range(layers):
+        lower, upper = -k * h * np.ones(3), np.asarray(size) + k * h * np.array([1, 1, 0])
+        counts = [max(int(round(s)), 1) + 1 for s in (upper - lower) / h]
+        axes = [np.linspace(lo, hi, n) for lo, hi, n in zip(lower, upper, counts)]
+        box = np.column_stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")])
+        at_upper = np.isclose(box, upper)
+        at_upper[:, 2] = False
+        inward = np.isclose(box, lower).astype(float) - at_upper
+        on_wall = inward.any(axis=1)
+        points.append(box[on_wall])
+        normals.append(inward[on_wall])
+    x, first = np.unique(np.vstack(points), axis=0, return_index=True)
+    normal = np.vstack(normals)[first]
+    return x, normal / np.linalg.norm(normal, axis=1)[:, None]
+
+
+@pytest.mark.parametrize("size, h, layers", [((0.3, 0.06, 0.25), 0.02, 2), ((1.0, 0.5, 0.7), 0.033, 3),
+                                             ((0.05, 0.05, 0.05), 0.04, 2), ((0.4, 0.01, 0.3), 0.02, 1)])
+def test_a_3d_tank_is_its_box_lattice_on_the_floor_and_sides(size, h, layers):
+    tank = geometry.tank(size, h, layers=layers, slip=True)
+    x, normal = _tank_cut_from_its_box_lattice(size, h, layers)
+    assert np.array_equal(tank.x, x)
+    assert np.array_equal(tank.normal, normal)
+    # slip on the faces, not on the edges and corners
+    assert np.array_equal(tank.slip, (np.abs(normal) > 1 - 1e-12).any(axis=1))
+
+
+def test_a_3d_tank_needs_the_memory_of_its_walls_not_of_its_box(monkeypatch):
+    # 12,601 wall particles, cut before from a lattice of 132,651 points (15 MB).
+    monkeypatch.setattr(geometry, "_memory_bytes", lambda: 5 * 10**6)
+    assert geometry.tank([1.0, 1.0, 1.0], 0.02).n == 12_601
 
 
 def test_a_shape_larger_than_the_memory_is_refused(monkeypatch):
