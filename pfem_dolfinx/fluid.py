@@ -115,7 +115,8 @@ class FluidSettings:
         retry_tau_inertia: the c with which the simulation first retries a step that
             did not converge, at the same dt, when it is larger than the c in use: the
             iterations contract faster with it (by about 1/(1 + c)). None: no such
-            retry, straight to the lagged projection and then half the dt.
+            retry, straight to the lagged projection and then half the dt (as with
+            ``tau="paper"``, which has no c).
         pressure_operator: ``"schur"`` for ``S = G^T M_d^-1 G`` (Eq. 29b) or
             ``"laplacian"`` for the Laplacian approximation.
         free_surface_pressure: impose p = 0 (atmospheric) on free-surface nodes.

@@ -440,7 +440,7 @@ class Simulation:
             retries += 1
             stiffer = self.fluid.retry_tau_inertia
             if (tau_inertia is None and result.failure != INVERTED and stiffer is not None
-                    and stiffer > self.fluid.tau_inertia_factor()):
+                    and self.fluid.tau == "bounded" and stiffer > self.fluid.tau_inertia_factor()):
                 tau_inertia = stiffer   # first a smaller tau, same dt: faster iterations
                 change = f"with c = {stiffer:g} in tau"
             elif (projection is None and self.fluid.projection == "implicit"

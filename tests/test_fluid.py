@@ -734,10 +734,13 @@ def test_a_step_solved_with_another_c_equals_the_settings_with_that_c(comm, monk
     assert np.abs(p_default - p2).max() > 1e-4 * np.abs(p2).max()
 
 
-@pytest.mark.parametrize("stiffer, expected", [(2.0, [None, 2.0]), (None, [None, None])],
-                         ids=["retry_with_c_2", "no_such_retry"])
+@pytest.mark.parametrize("stiffer, tau, expected", [(2.0, "bounded", [None, 2.0]),
+                                                    (None, "bounded", [None, None]),
+                                                    (0.5, "bounded", [None, None]),
+                                                    (2.0, "paper", [None, None])],
+                         ids=["retry_with_c_2", "no_such_retry", "not_smaller", "paper_tau"])
 def test_a_step_that_does_not_converge_is_first_retried_with_a_larger_c(comm, monkeypatch,
-                                                                        stiffer, expected):
+                                                                        stiffer, tau, expected):
     # The first attempt is made to fail; the retry keeps the dt and takes the larger
     # c (faster iterations), or, without retry_tau_inertia, the lagged projection.
     solve, calls = FractionalStep.solve, []
@@ -750,10 +753,10 @@ def test_a_step_that_does_not_converge_is_first_retried_with_a_larger_c(comm, mo
         return x, v, p, result
 
     monkeypatch.setattr(FractionalStep, "solve", failing_once)
-    sim = _run(comm, _column_collapse(), 1, FluidSettings(retry_tau_inertia=stiffer))
+    sim = _run(comm, _column_collapse(), 1, FluidSettings(retry_tau_inertia=stiffer, tau=tau))
     assert [c for c, _, _ in calls] == expected
     assert calls[0][1] == calls[1][1]     # the same dt
-    assert calls[1][2] == (None if stiffer else "lagged")
+    assert calls[1][2] == (None if expected[1] else "lagged")
     assert sim.history[0]["retries"] == 1
 
 
