@@ -598,7 +598,7 @@ class Simulation:
         self.flying = np.zeros(cloud.n, dtype=bool)
         self.flying[isolated] = True
         # Every rank runs them: one that raises on one rank raises on every rank.
-        info.extra = _agree(self.comm, _attempt(self._extracted))
+        info.extra = _agreed_columns(self.comm, _attempt(self._extracted))
         return info
 
     def _extracted(self) -> dict:
@@ -884,16 +884,49 @@ def _publish(comm, root: int, attempt, share_value: bool = True):
     return value
 
 
-def _agree(comm, attempt):
-    """The value of this rank's ``attempt``; the first error of any rank raised on
-    every rank (collective).
+def _agreed_columns(comm, attempt) -> dict:
+    """The extractors' columns of this rank's ``attempt``: the first error of any rank
+    raised on every rank, and a column whose values differ between ranks an error
+    that names it (collective, one allgather).
 
-    For work that every rank does (the extractors): one rank's error alone would
-    leave the others waiting for ever in the next collective.
+    Every rank runs the extractors: one rank's error alone would leave the others
+    waiting for ever in the next collective, and a column made from one rank's part
+    of a dolfinx mesh (``assemble_scalar`` without the sum over the ranks, a probe
+    that only its owner can evaluate) would put rank 0's part in the CSV.
     """
-    value, error = attempt
-    _raise_first(comm, comm.allgather(_portable(error)), error)
-    return value
+    columns, error = attempt
+    gathered = comm.allgather((_portable(error), None if error is not None else columns))
+    _raise_first(comm, [error for error, _ in gathered], error)
+    differing = _differing_column([columns for _, columns in gathered])
+    if differing is not None:
+        name, values = differing
+        raise ValueError(f"extractor column {name!r} differs between the ranks ({values}): the "
+                         "CSV would hold rank 0's. Make it from the whole cloud (sim.cloud is "
+                         "the same on every rank) or sum a rank's part over the ranks, e.g. "
+                         "comm.allreduce(dolfinx.fem.assemble_scalar(form))")
+    return columns
+
+
+def _differing_column(every_rank: list[dict]):
+    """``(name, values per rank)`` of the first column that is not the same on every
+    rank (to 1e-9 relative; NaN equals NaN), or None."""
+    first = every_rank[0]
+    for name in first:
+        values = [columns.get(name) for columns in every_rank]
+        if any(not _same_number(values[0], value) for value in values[1:]):
+            return name, ", ".join(f"rank {rank}: {value!r}" for rank, value in enumerate(values))
+    for rank, columns in enumerate(every_rank[1:], start=1):
+        extra = [name for name in columns if name not in first]
+        if extra:
+            return extra[0], f"rank 0: none, rank {rank}: {columns[extra[0]]!r}"
+    return None
+
+
+def _same_number(a, b) -> bool:
+    if a is None or b is None:
+        return a is b
+    a, b = float(a), float(b)
+    return a == b or (math.isnan(a) and math.isnan(b)) or math.isclose(a, b, rel_tol=1e-9)
 
 
 def _portable(error):

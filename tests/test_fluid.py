@@ -465,6 +465,23 @@ def test_an_extractor_that_raises_on_one_rank_raises_on_every_rank(comm, no_hang
     assert sim.step_count == 3
 
 
+def test_an_extractor_column_that_differs_between_ranks_is_named(comm, no_hang):
+    # A rank's part of a sum (dolfinx's assemble_scalar without the allreduce) put
+    # rank 0's part in the CSV, and each rank's history held its own.
+    def rank_part(sim):
+        fluid = np.flatnonzero(sim.cloud.kind == Kind.FLUID)
+        return {"volume_part": float(sim.cloud.x[fluid[sim.comm.rank::sim.comm.size], 1].sum()),
+                "front": float(sim.cloud.x[fluid, 0].max()), "nan": float("nan")}
+
+    sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2), extractors=[rank_part])
+    if comm.size == 1:
+        sim.run(np.inf, max_steps=1, progress_every=0)
+        return
+    with pytest.raises(ValueError, match=r"extractor column 'volume_part' differs between the "
+                                         r"ranks \(rank 0: .*, rank 1: .*\): the CSV would hold"):
+        sim.run(np.inf, max_steps=1, progress_every=0)
+
+
 def test_an_extractor_that_returns_no_dict_is_named(comm):
     def front(sim):
         return sim.cloud.x[:, 0].max()      # a number, not {"front": ...}
