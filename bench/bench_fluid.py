@@ -98,10 +98,15 @@ def _cloud(gdim: int, resolution: float):
 
 
 def _memory(sim) -> dict:
-    """Current and peak resident set of this rank [MB], an extractor of every step."""
+    """Current and peak resident set [MB], the largest of any rank, an extractor of
+    every step (its columns must be the same on every rank)."""
+    from mpi4py import MPI
+
     current = os.sysconf("SC_PAGE_SIZE") * int(Path("/proc/self/statm").read_text().split()[1])
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024   # KiB on Linux
-    return {"rss_mb": current / 2**20, "peak_rss_mb": peak / 2**20}
+    largest = np.array([current, peak], dtype=float) / 2**20
+    sim.comm.Allreduce(MPI.IN_PLACE, largest, op=MPI.MAX)
+    return {"rss_mb": float(largest[0]), "peak_rss_mb": float(largest[1])}
 
 
 def _summary(steps: list[dict]) -> dict:
@@ -160,12 +165,8 @@ def worker(out: Path, case: str, warmup: int, steps: int, t_end: float | None = 
             sim.run(t_end, progress_every=0)
             row.update(t_end=t_end, time_to_t_s=time.perf_counter() - start, warmup=0,
                        steps=len(sim.history))
+        # Timings and memory are already the max over ranks.
         measured = [{k: r[k] for k in HISTORY_KEYS} for r in sim.history[warmup:]]
-        # Timings are already the max over ranks; memory is per rank until here.
-        for key in ("rss_mb", "peak_rss_mb"):
-            per_rank = comm.allgather([s[key] for s in measured])
-            for s, value in zip(measured, np.max(per_rank, axis=0)):
-                s[key] = float(value)
         row.update(_summary(measured), history=measured)
     except Exception as err:  # noqa: BLE001  the driver reports it and goes on
         row["error"] = f"{type(err).__name__}: {err} (rank {comm.rank})"
