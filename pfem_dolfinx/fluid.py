@@ -111,7 +111,7 @@ class FluidSettings:
         gravity: body acceleration [m/s^2], one entry per dimension.
         tau: ``"bounded"`` (default) or ``"paper"`` (Eq. 15), see the module doc.
         tau_inertia: c in the bounded ``1/tau = 8 mu / (3 h^2) + c rho / dt``. None:
-            0.75 in 2-D, 2 in 3-D (:meth:`tau_inertia_factor`).
+            0.8 in 2-D, 2 in 3-D (:meth:`tau_inertia_factor`).
         retry_tau_inertia: the c with which the simulation first retries a step that
             did not converge, at the same dt, when it is larger than the c in use: the
             iterations contract faster with it (by about 1/(1 + c)). None: no such
@@ -540,7 +540,7 @@ class FractionalStep:
                     else np.asarray(slip_normals).any(axis=1))
         step = _Step(self, fem, x_n, v_n, p_n, fixed & ~slipping, free_surface, dt,
                      projection or s.projection, slip_normals if slipping.any() else None,
-                     material, s.tau_inertia_factor() if tau_inertia is None else tau_inertia)
+                     material, tau_inertia)
         static = fixed | slipping
         x_start = x_n[fem.node_particle].copy()
         node_fixed = static[fem.node_particle][:, None]
@@ -608,8 +608,9 @@ class _Step:
 
     def __init__(self, solver: FractionalStep, fem: FemMesh, x_n, v_n, p_n, fixed, free_surface,
                  dt: float, projection: str, slip_normals=None, material=None,
-                 tau_inertia: float = 1.0):
+                 tau_inertia: float | None = None):
         s, F = solver.settings, solver.forms
+        c = s.tau_inertia_factor() if tau_inertia is None else tau_inertia
         self.settings, self.dt, self.comm = s, dt, solver.comm
         self.timings = {"assembly": 0.0, "solve": 0.0}
         tic = time.perf_counter()
@@ -618,7 +619,7 @@ class _Step:
         P = compat.blocked_functionspace(V, (2 * bs,))
         if not np.array_equal(compat.dofmap_list(P), compat.dofmap_list(V)):
             raise RuntimeError("the pair space numbers its nodes unlike the pressure space")
-        consts = {F.inertia: dolfinx.fem.Constant(mesh, float(tau_inertia) / float(dt)),
+        consts = {F.inertia: dolfinx.fem.Constant(mesh, float(c) / float(dt)),
                   F.g: dolfinx.fem.Constant(mesh, np.asarray(s.gravity, dtype=float))}
         fn = dolfinx.fem.Function
         Q = compat.cellwise_functionspace(mesh)
