@@ -39,6 +39,7 @@ import io as _io
 import json
 import math
 import numbers
+import operator
 import os
 import pickle
 import signal
@@ -897,9 +898,14 @@ def _agreed_columns(comm, attempt) -> dict:
     columns, error = attempt
     gathered = comm.allgather((_portable(error), None if error is not None else columns))
     _raise_first(comm, [error for error, _ in gathered], error)
-    differing = _differing_column([columns for _, columns in gathered])
-    if differing is not None:
-        name, values = differing
+    every_rank = [given for _, given in gathered]
+    # Over every rank's names: a column that rank 0 lacks is missing from the CSV too.
+    names = list(dict.fromkeys(name for given in every_rank for name in given))
+    differs = _first_difference([{name: given.get(name) for name in names} for given in every_rank],
+                                same=_same_number)
+    if differs:
+        name = differs[0]
+        values = ", ".join(f"rank {rank}: {given.get(name)!r}" for rank, given in enumerate(every_rank))
         raise ValueError(f"extractor column {name!r} differs between the ranks ({values}): the "
                          "CSV would hold rank 0's. Make it from the whole cloud (sim.cloud is "
                          "the same on every rank) or sum a rank's part over the ranks, e.g. "
@@ -907,22 +913,9 @@ def _agreed_columns(comm, attempt) -> dict:
     return columns
 
 
-def _differing_column(every_rank: list[dict]):
-    """``(name, values per rank)`` of the first column that is not the same on every
-    rank (to 1e-9 relative; NaN equals NaN), or None."""
-    first = every_rank[0]
-    for name in first:
-        values = [columns.get(name) for columns in every_rank]
-        if any(not _same_number(values[0], value) for value in values[1:]):
-            return name, ", ".join(f"rank {rank}: {value!r}" for rank, value in enumerate(values))
-    for rank, columns in enumerate(every_rank[1:], start=1):
-        extra = [name for name in columns if name not in first]
-        if extra:
-            return extra[0], f"rank 0: none, rank {rank}: {columns[extra[0]]!r}"
-    return None
-
-
 def _same_number(a, b) -> bool:
+    """One extractor value and another alike: to 1e-9 relative, NaN equal to NaN, and
+    None (a column a rank lacks) only to None."""
     if a is None or b is None:
         return a is b
     a, b = float(a), float(b)
@@ -1100,11 +1093,12 @@ def _check_settings_agree(every_rank: list) -> None:
                 f"on rank 0 and broadcast it: comm.bcast(value, root=0))")
 
 
-def _first_difference(every_rank: list[dict]):
+def _first_difference(every_rank: list[dict], same=operator.eq):
     """``(name, ranks, their value, rank 0's)`` of the first entry of rank 0's dict that
-    another rank's differs in (the ranks where it does), or None when all agree."""
+    another rank's differs in (the ranks where it does, by ``same``), or None when all
+    agree."""
     for name, value in every_rank[0].items():
-        ranks = [rank for rank, given in enumerate(every_rank) if given[name] != value]
+        ranks = [rank for rank, given in enumerate(every_rank) if not same(given[name], value)]
         if ranks:
             return name, ranks, every_rank[ranks[0]][name], value
     return None
