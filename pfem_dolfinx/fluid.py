@@ -373,7 +373,6 @@ class _Forms:
         # A pressure, and a pair [v; pi], whose products with [G; Q^T] and L are wanted.
         self.p_c = compat.coefficient(Vs, 4)
         self.pair_c = compat.coefficient(Ps, 5)
-        w = ufl.TestFunction(Ws)
         q, dp = ufl.TestFunction(Vs), ufl.TrialFunction(Vs)
         pair = ufl.TestFunction(Ps)
         w_v = ufl.as_vector([pair[i] for i in range(gdim)])          # velocity rows
