@@ -971,19 +971,23 @@ def test_no_particle_goes_into_a_contact_cell_at_the_free_surface_or_near_the_wa
 
 def _floor_pockets(sim, a):
     """Floor wall nodes at p = 0 (atmospheric) in the mesh the next step will use, with
-    more than 6 h of water above them: the free surface of an air pocket under the flow."""
+    more than 6 h of water above them: the free surface of an air pocket under the flow.
+    A surge nose that lifts off the floor counts too: air under the water all the same.
+    The front is that of the water in the mesh: a droplet flying ahead of it would take
+    the floor under the surge tip, where p = 0 is right, into the count."""
     from pfem_dolfinx import alpha_shape
 
     cloud = sim.cloud
     h = cloud.h.max()
     fluid = cloud.kind == Kind.FLUID
-    front = cloud.x[fluid & (cloud.x[:, 1] < 0.5 * a), 0].max()
+    water = fluid & ~sim.flying
+    front = cloud.x[water & (cloud.x[:, 1] < 0.5 * a), 0].max()
     floor = np.flatnonzero((cloud.kind == Kind.WALL) & (np.abs(cloud.x[:, 1]) < 1e-9)
                            & (cloud.x[:, 0] > 3 * h) & (cloud.x[:, 0] < front - 4 * h))
     atmospheric = alpha_shape(cloud, sim.remesh, np.array([0.0, 1.0])).atmospheric
     pockets = 0
     for i in np.intersect1d(floor, atmospheric):
-        above = fluid & (np.abs(cloud.x[:, 0] - cloud.x[i, 0]) < h)
+        above = water & (np.abs(cloud.x[:, 0] - cloud.x[i, 0]) < h)
         pockets += int(above.any() and cloud.x[above, 1].max() > 6 * h)
     return pockets
 
