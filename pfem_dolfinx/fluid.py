@@ -124,8 +124,8 @@ class FluidSettings:
             pressure does not wait for pi over the iterations: about 4 iterations a step
             instead of 10; Step 4 is unchanged) or ``"lagged"`` (the paper: pi^j in
             Step 2, updated in Step 4; each iteration then shrinks the pressure error by
-            only about L / (L + dt S) = 1 / (1 + c) with the bounded tau: 1/2 in 2-D,
-            1/3 in 3-D).
+            only about L / (L + dt S) = 1 / (1 + c) with the bounded tau: 0.56 in 2-D,
+            where c = 0.8, and 1/3 in 3-D).
         reuse_preconditioner: build the AMG hierarchy on the first iteration of a step
             and keep it for the others.
         reuse_operator: keep the pressure operator ``L + dt S`` of an iteration for the
