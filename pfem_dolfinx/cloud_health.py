@@ -35,10 +35,11 @@ __all__ = ["cloud_checks", "new_particles", "wall_refined_spacing",
            "removals", "insertions"]
 
 
-def cloud_checks(cloud: ParticleCloud, settings: RemeshSettings):
+def cloud_checks(cloud: ParticleCloud, settings: RemeshSettings, down=None):
     """What the cloud alone decides: the escaped particles (inside or behind a wall, or
-    below every wall: :func:`~pfem_dolfinx.walls.behind_wall`) and the particles to remove."""
-    escaped = behind_wall(cloud)
+    below every wall along ``down``, the direction of gravity:
+    :func:`~pfem_dolfinx.walls.behind_wall`) and the particles to remove."""
+    escaped = behind_wall(cloud, down=down)
     return escaped, removals(cloud, settings, escaped)
 
 

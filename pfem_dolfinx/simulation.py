@@ -469,7 +469,8 @@ class Simulation:
         # The cloud's health, decided from this step's cloud and mesh and applied last.
         # What needs only the cloud (behind a wall, pairs too close) the helper rank
         # decides while rank 0 measures the mesh and picks the cells to insert in.
-        checked = (_attempt(lambda: cloud_health.cloud_checks(self.cloud, self.remesh))
+        checked = (_attempt(lambda: cloud_health.cloud_checks(self.cloud, self.remesh,
+                                                              _down(self.fluid.gravity)))
                    if self.comm.rank == helper else None)
         grown = (_attempt(lambda: cloud_health.new_particles(self.cloud, self.remesh, shape))
                  if self.comm.rank == 0 else None)
@@ -1133,7 +1134,7 @@ def _check_cloud(cloud: ParticleCloud, fluid: FluidSettings, remesh: RemeshSetti
     if not (cloud.kind == Kind.FLUID).any():
         raise ValueError("the cloud has no fluid particles: nothing to simulate")
     fluid.check_materials(cloud.kind, cloud.material)
-    _check_nothing_behind_walls(cloud)
+    _check_nothing_behind_walls(cloud, fluid.gravity)
     _check_nothing_beside_every_wall(cloud, fluid.gravity)
     _check_nothing_against_walls(cloud, remesh)
     _check_spacing_is_h(cloud, remesh)
@@ -1313,14 +1314,21 @@ def _check_same_on_every_rank(digests: list) -> None:
             "and broadcast it")
 
 
-def _check_nothing_behind_walls(cloud: ParticleCloud) -> None:
+def _down(gravity):
+    """The direction of gravity for the below-every-wall test, None without gravity
+    (the test then takes minus the last axis)."""
+    g = np.asarray(gravity, dtype=float)
+    return g if g.any() else None
+
+
+def _check_nothing_behind_walls(cloud: ParticleCloud, gravity) -> None:
     """Raise when the starting cloud has fluid inside or behind a wall.
 
     During a run such particles are counted as escaped and removed (a splash through a
     wall's gap); in the cloud a run starts from they are a set-up mistake, and removing
     them would silently take water the user asked for.
     """
-    _refuse_fluid(cloud, behind_wall(cloud),
+    _refuse_fluid(cloud, behind_wall(cloud, down=_down(gravity)),
                   "inside or behind a wall or below every wall (on the side its normals do "
                   "not point to)", "move them to the fluid side of the walls or leave them out")
 

@@ -25,7 +25,8 @@ particles are in front of the fluid particle and would clear it.
 
 Beyond ``reach * h`` of every wall, being behind a wall is not decidable from the
 particles nearby; what is decidable is that a fluid particle below the lowest wall
-particle has left the container (it flew over the top and fell outside). A cloud whose
+particle has left the container (it flew over the top and fell outside). "Below" is
+along gravity (``down``), the last axis's minus direction when none is given. A cloud whose
 walls carry no normals at all gets the old test instead: outside the box the wall
 particles span, open at the top.
 
@@ -70,7 +71,8 @@ def surface_particles(cloud: ParticleCloud) -> np.ndarray:
     return np.flatnonzero((cloud.kind == Kind.WALL) & cloud.normal.any(axis=1))
 
 
-def behind_wall(cloud: ParticleCloud, tolerance: float = 0.25, reach: float = 2.0) -> np.ndarray:
+def behind_wall(cloud: ParticleCloud, tolerance: float = 0.25, reach: float = 2.0,
+                down=None) -> np.ndarray:
     """Fluid particles inside or behind a wall, or below every wall (see the module).
 
     Args:
@@ -80,6 +82,10 @@ def behind_wall(cloud: ParticleCloud, tolerance: float = 0.25, reach: float = 2.
             particles, is not behind it).
         reach: fluid particles farther than ``reach * h`` from every wall particle are
             only tested against the lowest wall particle.
+        down: the direction of gravity, which "below" and "lowest" are taken along
+            (any length but zero); None: minus the last axis (-y in 2-D, -z in 3-D).
+            With gravity along x, water that fell past every wall along x never was
+            below the lowest wall in y, and fell on for the rest of the run.
 
     Returns:
         ``(n,)`` bool mask, True for the fluid particles that escaped.
@@ -88,6 +94,11 @@ def behind_wall(cloud: ParticleCloud, tolerance: float = 0.25, reach: float = 2.
         raise ValueError(f"tolerance must be non-negative, got {tolerance!r}")
     if not (np.isfinite(reach) and reach > 0):
         raise ValueError(f"reach must be positive, got {reach!r}")
+    if down is not None:
+        down = np.asarray(down, dtype=float)
+        if down.shape != (cloud.gdim,) or not (np.isfinite(down).all() and down.any()):
+            raise ValueError(f"down must be a nonzero direction of {cloud.gdim} finite "
+                             f"entries, got {down.tolist()}")
     walls = cloud.kind == Kind.WALL
     escaped = np.zeros(cloud.n, dtype=bool)
     fluid = np.flatnonzero(cloud.kind == Kind.FLUID)
@@ -97,8 +108,12 @@ def behind_wall(cloud: ParticleCloud, tolerance: float = 0.25, reach: float = 2.
     if surface.size == 0:
         escaped[fluid] = _outside_box(cloud.x[fluid], cloud.x[walls])
         return escaped
-    lowest = cloud.x[walls, -1].min()
-    below = cloud.x[fluid, -1] < lowest - tolerance * cloud.h[walls].max()
+    if down is None:
+        lowest = cloud.x[walls, -1].min()
+        below = cloud.x[fluid, -1] < lowest - tolerance * cloud.h[walls].max()
+    else:
+        depth = cloud.x @ (down / np.linalg.norm(down))    # grows along gravity
+        below = depth[fluid] > depth[walls].max() + tolerance * cloud.h[walls].max()
     escaped[fluid] = below | _behind(cloud, fluid, surface, tolerance, reach)
     return escaped
 

@@ -131,3 +131,42 @@ def test_fluid_inside_an_obstacle_is_behind_its_wall():
     inside = [[0.5, 0.4], [0.35, 0.45], [0.5, 0.55]]
     outside = [[0.15, 0.4], [0.5, 0.75], [0.85, 0.3], [0.5, 0.1]]
     assert _escaped_points(walls, inside + outside) == [True] * 3 + [False] * 4
+
+
+def test_below_every_wall_is_judged_along_gravity():
+    # Gravity along +x: the tank's right wall (x up to 1.1) is the lowest wall; a
+    # particle past it has fallen out, one far below the floor in y is only beside.
+    tank = geometry.tank([1.0, 0.8], H, layers=2)
+    points = [[3.0, 0.4], [0.5, -3.0], [0.5, 0.4]]
+    assert _escaped_points(tank, points) == [False, True, False]
+    assert _escaped_points(tank, points, down=(9.81, 0.0)) == [True, False, False]
+    # Gravity down -y gives the test without a direction, whatever its length.
+    assert _escaped_points(tank, points, down=(0.0, -2.0)) == [False, True, False]
+    with pytest.raises(ValueError, match="down"):
+        behind_wall(tank, down=(0.0, 0.0))
+
+
+def test_water_that_fell_past_every_wall_along_gravity_escapes():
+    # Gravity along x: water that left the tank fell on along x for the rest of the
+    # run (300 particles of a spilled tank, 5 m away after 1 s), never below the
+    # lowest wall in y, so never removed.
+    from mpi4py import MPI
+
+    from pfem_dolfinx.fluid import FluidSettings
+    from pfem_dolfinx.simulation import Simulation
+
+    h = 0.04
+    cloud = ParticleCloud.concatenate([geometry.box([0.2, h], [0.4 - h, 0.2], h),
+                                       geometry.tank([0.4, 0.4], h, layers=2)])
+    sim = Simulation(MPI.COMM_WORLD, cloud, FluidSettings(gravity=(9.81, 0.0)))
+    fluid = np.flatnonzero(sim.cloud.kind == Kind.FLUID)
+    x = sim.cloud.x.copy()
+    x[fluid[-1]] = [2.0, 0.2]          # fallen past the right wall (x = 0.48)
+    sim.cloud.x = x
+    info = sim.step()
+    assert info.escaped == 1
+    assert (sim.cloud.x[sim.cloud.kind == Kind.FLUID, 0] < 0.5).all()
+    # And such water is refused at the start, as below the floor is under -y gravity.
+    with pytest.raises(ValueError, match="below every wall"):
+        Simulation(MPI.COMM_WORLD, ParticleCloud.concatenate([cloud, ParticleCloud([[2.0, 0.2]], h)]),
+                   FluidSettings(gravity=(9.81, 0.0)))
