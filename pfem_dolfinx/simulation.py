@@ -175,7 +175,7 @@ class Simulation:
     __slots__ = ("comm", "cloud", "fluid", "remesh", "time_settings", "solver", "t",
                  "step_count", "volume0", "extractors", "history", "_series", "_csv",
                  "_out", "_output_name", "_png_every", "_vtk_every", "_previous_volume", "dt_limit",
-                 "flying", "volume_escaped", "_columns")
+                 "flying", "volume_escaped", "_columns", "_restored", "_written_to")
 
     def __init__(self, comm, cloud: ParticleCloud, fluid: FluidSettings | None = None,
                  remesh: RemeshSettings | None = None, time_settings: TimeSettings | None = None,
@@ -198,6 +198,10 @@ class Simulation:
         self.history: list[dict] = []
         self._series = self._csv = self._out = self._output_name = self._columns = None
         self._png_every = self._vtk_every = 0
+        # Whether the output continues a folder's files: after restore, or in a folder
+        # this simulation wrote to itself (see _open_output).
+        self._restored = False
+        self._written_to: set = set()
         self.volume0 = self._initialise_mass()
         self.volume_escaped = 0.0   # taken out of the container by escaped particles
 
@@ -279,8 +283,15 @@ class Simulation:
     def _open_output(self) -> None:
         """Start the output series at the first step: anew, or after the checkpoint this
         simulation was restored from (collective)."""
-        resume = self.t if self.step_count else None
         name, csv_path = self._output_name, self._csv
+        # Continued: a restored run's folder, or one this simulation wrote before (a
+        # second output() call). A simulation that made steps before its first output()
+        # call starts the folder anew: it kept the rows and ParaView steps of another
+        # run up to its own step count, as if they were its own.
+        target = (Path(self._out).resolve(), name)
+        continues = self._restored or target in self._written_to
+        resume = self.t if self.step_count and continues else None
+        self._written_to.add(target)
 
         def prepare():   # the files on rank 0; the series (which writes there) everywhere
             if self.comm.rank == 0 and csv_path.exists():
@@ -715,6 +726,7 @@ class Simulation:
         self._previous_volume = state.get("volume_previous", math.nan)
         self.history = history
         self.flying = np.zeros(self.cloud.n, dtype=bool)
+        self._restored = True
 
 
 # -- helpers -------------------------------------------------------------------------------

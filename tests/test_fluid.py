@@ -548,6 +548,31 @@ def test_a_run_continued_with_other_extractors_is_refused_by_name(comm, shared_t
     assert len(_csv_rows(out / "pfem_diagnostics.csv")) == 3    # header and steps 1, 2
 
 
+def test_output_opened_after_some_steps_starts_the_folder_anew(comm, shared_tmp):
+    # Before: a new simulation that made steps before calling output() was taken for
+    # a restored one, and kept another run's CSV rows and ParaView steps up to its own
+    # step count in the folder, as if they were its own.
+    out = shared_tmp / "reused"
+    earlier = _simulation(comm, _tank(0.05, width=0.2, depth=0.2))
+    earlier.output(out, every=1)
+    earlier.run(np.inf, max_steps=4, progress_every=0)
+    sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2))
+    sim.run(np.inf, max_steps=2, progress_every=0)        # no output yet
+    sim.output(out, every=1)
+    sim.run(np.inf, max_steps=2, progress_every=0)
+    comm.barrier()
+    header, *rows = _csv_rows(out / "pfem_diagnostics.csv")
+    assert [int(r[header.index("step")]) for r in rows] == [3, 4]
+    assert len(list(out.glob("pfem_mesh_*.vtu"))) == 2
+    # A second output() call into the folder it writes goes on with it.
+    sim.output(out, every=1)
+    sim.run(np.inf, max_steps=1, progress_every=0)
+    comm.barrier()
+    header, *rows = _csv_rows(out / "pfem_diagnostics.csv")
+    assert [int(r[header.index("step")]) for r in rows] == [3, 4, 5]
+    assert len(list(out.glob("pfem_mesh_*.vtu"))) == 3
+
+
 @pytest.mark.parametrize("value, described", [
     (np.zeros(3), r"an array of shape \(3,\)"),
     ([1.0, 2.0], "a list of 2 entries"),
