@@ -66,6 +66,7 @@ __all__ = ["Fluid", "FluidSettings", "FractionalStep", "StepResult", "INVERTED"]
 INVERTED = "a cell turned inside out"   # StepResult.failure when the nodes moved too far
 
 _TAU = ("bounded", "paper")
+_DRY_WALL_PRESSURE = ("hydrostatic", "zero")
 _OPERATORS = ("schur", "laplacian")
 
 
@@ -120,6 +121,13 @@ class FluidSettings:
         pressure_operator: ``"schur"`` for ``S = G^T M_d^-1 G`` (Eq. 29b) or
             ``"laplacian"`` for the Laplacian approximation.
         free_surface_pressure: impose p = 0 (atmospheric) on free-surface nodes.
+        dry_wall_pressure: the pressure held at wall and body nodes wetted only by the
+            free surface: ``"hydrostatic"``, extrapolated from the free-surface
+            particles that wet them, with the traction of the free-surface facets where
+            it is not zero (:mod:`~pfem_dolfinx.waterline`: water at rest stays at rest
+            whatever the walls' spacing), or ``"zero"`` (the paper's p = 0 on the whole
+            free surface). None: ``"hydrostatic"`` in 2-D with the bounded tau,
+            ``"zero"`` otherwise (:meth:`dry_walls`).
         projection: ``"implicit"`` (Step 2 also carries ``-Q M^_d^-1 Q^T dp``, so the
             pressure does not wait for pi over the iterations: about 4 iterations a step
             instead of 10; Step 4 is unchanged) or ``"lagged"`` (the paper: pi^j in
@@ -172,6 +180,7 @@ class FluidSettings:
     retry_tau_inertia: float | None = 2.0
     pressure_operator: str = "schur"
     free_surface_pressure: bool = True
+    dry_wall_pressure: str | None = None
     projection: str = "implicit"
     reuse_preconditioner: bool = True
     reuse_operator: bool = True
@@ -192,6 +201,9 @@ class FluidSettings:
         self._check_gravity()
         if self.tau not in _TAU:
             raise ValueError(f"FluidSettings.tau must be one of {_TAU}, got {self.tau!r}")
+        if self.dry_wall_pressure is not None and self.dry_wall_pressure not in _DRY_WALL_PRESSURE:
+            raise ValueError(f"FluidSettings.dry_wall_pressure must be one of "
+                             f"{_DRY_WALL_PRESSURE}, got {self.dry_wall_pressure!r}")
         _check_positive(self, "tau_inertia", optional=True)
         _check_positive(self, "retry_tau_inertia", optional=True)
         for name in ("free_surface_pressure", "reuse_preconditioner", "reuse_operator",
@@ -258,6 +270,23 @@ class FluidSettings:
         if self.tau_inertia is not None:
             return float(self.tau_inertia)
         return 0.8 if self.gdim == 2 else 2.0
+
+    def dry_walls(self) -> str:
+        """``dry_wall_pressure`` in use: the field, or its default.
+
+        ``"hydrostatic"`` in 2-D with the bounded tau: water at rest in a tank whose
+        wall particles miss the water line stays at rest (it moved at 0.2 sqrt(g H)
+        with p = 0 there), and the dam break and the falling square do not change
+        beyond their draws' spread (docs/measured.md). ``"zero"`` in 3-D, where it
+        also keeps such water at rest (0.34 sqrt(g H) and 2 retried steps otherwise)
+        but the lattice column of the tests drifted 0.64 % on average against 0.33 %,
+        and with ``tau="paper"``, whose pressure inside collapses (see the module) and
+        then disagrees with a hydrostatic one at the walls: the lagged iterations of
+        the column's first step stopped converging.
+        """
+        if self.dry_wall_pressure is not None:
+            return self.dry_wall_pressure
+        return "hydrostatic" if self.gdim == 2 and self.tau == "bounded" else "zero"
 
     def pressure_stop(self) -> float:
         """The pressure tolerance in use: ``pressure_tolerance``, or its default.
@@ -490,7 +519,9 @@ class FractionalStep:
     def solve(self, fem: FemMesh, x_n: np.ndarray, v_n: np.ndarray, p_n: np.ndarray,
               fixed: np.ndarray, free_surface: np.ndarray, dt: float, projection=None,
               slip_normals: np.ndarray | None = None, material: np.ndarray | None = None,
-              balanced: bool = True, tau_inertia: float | None = None):
+              balanced: bool = True, tau_inertia: float | None = None,
+              prescribed_pressure: np.ndarray | None = None,
+              surface_force: np.ndarray | None = None):
         """One time step of Steps 1-6 on the mesh ``fem``.
 
         Args:
@@ -520,6 +551,12 @@ class FractionalStep:
             tau_inertia: overrides the c of the bounded tau for this step (the
                 simulation retries a step that did not converge with a larger one,
                 see :meth:`FluidSettings.tau_inertia_factor`).
+            prescribed_pressure: per particle, the value of p where ``free_surface``
+                holds it (None: 0 everywhere; the simulation gives dry wall nodes
+                their hydrostatic pressure, :func:`~pfem_dolfinx.waterline.dry_wall_pressure`).
+            surface_force: ``(n, d)`` per particle, a force added to the momentum
+                equation's residual (the traction of free-surface facets where the
+                prescribed p is not zero, :func:`~pfem_dolfinx.waterline.surface_force`).
 
         Returns:
             ``(x, v, p, result)``: per-particle arrays at t_n + dt for the mesh particles
@@ -529,17 +566,19 @@ class FractionalStep:
         # when the first solve sets the preconditioner up.
         with self._options():
             return self._solve_step(fem, x_n, v_n, p_n, fixed, free_surface, dt, projection,
-                                    slip_normals, material, balanced, tau_inertia)
+                                    slip_normals, material, balanced, tau_inertia,
+                                    prescribed_pressure, surface_force)
 
     def _solve_step(self, fem, x_n, v_n, p_n, fixed, free_surface, dt, projection,
-                    slip_normals, material, balanced, tau_inertia):
+                    slip_normals, material, balanced, tau_inertia, prescribed_pressure,
+                    surface_force):
         s = self.settings
         start = time.perf_counter()
         slipping = (np.zeros(len(fixed), bool) if slip_normals is None
                     else np.asarray(slip_normals).any(axis=1))
         step = _Step(self, fem, x_n, v_n, p_n, fixed & ~slipping, free_surface, dt,
                      projection or s.projection, slip_normals if slipping.any() else None,
-                     material, tau_inertia)
+                     material, tau_inertia, prescribed_pressure, surface_force)
         static = fixed | slipping
         x_start = x_n[fem.node_particle].copy()
         node_fixed = static[fem.node_particle][:, None]
@@ -560,7 +599,7 @@ class FractionalStep:
                 step.predict_velocity(minv)                    # Step 1
                 dp = step.pressure_increment(minv, rebuild, later=it > 1)  # Step 2
                 p_new = step.p_j.x.array + dp
-                p_new[step.p_zero] = 0.0
+                p_new[step.p_zero] = step.p_held
                 v_new = step.correct_velocity(minv)            # Step 3
                 step.update_pressure(p_new)
                 step.project()                                 # Step 4
@@ -607,7 +646,8 @@ class _Step:
 
     def __init__(self, solver: FractionalStep, fem: FemMesh, x_n, v_n, p_n, fixed, free_surface,
                  dt: float, projection: str, slip_normals=None, material=None,
-                 tau_inertia: float | None = None):
+                 tau_inertia: float | None = None, prescribed_pressure=None,
+                 surface_force=None):
         s, F = solver.settings, solver.forms
         c = s.tau_inertia_factor() if tau_inertia is None else tau_inertia
         self.settings, self.dt, self.comm = s, dt, solver.comm
@@ -670,7 +710,13 @@ class _Step:
         self.owned_rows = fem.num_owned * bs
         self.p_zero = (free_surface[fem.dof_particle] if s.free_surface_pressure
                        else np.zeros(len(fem.dof_particle), bool))
-        self.p_j.x.array[self.p_zero] = 0.0
+        # The values held where p is prescribed: 0 on the free surface, and what the
+        # caller gives (dry wall nodes). dp is 0 there, so p^j keeps them throughout.
+        self.p_held = (np.zeros(int(self.p_zero.sum())) if prescribed_pressure is None
+                       else np.asarray(prescribed_pressure, dtype=float)[fem.dof_particle][self.p_zero])
+        self.p_j.x.array[self.p_zero] = self.p_held
+        self.surface_force = (None if surface_force is None or not np.any(surface_force)
+                              else np.asarray(surface_force, dtype=float)[fem.dof_particle].ravel())
         self.num_owned = fem.num_owned
         self.owned_p = np.flatnonzero(self.p_zero[: fem.num_owned])
         start = V.dofmap.index_map.local_range[0]
@@ -732,6 +778,8 @@ class _Step:
             self._assemble_vector(self.momentum, "momentum")
             halves = self._halves(self.momentum)
             self.force, self.q_p = halves[:, 0].ravel(), halves[:, 1].ravel()
+            if self.surface_force is not None:
+                self.force = self.force + self.surface_force
         else:
             self.force, (_, self.q_p) = None, self._gradients(self.p_j)
         if first:   # pi^1 is the projection of p^n on this mesh (Step 4 at j = 0)

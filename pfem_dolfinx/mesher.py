@@ -76,8 +76,11 @@ class RemeshSettings:
             (Shewchuk's Triangle, optional, non-commercial licence) or ``"auto"``
             (Triangle when installed). 3-D always uses Qhull.
         keep_dry_wall_cells: keep cells made of a wall facet above one free-surface
-            fluid node (dropped by default when the caller gives the up direction:
-            they glue the free surface to the dry wall above it).
+            fluid node (dropped when False and the caller gives the up direction: with
+            p = 0 at the dry wall node they glue the free surface to the wall above it).
+            None: kept in 2-D, where the dry wall node's hydrostatic pressure carries
+            them (``FluidSettings.dry_wall_pressure``), dropped in 3-D
+            (:meth:`keeps_dry_wall_cells`).
         remove_distance: a fluid particle closer than ``remove_distance * h`` to another
             fluid particle is merged into it (near-coincident particles ruin the
             conditioning). None: 0.5 in 2-D, 0.2 in 3-D (see :meth:`cloud_health`).
@@ -122,7 +125,7 @@ class RemeshSettings:
     contact_alpha: float = 1.4
     min_measure: float | None = None
     backend: str = "qhull"
-    keep_dry_wall_cells: bool = False
+    keep_dry_wall_cells: bool | None = None
     remove_distance: float | None = None
     wall_distance: float | None = None
     insert_factor: float | None = None
@@ -131,6 +134,21 @@ class RemeshSettings:
     volume_recovery_offset: float | None = None
     wall_refinement: float = 1.0
     wall_refinement_band: float = 3.0
+
+    def keeps_dry_wall_cells(self, gdim: int) -> bool:
+        """``keep_dry_wall_cells`` for a cloud of dimension ``gdim`` (its default if None).
+
+        Dropping such a cell makes the free surface run down from its fluid node to
+        the wall node below, which then holds a pressure above 0 on the free surface:
+        water at rest in a tank whose wall particles do not stand at the heights of the
+        water's rows moved (0.08 sqrt(g H) after 60 steps, h = 0.04 m, a tank 0.51 m
+        high). Kept, with the dry wall node at its hydrostatic pressure, the water stays
+        at rest (:mod:`~pfem_dolfinx.waterline`). In 3-D the cells of two free-surface
+        fluid nodes and two wall nodes are judged too, and they are still dropped.
+        """
+        if self.keep_dry_wall_cells is not None:
+            return bool(self.keep_dry_wall_cells)
+        return gdim == 2
 
     def flat_measure(self, gdim: int) -> float:
         """``min_measure`` for cells of dimension ``gdim`` (its default if None)."""
@@ -274,9 +292,9 @@ class RemeshSettings:
                            ("insert_factor", "0 (off), a number above 1.5"),
                            ("volume_recovery_offset", "a number in (0, 1]")):
             checks.real_field(self, name, what, optional=True)
-        for name in ("keep_dry_wall_cells", "volume_recovery"):
-            checks.flag_field(self, name)
-        checks.flag_field(self, "insert_at_walls", optional=True)
+        checks.flag_field(self, "volume_recovery")
+        for name in ("keep_dry_wall_cells", "insert_at_walls"):
+            checks.flag_field(self, name, optional=True)
 
 
 class AlphaShape:
@@ -557,8 +575,8 @@ def alpha_shape(cloud: ParticleCloud, settings: RemeshSettings | None = None,
         cloud: the particles; their h sets the local alpha radius.
         settings: remeshing parameters (defaults if None).
         up: the direction against gravity, if any; with it, cells of a wall facet that
-            lies above the one free-surface fluid node of the cell are dropped (see
-            ``RemeshSettings.keep_dry_wall_cells``).
+            lies above the one free-surface fluid node of the cell are dropped where
+            ``RemeshSettings.keeps_dry_wall_cells`` says so (3-D by default).
     """
     settings = settings or RemeshSettings()
     # Triangle is fast enough that finding the dry walls costs more than it saves.
@@ -663,7 +681,7 @@ def filter_simplices(cloud: ParticleCloud, simplices: np.ndarray, neighbors: np.
     solid_cells = simplices[keep & ~has_fluid & ~one_solid]
 
     open_facet = _open_facets(neighbors, fluid_cell, flat, solid)
-    if up is not None and not settings.keep_dry_wall_cells:
+    if up is not None and not settings.keeps_dry_wall_cells(gdim):
         # A wall facet higher than the one free-surface fluid node of its cell bounds a
         # wedge of air, not water: its weight has no pressure to carry it and the water
         # climbs the wall there. Cells of a wall facet below or beside the node are the

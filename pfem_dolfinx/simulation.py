@@ -13,7 +13,9 @@ One step of :class:`Simulation`:
    inside out with its fluid nodes at their present velocities (the nearest
    distances are found on rank 1 when there is one, while rank 0 works on its alpha
    shape; an error on either is raised on every rank);
-3. the fractional step of Section 3.4; a step that does not converge is retried, first
+3. the fractional step of Section 3.4, with p = 0 on the free surface and the
+   hydrostatic pressure on wall nodes wetted only by it (:mod:`pfem_dolfinx.waterline`);
+   a step that does not converge is retried, first
    with the larger c in tau of ``FluidSettings.retry_tau_inertia``, then with the
    paper's lagged projection, then with half the time step, and logged (one whose
    cells turned inside out goes straight to half the time step); after a cut
@@ -56,7 +58,7 @@ import scipy.sparse.csgraph
 import scipy.spatial
 from mpi4py import MPI
 
-from . import checks, cloud_health, io
+from . import checks, cloud_health, io, waterline
 from .interrupt import StopAtStepEnd, raise_for
 from .fem_mesh import create_fem_mesh
 from .fluid import INVERTED, FluidSettings, FractionalStep, StepResult
@@ -409,8 +411,9 @@ class Simulation:
             _pressure_references(self.cloud, shape, self._up()),
             shape.isolated,
             _slip_normals(self.cloud, shape) if self.cloud.slip.any() else None,
-            self._inversion_time(shape, horizon)))
-        atmospheric, isolated, slip_normals, inversion = prepared
+            self._inversion_time(shape, horizon),
+            self._waterline(shape)))
+        atmospheric, isolated, slip_normals, inversion, (held, traction) = prepared
         h_min = _publish(self.comm, helper, h_min)
         dt = min(self._time_step(h_min), horizon)
         # A step whose cells turn inside out is redone at half the dt: a whole solve
@@ -439,7 +442,8 @@ class Simulation:
             x, v, p, result = self.solver.solve(fem, self.cloud.x, self.cloud.v, self.cloud.p,
                                                 fixed, surface, dt, projection, slip_normals,
                                                 self._materials(), balanced=self.step_count > 0,
-                                                tau_inertia=tau_inertia)
+                                                tau_inertia=tau_inertia,
+                                                prescribed_pressure=held, surface_force=traction)
             for key in solver_time:
                 solver_time[key] += result.timings[key]
             if result.converged:
@@ -520,6 +524,19 @@ class Simulation:
     def _helper_rank(self) -> int:
         """The rank that does the cloud-only work while rank 0 does the alpha shape's."""
         return 1 if self.comm.size > 1 else 0
+
+    def _waterline(self, shape):
+        """The pressure held at dry wall nodes and the traction it leaves on the free
+        surface (:mod:`~pfem_dolfinx.waterline`), or (None, None) for p = 0 there."""
+        if self.fluid.dry_walls() != "hydrostatic" or shape is None:
+            return None, None
+        # The last step's p, once there is one (a restored run has it too).
+        last = self.cloud.p if self.step_count > 0 else None
+        held = waterline.dry_wall_pressure(self.cloud, shape, self._densities(),
+                                           self.fluid.gravity, last)
+        if not held.any():
+            return None, None
+        return held, waterline.surface_force(self.cloud, shape, held)
 
     def _inversion_time(self, shape, horizon: float) -> float:
         """When the first cell would turn inside out with every fluid node moving at

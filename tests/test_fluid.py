@@ -877,7 +877,7 @@ def test_settings_take_numpy_numbers_as_numbers():
     (RemeshSettings, dict(insert_factor=False), "RemeshSettings.insert_factor must be"),
     (RemeshSettings, dict(volume_recovery_offset=True), "volume_recovery_offset must be"),
     (RemeshSettings, dict(wall_distance="0.5"), "RemeshSettings.wall_distance must be a number"),
-    (RemeshSettings, dict(keep_dry_wall_cells="no"), "keep_dry_wall_cells must be True or False"),
+    (RemeshSettings, dict(keep_dry_wall_cells="no"), "keep_dry_wall_cells must be True, False or None"),
 ], ids=lambda v: v.__name__ if isinstance(v, type) else None)
 def test_settings_of_the_wrong_type_name_the_field(make, kwargs, message):
     # Before: TypeErrors that named no field ("must be real number, not str"), bools
@@ -995,11 +995,14 @@ def test_no_particle_goes_into_a_contact_cell_at_the_free_surface_or_near_the_wa
 
 
 def _floor_pockets(sim, a):
-    """Floor wall nodes at p = 0 (atmospheric) in the mesh the next step will use, with
-    more than 6 h of water above them: the free surface of an air pocket under the flow.
-    A surge nose that lifts off the floor counts too: air under the water all the same.
-    The front is that of the water in the mesh: a droplet flying ahead of it would take
-    the floor under the surge tip, where p = 0 is right, into the count."""
+    """Floor wall nodes wetted only by free-surface particles (atmospheric) in the mesh
+    the next step will use, with more than 6 h of water above them and floor wetted by
+    the body of the water further on: the free surface of an air pocket shut in under
+    the flow, which makes a pressure blob when it closes. Under a surge tongue that
+    rides on the floor's contact cells ahead of the nose, with nothing wetted beyond
+    it, the air is open to the atmosphere ahead. The front is that of the water in the
+    mesh: a droplet flying ahead of it would take the floor under the surge tip into
+    the count."""
     from pfem_dolfinx import alpha_shape
 
     cloud = sim.cloud
@@ -1007,21 +1010,28 @@ def _floor_pockets(sim, a):
     fluid = cloud.kind == Kind.FLUID
     water = fluid & ~sim.flying
     front = cloud.x[water & (cloud.x[:, 1] < 0.5 * a), 0].max()
-    floor = np.flatnonzero((cloud.kind == Kind.WALL) & (np.abs(cloud.x[:, 1]) < 1e-9)
-                           & (cloud.x[:, 0] > 3 * h) & (cloud.x[:, 0] < front - 4 * h))
-    atmospheric = alpha_shape(cloud, sim.remesh, np.array([0.0, 1.0])).atmospheric
+    on_floor = (cloud.kind == Kind.WALL) & (np.abs(cloud.x[:, 1]) < 1e-9)
+    floor = np.flatnonzero(on_floor & (cloud.x[:, 0] > 3 * h) & (cloud.x[:, 0] < front - 4 * h))
+    shape = alpha_shape(cloud, sim.remesh, np.array([0.0, 1.0]))
+    wetted = np.zeros(cloud.n, dtype=bool)
+    wetted[shape.cells.ravel()] = True
+    wetted[shape.atmospheric] = False
+    wetted &= on_floor
     pockets = 0
-    for i in np.intersect1d(floor, atmospheric):
+    for i in np.intersect1d(floor, shape.atmospheric):
         above = water & (np.abs(cloud.x[:, 0] - cloud.x[i, 0]) < h)
-        pockets += int(above.any() and cloud.x[above, 1].max() > 6 * h)
+        shut = (wetted & (cloud.x[:, 0] > cloud.x[i, 0])).any()
+        pockets += int(shut and above.any() and cloud.x[above, 1].max() > 6 * h)
     return pockets
 
 
 def test_the_dam_break_opens_no_air_pocket_under_the_flow(comm):
     # The benchmark case (a/38, tank 4a) to t = 0.25 s, while the flow stretches along
     # the no-slip floor. Without insertion in the contact layer 49 of its 208 steps
-    # have such a pocket, and closing them makes pressure blobs up to 2.27 rho g 2a
-    # (5 steps over 3 kPa); with it none, and at most 0.87 rho g 2a.
+    # had such a pocket (by the measure before it told shut pockets from a tongue
+    # open ahead; 76 steps by this one, 21 with the paper's p = 0 at dry wall nodes),
+    # and closing them made pressure blobs up to 2.27 rho g 2a (5 steps over 3 kPa);
+    # with it none, and at most 0.87 rho g 2a.
     a = 0.146
     h = a / 38
     cloud = ParticleCloud.concatenate([geometry.box([h, h], [a, 2 * a], h),
