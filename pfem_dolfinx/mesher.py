@@ -141,8 +141,8 @@ class RemeshSettings:
         Dropping such a cell makes the free surface run down from its fluid node to
         the wall node below, which then holds a pressure above 0 on the free surface:
         water at rest in a tank whose wall particles do not stand at the heights of the
-        water's rows moved (0.08 sqrt(g H) after 60 steps, h = 0.04 m, a tank 0.51 m
-        high). Kept, with the dry wall node at its hydrostatic pressure, the water stays
+        water's rows moved (1.5e-2 sqrt(g H) after 40 steps, h = 0.04 m, a tank 0.51 m
+        high, water 0.32 m deep). Kept, with the dry wall node at its hydrostatic pressure, the water stays
         at rest (:mod:`~pfem_dolfinx.waterline`). In 3-D the cells of two free-surface
         fluid nodes and two wall nodes are judged too, and they are still dropped.
         """

@@ -15,8 +15,9 @@ Two things make the hydrostatic state exact for any wall spacing:
 
 * **the pressure of a dry wall particle** is the pressure extrapolated to it from the
   free-surface particles that wet it, ``grad p(f) . (x_w - x_f)`` with the last step's
-  gradient at each (``rho g`` at rest; ``rho (g - a)`` where the water accelerates),
-  averaged over them (negative above the water, positive below it), instead of 0;
+  gradient at each (``rho g`` at rest; ``rho (g - a)`` where the water accelerates;
+  never larger than ``rho |g|``), averaged over them (negative above the water,
+  positive below it), instead of 0;
 * **the traction of a free-surface facet where p is not zero.** The momentum equation
   integrates the pressure term by parts, ``-int p div w``, which drops
   ``int_Gamma p w . n`` on the assumption that p = 0 on the free surface. Where a
@@ -52,8 +53,9 @@ def dry_wall_pressure(cloud: ParticleCloud, shape: AlphaShape, rho: np.ndarray,
         gravity: the body acceleration.
         pressure: per particle p of the last step, whose gradient on this mesh at each
             fluid neighbour is extrapolated (it is ``rho (g - a)``: water that
-            accelerates along a wall carries less than its weight across it). None
-            (a run's first step, before any pressure): the hydrostatic ``rho g``.
+            accelerates along a wall carries less than its weight across it), bounded
+            in size by ``rho |g|``. None (a run's first step, before any pressure): the
+            hydrostatic ``rho g``.
 
     Returns:
         ``(n,)``: for a dry wall node w, the mean over the fluid nodes f sharing a cell
@@ -74,7 +76,15 @@ def dry_wall_pressure(cloud: ParticleCloud, shape: AlphaShape, rho: np.ndarray,
     if pressure is None:
         gradient = rho[water, None] * np.asarray(gravity, dtype=float)
     else:
+        # Bounded by rho |g|, the gradient of water at rest: where the water's is
+        # larger (an impact, a splash against the wall) it is of the last step and of
+        # a few cells, and carried over up to the contact distance (2.7 h) it put tens
+        # of kPa on dry wall nodes; the falling square's steps then failed to converge
+        # and were retried (5 steps in three draws at h = 0.025 m, 1 with the bound).
         gradient = _nodal_gradient(cloud.x, cells, pressure, water)
+        bound = rho[water] * np.linalg.norm(np.asarray(gravity, dtype=float))
+        size = np.linalg.norm(gradient, axis=1)
+        gradient *= np.minimum(1.0, bound / np.maximum(size, np.finfo(float).tiny))[:, None]
     values = np.einsum("ij,ij->i", gradient, cloud.x[wall] - cloud.x[water])
     total = np.bincount(wall, values, minlength=cloud.n)
     count = np.bincount(wall, minlength=cloud.n)

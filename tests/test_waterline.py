@@ -34,8 +34,9 @@ def _at_rest(comm, cloud, fluid, remesh=None, steps=40):
 def test_water_at_rest_stays_at_rest_whatever_the_wall_spacing(comm, height):
     # 0.52 puts the wall particles at the rows' heights; the others do not. With p = 0
     # at the dry wall particle above the water line the corner water moved (0.49 and
-    # 0.50: 0.2 sqrt(g H) after 40 steps), and with that cell dropped instead, the
-    # free surface ran down to a wall particle under the water (0.51: 0.08).
+    # 0.50: 8.5e-2 and 2.0e-1 sqrt(g H) after 40 steps), and with that cell dropped
+    # instead, the free surface ran down to a wall particle under the water (0.51:
+    # 1.5e-2). Now 2-5e-10.
     sim, speed = _at_rest(comm, _tank_2d(height), FluidSettings(gravity=(0.0, -G)))
     assert speed < 1e-3
     c = sim.cloud
