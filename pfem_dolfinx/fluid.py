@@ -279,7 +279,7 @@ class FluidSettings:
         with p = 0 there), and the dam break and the falling square do not change
         beyond their draws' spread (docs/measured.md). ``"zero"`` in 3-D, where it
         also keeps such water at rest (0.34 sqrt(g H) and 2 retried steps otherwise)
-        but the lattice column of the tests drifted 0.64 % on average against 0.33 %,
+        but the lattice column of the tests drifted 1.92 % on average against 0.33 %,
         and with ``tau="paper"``, whose pressure inside collapses (see the module) and
         then disagrees with a hydrostatic one at the walls: the lagged iterations of
         the column's first step stopped converging.
