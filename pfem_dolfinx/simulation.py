@@ -93,6 +93,15 @@ class TimeSettings:
             cell of the mesh would turn inside out with its fluid nodes moving at their
             present velocities (a step whose cells turn inside out is retried: a whole
             solve lost). Not part of Eq. (33); 0 turns it off.
+        viscous_number: dt is at most ``viscous_number * rho h^2 / mu`` over the fluid
+            particles. Step 1 takes the viscous term K v^j of the last iteration, so the
+            iterations contract only while dt mu / (rho h^2) is small. Dam break at
+            h = 0.02 m, 1 rank: with mu = 100 Pa s, 101 of 341 steps to t = 0.1 s were
+            retried (7.8 s), none of 834 with 0.03 (7.3 s); with mu = 10, 114 of 375 to
+            t = 0.5 s (9.2 s), 14 of 440 with 0.03 (5.3 s). No one value suits both
+            (0.05: none and 75; 0.02: none and none, 10.8 and 6.0 s). For water it is
+            10^4 times Eq. (33)'s dt and changes nothing. Not part of Eq. (33); 0 turns
+            it off.
     """
 
     dt_max: float = 5e-3
@@ -101,11 +110,13 @@ class TimeSettings:
     retries: int = 6
     growth: float = 1.25
     inversion_margin: float = 0.8
+    viscous_number: float = 0.03
 
     def __post_init__(self):
         for name, what in (("dt_max", "a positive number"), ("courant", "a number in (0, 1]"),
                            ("dt_min", "a number in (0, dt_max)"), ("growth", "a number above 1"),
-                           ("inversion_margin", "a number in [0, 1)")):
+                           ("inversion_margin", "a number in [0, 1)"),
+                           ("viscous_number", "a number >= 0 (0 is off)")):
             checks.real_field(self, name, what)
         checks.integer_field(self, "retries", "a non-negative integer")
         if not (math.isfinite(self.dt_max) and self.dt_max > 0):
@@ -120,6 +131,9 @@ class TimeSettings:
             raise ValueError(f"TimeSettings.growth must be a number above 1, got {self.growth!r}")
         if not (math.isfinite(self.inversion_margin) and 0 <= self.inversion_margin < 1):
             raise ValueError(f"TimeSettings.inversion_margin must be in [0, 1), got {self.inversion_margin!r}")
+        if not (math.isfinite(self.viscous_number) and self.viscous_number >= 0):
+            raise ValueError(f"TimeSettings.viscous_number must be a number >= 0 (0 is off), "
+                             f"got {self.viscous_number!r}")
 
 
 class StepInfo:
@@ -548,13 +562,18 @@ class Simulation:
                                  shape.cells, horizon)
 
     def _time_step(self, h_min: np.ndarray) -> float:
-        """Eq. (33): the smallest h_i^min / |v_i| over fluid nodes, times the Courant factor."""
+        """Eq. (33): the smallest h_i^min / |v_i| over fluid nodes, times the Courant
+        factor; at most ``dt_max`` and the viscous bound (``TimeSettings.viscous_number``)."""
         ts = self.time_settings
         fluid = self.cloud.kind == Kind.FLUID
         speed = np.linalg.norm(self.cloud.v[fluid], axis=1)
         with np.errstate(divide="ignore"):
             limit = np.min(np.where(speed > 0, h_min[fluid] / speed, np.inf), initial=np.inf)
-        return float(min(ts.dt_max, ts.courant * limit))
+        dt = min(ts.dt_max, ts.courant * limit)
+        if ts.viscous_number > 0 and fluid.any():
+            rho, mu = (table[self.cloud.material[fluid]] for table in self.fluid.properties())
+            dt = min(dt, ts.viscous_number * float(np.min(rho * self.cloud.h[fluid] ** 2 / mu)))
+        return float(dt)
 
     def _fly(self, isolated: np.ndarray, dt: float) -> None:
         """Ballistic motion of isolated particles: gravity only, pressure atmospheric."""

@@ -26,8 +26,10 @@ def _column_collapse(h=0.025):
 
 
 def _simulation(comm, cloud, fluid=None, dt=5e-3, remesh=None, **kwargs):
+    # The tests' viscous inclines run at the dt they give (mu = 10 Pa s at h = 0.02 m:
+    # the viscous bound would take 2e-3 s down to 1.2e-3); for water it never binds.
     return Simulation(comm, cloud, fluid or FluidSettings(), remesh or RemeshSettings(),
-                      TimeSettings(dt_max=dt, courant=1.0), **kwargs)
+                      TimeSettings(dt_max=dt, courant=1.0, viscous_number=0.0), **kwargs)
 
 
 def _run(comm, cloud, steps, fluid=None, dt=5e-3, remesh=None, **kwargs):
@@ -1515,3 +1517,31 @@ def test_a_run_to_t_end_does_not_end_on_a_sliver_of_a_step(comm):
     assert sim.t == pytest.approx(10.1 * dt, abs=1e-15)
     assert dts[:9] == pytest.approx([dt] * 9, rel=1e-12)
     assert dts[9:] == pytest.approx([0.55 * dt] * 2, rel=1e-9)
+
+
+def _viscous_dam_break(comm, viscous_number):
+    h = 0.02
+    cloud = ParticleCloud.concatenate([geometry.box([h, h], [0.2, 0.3], h),
+                                       geometry.tank([0.6, 0.4], h, layers=2)])
+    sim = Simulation(comm, cloud, FluidSettings(mu=100.0, gravity=(0.0, -G)), RemeshSettings(),
+                     TimeSettings(viscous_number=viscous_number))
+    sim.run(0.03, progress_every=0, log=lambda *args, **kwargs: None)
+    return sim
+
+
+def test_a_viscous_fluid_takes_the_viscous_bound_on_dt_and_no_retries(comm):
+    # mu = 100 Pa s at h = 0.02 m: Step 1's explicit viscous term K v^j stops the
+    # iterations converging at Eq. (33)'s dt; the bound 0.03 rho h^2 / mu = 1.2e-4 s
+    # keeps them converging.
+    bounded = _viscous_dam_break(comm, 0.03)
+    assert all(r["retries"] == 0 for r in bounded.history)
+    assert max(r["dt"] for r in bounded.history) <= 0.03 * 1000.0 * 0.02**2 / 100.0 * (1 + 1e-12)
+    unbounded = _viscous_dam_break(comm, 0.0)
+    assert sum(r["retries"] for r in unbounded.history) > 0
+
+
+def test_the_viscous_bound_does_not_touch_water():
+    # The dam break at a/38: 0.44 s, 88 times the largest dt it ever takes.
+    assert 0.03 * 1000.0 * (0.146 / 38) ** 2 / 1e-3 > 80 * TimeSettings().dt_max
+    with pytest.raises(ValueError, match="viscous_number must be"):
+        TimeSettings(viscous_number=-1.0)

@@ -19,8 +19,9 @@ WATER, HEAVY, LIGHT = Fluid(1000.0, 1e-3), Fluid(2000.0, 1e-3), Fluid(700.0, 1e-
 
 
 def _run(comm, cloud, steps, fluid, dt=5e-3, remesh=None):
+    # At the dt given (the viscous bound would shorten the mu = 10 inclines' 2e-3 s).
     sim = Simulation(comm, cloud, fluid, remesh or RemeshSettings(),
-                     TimeSettings(dt_max=dt, courant=1.0))
+                     TimeSettings(dt_max=dt, courant=1.0, viscous_number=0.0))
     sim.run(np.inf, max_steps=steps, progress_every=0)
     return sim
 
