@@ -36,6 +36,7 @@ import numpy as np
 
 from .mesher import AlphaShape, _mask
 from .particles import Kind, ParticleCloud
+from .volume import _opposite_vertices, facet_normals
 
 __all__ = ["dry_wall_pressure", "surface_force"]
 
@@ -131,31 +132,17 @@ def surface_force(cloud: ParticleCloud, shape: AlphaShape, pressure: np.ndarray)
     if cells.size == 0 or not nonzero.any():
         return force
     held = _mask(cloud.n, shape.atmospheric)
-    facets = shape.free_surface_facets
+    facets = np.asarray(shape.free_surface_facets, dtype=np.int64)
     facets = facets[held[facets].all(axis=1) & nonzero[facets].any(axis=1)]
     if facets.size == 0:
         return force
-    wanted = {tuple(f) for f in np.sort(facets, axis=1).tolist()}
-    # The cell of each such facet: its node off the facet orients the normal outwards.
-    for cell in cells[nonzero[cells].any(axis=1)]:
-        for k in range(d + 1):
-            facet = np.delete(cell, k)
-            if tuple(sorted(facet.tolist())) not in wanted:
-                continue
-            area_normal = _area_normal(cloud.x[facet])
-            if area_normal @ (cloud.x[cell[k]] - cloud.x[facet[0]]) > 0:
-                area_normal = -area_normal
-            p = pressure[facet]
-            # int_F p N_i for P1 on a simplex facet of d nodes: |F| (p_i + sum p) / (d (d + 1)).
-            force[facet] += np.outer((p + p.sum()) / (d * (d + 1)), area_normal)
+    # Outwards: away from the node of the facet's cell that is not on it.
+    normal = facet_normals(cloud.x, facets)
+    opposite = _opposite_vertices(facets, np.asarray(cells, dtype=np.int64))
+    inward = np.einsum("ij,ij->i", normal, cloud.x[opposite] - cloud.x[facets[:, 0]]) > 0
+    normal[inward] *= -1.0
+    # int_F p N_i for P1 on a simplex facet of d nodes: |F| (p_i + sum p) / (d (d + 1)).
+    p = pressure[facets]
+    share = (p + p.sum(axis=1, keepdims=True)) / (d * (d + 1))
+    np.add.at(force, facets.ravel(), (share[:, :, None] * normal[:, None, :]).reshape(-1, d))
     return force
-
-
-def _area_normal(x: np.ndarray) -> np.ndarray:
-    """A facet's normal times its measure (either orientation): a segment in 2-D, a
-    triangle in 3-D."""
-    if len(x) == 2:
-        e = x[1] - x[0]
-        return np.array([e[1], -e[0]])
-    return 0.5 * np.cross(x[1] - x[0], x[2] - x[0])
-
