@@ -103,6 +103,11 @@ class ParaViewSeries:
     series resumed at time ``resume`` (a run continued from a checkpoint) keeps the
     earlier series' steps up to that time and goes on after them.
 
+    The step that ends a run is written even when it is not one of every N
+    (``write(..., end_of_run=True)``). The ``.pvd`` marks it, and the series drops it
+    when the run goes on (the next write, or a series resumed from a checkpoint): the
+    series of a continued run is that of a run never stopped.
+
     Args:
         folder: output directory (made if needed).
         name: stem of the files.
@@ -110,18 +115,24 @@ class ParaViewSeries:
         resume: the time a continued run starts from, or None for a new series.
     """
 
-    __slots__ = ("folder", "name", "comm", "_entries")
+    __slots__ = ("folder", "name", "comm", "_entries", "_end_of_run")
 
     def __init__(self, folder, name="pfem", comm=None, resume: float | None = None):
         self.folder = Path(folder)
         self.name = name
         self.comm = comm
         self._entries: list[tuple[float, int, str]] = []
+        self._end_of_run = False
         if comm is not None and comm.rank != 0:
             return
         if resume is not None:
             # Steps written after the checkpoint, by the run that was stopped, are redone.
-            self._entries = [e for e in _pvd_entries(self.pvd_path) if e[0] <= resume * (1 + 1e-12)]
+            entries, end_of_run = _pvd_entries(self.pvd_path), _end_of_run_file(self.pvd_path)
+            self._entries = [e for e in entries if e[0] <= resume * (1 + 1e-12)]
+            if self._entries and self._entries[-1][2] == end_of_run:
+                # The end of the run that wrote the checkpoint: the continued run goes on
+                # after it, and a run never stopped has no step there.
+                del self._entries[-2:]
         kept = {entry[2] for entry in self._entries}
         for old in self.folder.glob(f"{name}_*_[0-9]*.vtu"):
             if old.name not in kept:
@@ -132,7 +143,7 @@ class ParaViewSeries:
         return self.folder / f"{self.name}.pvd"
 
     def write(self, t: float, cloud: ParticleCloud, cells: np.ndarray | None,
-              fields: dict | None = None) -> None:
+              fields: dict | None = None, end_of_run: bool = False) -> None:
         """Write one step: the mesh ``cells`` over the cloud, and the particles.
 
         Args:
@@ -140,6 +151,8 @@ class ParaViewSeries:
             cloud: the particles (identical on every rank).
             cells: this rank's fluid cells (particle indices), or None.
             fields: extra per-particle arrays to write (e.g. free-surface flags).
+            end_of_run: the step ends a run and is written only for that; it is
+                dropped when the next step is written.
         """
         if self.comm is not None and self.comm.size > 1:
             gathered = self.comm.gather(cells, root=0)
@@ -147,6 +160,10 @@ class ParaViewSeries:
                 return
             cells = np.vstack([c for c in gathered if c is not None and len(c)] or
                               [np.empty((0, cloud.gdim + 1), np.int64)])
+        if self._end_of_run:
+            # The run went on past the end it had: that step is not one of every N.
+            # Its files are replaced by this step's, which take its numbers.
+            del self._entries[-2:]
         step = len(self._entries) // 2
         data = {"v": cloud.v, "p": cloud.p, "kind": cloud.kind, "body": cloud.body,
                 "material": cloud.material, "h": cloud.h, "mass": cloud.mass}
@@ -159,14 +176,30 @@ class ParaViewSeries:
         vertices = np.arange(cloud.n, dtype=np.int64)[:, None]
         write_vtu(self.folder / particles_file, cloud.x, vertices, _VTK_VERTEX, data)
         self._entries += [(t, 0, mesh_file), (t, 1, particles_file)]
+        self._end_of_run = bool(end_of_run)
         self._write_pvd()
 
     def _write_pvd(self) -> None:
         rows = "".join(f'<DataSet timestep="{t:.12g}" part="{part}" file="{name}"/>\n'
                        for t, part, name in self._entries)
+        # A comment, which ParaView skips, so that a series resumed from a checkpoint
+        # knows which step only ended a run.
+        mark = (f"{_END_OF_RUN}{self._entries[-1][2]} -->\n" if self._end_of_run else "")
         text = ('<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n'
-                f"<Collection>\n{rows}</Collection>\n</VTKFile>\n")
+                f"<Collection>\n{rows}</Collection>\n{mark}</VTKFile>\n")
         atomic_write(self.pvd_path, text.encode("ascii"))
+
+
+_END_OF_RUN = "<!-- the end of a run, not one of every N steps: "
+
+
+def _end_of_run_file(path: Path) -> str | None:
+    """The particles file of the step a ``.pvd`` marks as only the end of a run."""
+    if not path.exists():
+        return None
+    text = path.read_text()
+    at = text.find(_END_OF_RUN)
+    return text[at + len(_END_OF_RUN):].split(" ", 1)[0] if at >= 0 else None
 
 
 def _pvd_entries(path: Path) -> list[tuple[float, int, str]]:

@@ -191,7 +191,8 @@ class Simulation:
     __slots__ = ("comm", "cloud", "fluid", "remesh", "time_settings", "solver", "t",
                  "step_count", "volume0", "extractors", "history", "_series", "_csv",
                  "_out", "_output_name", "_png_every", "_vtk_every", "_previous_volume", "dt_limit",
-                 "flying", "volume_escaped", "_columns", "_restored", "_written_to")
+                 "flying", "volume_escaped", "_columns", "_restored", "_written_to",
+                 "_last_of_run")
 
     def __init__(self, comm, cloud: ParticleCloud, fluid: FluidSettings | None = None,
                  remesh: RemeshSettings | None = None, time_settings: TimeSettings | None = None,
@@ -218,6 +219,7 @@ class Simulation:
         # this simulation wrote to itself (see _open_output).
         self._restored = False
         self._written_to: set = set()
+        self._last_of_run = False     # run() is making its last step (max_steps)
         self.volume0 = self._initialise_mass()
         self.volume_escaped = 0.0   # taken out of the container by escaped particles
 
@@ -272,6 +274,11 @@ class Simulation:
         checkpoint are kept, those a stopped run wrote after it are dropped (they are
         computed again). A new simulation replaces the files of an earlier run of the
         same ``name`` in ``folder``. Which of the two is decided at the first step.
+
+        The last step of :meth:`run` (at ``t_end`` or ``max_steps``) is written to the
+        ParaView series even when it is not one of every ``every``; when the run goes on
+        (another ``run()``, or a restore from the checkpoint written there) that step is
+        dropped, so that the series is the one a run never stopped would write.
 
         Collective: call it on every rank, not on rank 0 alone (rank 0 writes the
         files; a call on one rank leaves the ranks' collectives unmatched, and the
@@ -356,7 +363,11 @@ class Simulation:
             last.keep(self)
         with StopAtStepEnd(self.comm, on_signal=last and last.write) as stop:
             while self.t < t_end - 1e-12 and (max_steps is None or steps < max_steps):
-                info = self.step(t_end)
+                self._last_of_run = max_steps is not None and steps + 1 >= max_steps
+                try:
+                    info = self.step(t_end)
+                finally:
+                    self._last_of_run = False
                 if last is not None:
                     last.keep(self)
                 steps += 1
@@ -516,7 +527,7 @@ class Simulation:
         info.volume_solve = info.volume - volume_start
         info.volume_remesh = volume_start - self._previous_volume
         self._previous_volume = info.volume
-        self._write_fields(info, shape)
+        self._write_fields(info, shape, t_end)
         # Health last: the cloud alone is then the state to restart.
         info.removed, info.inserted = self._keep_cloud_healthy(remove, new)
         elapsed = time.perf_counter() - start
@@ -696,14 +707,18 @@ class Simulation:
             writer.writerow(row)
         self._columns = columns
 
-    def _write_fields(self, info: StepInfo, shape) -> None:
+    def _write_fields(self, info: StepInfo, shape, t_end: float) -> None:
         if self._out is None:
             return
-        if self._vtk_every and info.step % self._vtk_every == 0:
+        # The step that ends the run too: its last state would be missing from the
+        # series otherwise (the series drops it if the run goes on).
+        end = self._last_of_run or self.t >= t_end - 1e-12
+        if self._vtk_every and (info.step % self._vtk_every == 0 or end):
             # Collective (the cells are gathered), then rank 0 writes: its error is
             # everyone's.
             written = _attempt(lambda: self._series.write(
-                self.t, self.cloud, None if shape is None else shape.cells))
+                self.t, self.cloud, None if shape is None else shape.cells,
+                end_of_run=info.step % self._vtk_every != 0))
             _publish(self.comm, 0, written, share_value=False)
         if self._png_every and info.step % self._png_every == 0 and self.cloud.gdim == 2:
             plot = lambda: io.plot_flow(self._out / f"{self._series.name}_{info.step:06d}.png",

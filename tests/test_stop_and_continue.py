@@ -2,6 +2,7 @@
 and every output file are those of a run that was never stopped."""
 
 import csv
+import xml.etree.ElementTree as ET
 import os
 import re
 import signal
@@ -190,3 +191,52 @@ def test_output_of_a_continued_run_is_that_of_a_run_never_stopped(comm, shared_t
     assert files == sorted(p.name for p in whole_out.glob("run_*.vtu"))
     for name in files:      # the last steps' files are those of the redone steps
         assert (parted_out / name).read_bytes() == (whole_out / name).read_bytes(), name
+
+
+@pytest.mark.parametrize("goes_on", ["same_simulation", "restored"])
+def test_the_last_step_of_a_run_is_written_and_dropped_when_the_run_goes_on(comm, shared_tmp,
+                                                                            goes_on):
+    whole_out, parted_out = shared_tmp / "whole", shared_tmp / "parted"
+    whole = _simulation(comm)
+    whole.output(whole_out, every=4, name="run")
+    whole.run(np.inf, max_steps=10, progress_every=0)
+
+    path = shared_tmp / "at_6.npz"
+    first = _simulation(comm)
+    first.output(parted_out, every=4, name="run")
+    first.run(np.inf, max_steps=6, progress_every=0, checkpoint_path=path)
+    comm.barrier()
+    # Steps 4 and 6: the run's end is not lost, though 6 is not one of every 4.
+    written = _series(parted_out, "run")
+    assert [float(t) for t, part, _ in written if part == "0"] == pytest.approx(
+        [whole.history[3]["t"], first.t], rel=1e-10)
+    assert first.t == pytest.approx(whole.history[5]["t"], rel=1e-12)
+    # The mark is an XML comment: the file stays a well-formed collection.
+    sets = ET.parse(parted_out / "run.pvd").getroot().iter("DataSet")
+    assert [d.get("file") for d in sets] == [name for _, _, name in written]
+    if goes_on == "same_simulation":
+        first.run(np.inf, max_steps=4, progress_every=0)
+    else:
+        second = _simulation(comm)
+        second.restore(path)
+        second.output(parted_out, every=4, name="run")
+        second.run(np.inf, max_steps=4, progress_every=0)
+    comm.barrier()
+
+    # Steps 4, 8 and the end, 10; step 6 and its files are gone.
+    assert len(_series(whole_out, "run")) == 2 * 3
+    assert _series(parted_out, "run") == _series(whole_out, "run")
+    files = sorted(p.name for p in parted_out.glob("run_*.vtu"))
+    assert files == sorted(p.name for p in whole_out.glob("run_*.vtu"))
+    for name in files:
+        assert (parted_out / name).read_bytes() == (whole_out / name).read_bytes(), name
+
+
+def test_a_run_that_ends_on_every_writes_its_last_step_once(comm, shared_tmp):
+    sim = _simulation(comm)
+    sim.output(shared_tmp / "out", every=3, name="run")
+    sim.run(np.inf, max_steps=6, progress_every=0)
+    comm.barrier()
+    times = [float(t) for t, part, _ in _series(shared_tmp / "out", "run") if part == "0"]
+    assert times == pytest.approx([sim.history[2]["t"], sim.t], rel=1e-10)
+    assert "end of a run" not in (shared_tmp / "out" / "run.pvd").read_text()
