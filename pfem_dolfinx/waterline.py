@@ -85,7 +85,9 @@ def dry_wall_pressure(cloud: ParticleCloud, shape: AlphaShape, rho: np.ndarray,
         gradient = _nodal_gradient(cloud.x, cells, pressure, water)
         bound = rho[water] * np.linalg.norm(np.asarray(gravity, dtype=float))
         size = np.linalg.norm(gradient, axis=1)
-        gradient *= np.minimum(1.0, bound / np.maximum(size, np.finfo(float).tiny))[:, None]
+        # Scaled only where it is too large: bound / size overflowed for a zero gradient.
+        over = size > bound
+        gradient[over] *= (bound[over] / size[over])[:, None]
     values = np.einsum("ij,ij->i", gradient, cloud.x[wall] - cloud.x[water])
     total = np.bincount(wall, values, minlength=cloud.n)
     count = np.bincount(wall, minlength=cloud.n)
