@@ -5,8 +5,11 @@ PFEM's particles are its mesh nodes, so the cloud must stay fit to mesh:
 * **merging**: two fluid particles closer than ``remove_distance * h`` become one (the
   higher number goes); two nodes that close make cells that Eq. (33) turns into a
   vanishing time step;
-* **walls**: a fluid particle closer than ``wall_distance * h`` to a wall or body
-  particle goes, and so does one inside or behind a wall (escaped: it cannot come
+* **walls**: a fluid particle closer than ``wall_distance * h`` to a wall particle
+  is moved back out along the wall's normal to that distance, its velocity into the
+  wall taken away (it keeps its mass: a drop that hits a wall runs down it instead of
+  vanishing); one that close to a body particle, or to a wall particle without a
+  normal, goes, and so does one inside or behind a wall (escaped: it cannot come
   back through it);
 * **insertion**: a particle at the centroid of each fluid cell grown past
   ``insert_factor`` times the regular cell of its spacing, with the state
@@ -32,15 +35,74 @@ from .volume import signed_measure
 from .walls import behind_wall
 
 __all__ = ["cloud_checks", "new_particles", "wall_refined_spacing",
-           "removals", "insertions"]
+           "removals", "wall_pushes", "insertions"]
 
 
 def cloud_checks(cloud: ParticleCloud, settings: RemeshSettings, down=None):
     """What the cloud alone decides: the escaped particles (inside or behind a wall, or
     below every wall along ``down``, the direction of gravity:
-    :func:`~pfem_dolfinx.walls.behind_wall`) and the particles to remove."""
+    :func:`~pfem_dolfinx.walls.behind_wall`), the fluid particles moved out from the
+    walls (:func:`wall_pushes`: indices, positions, velocities) and the particles to
+    remove, judged at the moved positions."""
     escaped = behind_wall(cloud, down=down)
-    return escaped, removals(cloud, settings, escaped)
+    pushed = wall_pushes(cloud, settings, escaped)
+    moved = cloud.copy()
+    moved.x[pushed[0]] = pushed[1]
+    return escaped, pushed, removals(moved, settings, escaped)
+
+
+def wall_pushes(cloud: ParticleCloud, settings: RemeshSettings, escaped,
+                rounds: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fluid particles closer than ``wall_distance * h`` to a wall particle with a
+    normal, moved out along that normal to ``wall_distance * h`` in front of it, with
+    the velocity into the wall (relative to the wall's) taken away.
+
+    A particle between wall particles is pushed from the plane of the nearest one's
+    surface, which is at least as far as from every particle in it. At a corner the
+    next round pushes it from the other face. The escaped particles are not moved
+    (they go).
+
+    Returns:
+        ``(indices, x, v)`` of the moved particles, sorted by index.
+    """
+    _, wall_distance, _ = settings.cloud_health(cloud.gdim)
+    x, v = cloud.x.copy(), cloud.v.copy()
+    walls = np.flatnonzero((cloud.kind == Kind.WALL) & cloud.normal.any(axis=1))
+    subjects = np.flatnonzero((cloud.kind == Kind.FLUID) & ~np.asarray(escaped, bool))
+    moved = np.zeros(cloud.n, dtype=bool)
+    if wall_distance <= 0 or walls.size == 0 or subjects.size == 0:
+        return np.empty(0, np.int64), x[:0], v[:0]
+    tree = scipy.spatial.cKDTree(cloud.x[walls])
+    reach = wall_distance * max(cloud.h[walls].max(), cloud.h[subjects].max())
+    # Most fluid particles are far from every wall: only the nearest one asked first.
+    subjects = subjects[tree.query(x[subjects], distance_upper_bound=reach)[0] < reach]
+    # A particle nearer than wall_distance h to a wall has few wall particles that
+    # near (two on a face, three at a corner): the nearest 2^d are all of them.
+    k = min(2 ** cloud.gdim, walls.size)
+    for _ in range(rounds):
+        gap, near = tree.query(x[subjects], k=k, distance_upper_bound=reach)
+        gap, near = gap.reshape(subjects.size, k), near.reshape(subjects.size, k)
+        found = near < walls.size
+        w = walls[np.where(found, near, 0)]
+        limit = wall_distance * np.minimum(cloud.h[subjects, None], cloud.h[w])
+        close = found & (gap < limit)
+        if not close.any():
+            break
+        n = cloud.normal[w]                                          # (m, k, d)
+        deficit = limit - np.einsum("mkd,mkd->mk", x[subjects, None] - cloud.x[w], n)
+        deficit[~close] = -np.inf
+        best = np.argmax(deficit, axis=1)
+        rows = np.flatnonzero(close.any(axis=1))
+        i, pick = subjects[rows], best[rows]
+        wall, normal = w[rows, pick], n[rows, pick]
+        # 1e-9 of the limit past it: the removal's test (distance < limit) clears it.
+        x[i] += (deficit[rows, pick] + 1e-9 * limit[rows, pick])[:, None] * normal
+        into = np.einsum("md,md->m", v[i] - cloud.v[wall], normal)
+        v[i] -= np.minimum(into, 0.0)[:, None] * normal
+        moved[i] = True
+        subjects = i          # only those can still be near a wall: the next face
+    index = np.flatnonzero(moved)
+    return index, x[index], v[index]
 
 
 def new_particles(cloud: ParticleCloud, settings: RemeshSettings, shape):

@@ -148,6 +148,8 @@ class StepInfo:
     ``p_remesh_max`` is the largest pressure of the remesh projection (0 without it,
     see ``FluidSettings.remesh_projection``).
 
+    ``pushed`` counts the fluid particles moved back out to ``wall_distance * h`` from a
+    wall at the end of the step (:func:`~pfem_dolfinx.cloud_health.wall_pushes`).
     ``escaped`` counts the fluid particles this step found inside or behind a wall or
     below every wall (water that went over a wall's top and fell outside, or through a
     wall); they are removed at the end of the step. ``volume_escaped`` is the volume all
@@ -158,7 +160,7 @@ class StepInfo:
     """
 
     __slots__ = ("step", "t", "dt", "iterations", "retries", "particles", "fluid_particles",
-                 "isolated", "removed", "inserted", "escaped", "volume", "total_volume",
+                 "isolated", "removed", "inserted", "pushed", "escaped", "volume", "total_volume",
                  "volume_escaped", "volume_drift", "volume_solve", "volume_remesh", "volume_recovered", "kinetic", "potential", "p_max",
                  "p_max_over_neighbours", "p_remesh_max", "dt_inversion", "ms",
                  "ms_remesh", "ms_assembly", "ms_solve", "extra")
@@ -515,7 +517,7 @@ class Simulation:
         grown = (_attempt(lambda: cloud_health.new_particles(self.cloud, self.remesh, shape))
                  if self.comm.rank == 0 else None)
         info = self._diagnostics(shape, isolated, dt, result, retries)
-        escaped, remove = _publish(self.comm, helper, checked)
+        escaped, pushed, remove = _publish(self.comm, helper, checked)
         new = _publish(self.comm, 0, grown)
         info.escaped = int(escaped.sum())
         # After this row: its volumes still hold the escaped particles.
@@ -529,7 +531,8 @@ class Simulation:
         self._previous_volume = info.volume
         self._write_fields(info, shape, t_end)
         # Health last: the cloud alone is then the state to restart.
-        info.removed, info.inserted = self._keep_cloud_healthy(remove, new)
+        info.pushed = int(pushed[0].size)
+        info.removed, info.inserted = self._keep_cloud_healthy(pushed, remove, new)
         elapsed = time.perf_counter() - start
         phases = np.array([elapsed, remesh_time, solver_time["assembly"], solver_time["solve"]])
         self.comm.Allreduce(MPI.IN_PLACE, phases, op=MPI.MAX)
@@ -616,8 +619,11 @@ class Simulation:
         return float(volume), float(after)
 
     # -- cloud health ---------------------------------------------------------------------
-    def _keep_cloud_healthy(self, remove: np.ndarray, new) -> tuple[int, int]:
-        """Add the new particles, then remove (indices of the cloud before the adding)."""
+    def _keep_cloud_healthy(self, pushed, remove: np.ndarray, new) -> tuple[int, int]:
+        """Move the particles pushed out from the walls, add the new particles, then
+        remove (indices of the cloud before the adding)."""
+        index, x, v = pushed
+        self.cloud.x[index], self.cloud.v[index] = x, v
         if new is not None and new.n:
             self.cloud.add(new)
             self.flying = np.concatenate([self.flying, np.zeros(new.n, dtype=bool)])
@@ -644,7 +650,7 @@ class Simulation:
         info.step, info.t, info.dt = self.step_count, self.t, dt
         info.iterations, info.retries = result.iterations, retries
         info.particles, info.fluid_particles = cloud.n, int(fluid.sum())
-        info.isolated, info.removed, info.inserted = len(isolated), 0, 0
+        info.isolated, info.removed, info.inserted, info.pushed = len(isolated), 0, 0, 0
         info.escaped = 0   # the caller counts them
         info.volume = float(volume)
         info.total_volume = float(volume + self._flying_volume(isolated))

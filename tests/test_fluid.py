@@ -132,7 +132,7 @@ def test_flying_droplet_follows_a_parabola_and_rejoins(comm):
     assert index not in _isolated(sim), "the droplet should have rejoined the pool"
 
 
-def test_a_spray_with_no_mesh_flies_and_a_cloud_with_no_fluid_left_stops(comm):
+def test_a_spray_with_no_mesh_flies_and_rests_where_it_lands(comm):
     # Six droplets 4 h apart: no cell of the alpha shape has a fluid node. Before, the
     # first step stopped with "the fluid mesh is empty"; a spray between leaving the
     # pool and landing is a state of the flow, so each step is a ballistic one.
@@ -149,11 +149,32 @@ def test_a_spray_with_no_mesh_flies_and_a_cloud_with_no_fluid_left_stops(comm):
     expected = start + [0.3 * n * dt, -G * dt**2 * n * (n + 1) / 2]
     assert sim.cloud.x[:6] == pytest.approx(expected, abs=1e-12)
     assert abs(sim.history[-1]["volume_drift"]) < 1e-12
-    # The lone droplets land on the floor, whose alpha-shape cells hold them at p = 0,
-    # nearer than wall_distance: they go, and with nothing left the run stops by name.
+    # The lone droplets land on the floor, whose alpha-shape cells hold them at p = 0:
+    # steps take them nearer than wall_distance, and they are put back there with no
+    # velocity into the floor. The upper row lands on the lower one and merges with it.
+    # Before, the floor removed them all, and the run ran out of fluid at t = 0.2-0.4 s.
+    sim.run(0.6, progress_every=0)
+    fluid = sim.cloud.kind == Kind.FLUID
+    assert fluid.sum() == 3 and sum(row["pushed"] for row in sim.history) > 20
+    walls = sim.cloud.x[~fluid]
+    gaps = np.linalg.norm(sim.cloud.x[fluid][:, None] - walls[None], axis=2).min(axis=1)
+    assert (gaps >= 0.5 * h).all() and (sim.cloud.x[fluid, 1] > 0).all()
+
+
+def test_a_cloud_with_no_fluid_left_stops(comm):
+    # Droplets over a gap in the floor fall below it and are removed as escaped: with
+    # nothing left, the run stops by name.
+    h = 0.02
+    spray = ParticleCloud(np.array([[0.3 + 4 * h * i, 0.1] for i in range(3)]), h)
+    floor = [geometry.wall(ends, h, layers=2) for ends in ([[0.0, 0.0], [0.2, 0.0]],
+                                                          [[0.6, 0.0], [0.8, 0.0]])]
+    with pytest.warns(SparseFluidWarning):
+        sim = _simulation(comm, ParticleCloud.concatenate([spray, *floor]))
     with pytest.raises(RuntimeError, match="no fluid particle is left"):
         sim.run(1.0, progress_every=0)
-    assert 0.18 < sim.t < 0.4
+    assert 0.14 < sim.t < 0.3
+
+
 
 
 @pytest.mark.parametrize("gdim, count", [(2, 1), (2, 2), (3, 1), (3, 3)])
