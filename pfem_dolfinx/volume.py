@@ -22,6 +22,7 @@ order; a few iterations take care of the curvature.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -114,9 +115,16 @@ def facet_normals(x: np.ndarray, facets: np.ndarray) -> np.ndarray:
     return 0.5 * np.cross(a, b)
 
 
-def _row_keys(rows: np.ndarray) -> np.ndarray:
-    """One hashable (void) key per row of sorted indices, for exact row matching."""
+def _row_keys(rows: np.ndarray, n: int | None = None) -> np.ndarray:
+    """One key per row of indices, equal for rows with the same indices in any order:
+    an integer (base ``n``, the number of particles) where it fits in 63 bits, else a
+    void view, which sorts several times slower."""
     rows = np.ascontiguousarray(np.sort(rows, axis=1).astype(np.int64))
+    if n is not None and rows.shape[1] * math.log2(max(n, 2)) < 63:
+        keys = np.zeros(len(rows), dtype=np.int64)
+        for column in rows.T:
+            keys = keys * n + column
+        return keys
     return rows.view(np.dtype((np.void, rows.dtype.itemsize * rows.shape[1]))).ravel()
 
 
@@ -129,14 +137,19 @@ def _opposite_vertices(facets: np.ndarray, cells: np.ndarray) -> np.ndarray:
     consistent orientation, so this is how the outward side is found.
     """
     nv = cells.shape[1]
+    # Only cells with a vertex of a wanted facet can own one: sorting the facets of
+    # every cell took 2.5 ms a step at a/38 for the few facets at dry walls.
+    n = int(max(cells.max(initial=-1), facets.max(initial=-1))) + 1
+    touching = np.zeros(n, dtype=bool)
+    touching[facets[:, 0]] = True
+    cells = cells[touching[cells].any(axis=1)]
     cell_facets = np.concatenate([np.delete(cells, k, axis=1) for k in range(nv)])
     opposite = np.concatenate([cells[:, k] for k in range(nv)])
-    keys = _row_keys(cell_facets)
+    keys, wanted = _row_keys(cell_facets, n), _row_keys(facets, n)
     order = np.argsort(keys, kind="stable")
-    wanted = _row_keys(facets)
     where = np.searchsorted(keys[order], wanted)
-    where = np.minimum(where, len(order) - 1)
-    found = keys[order][where] == wanted
+    where = np.minimum(where, max(len(order) - 1, 0))
+    found = keys[order][where] == wanted if len(order) else np.zeros(len(wanted), bool)
     if not found.all():
         raise ValueError(f"{int((~found).sum())} free-surface facet(s) belong to no cell")
     return opposite[order[where]]

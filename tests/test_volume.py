@@ -250,3 +250,28 @@ def test_predicted_inversion_spares_the_3d_column_its_retries(comm):
     # the bound against without: 0.5.2 4/15 (1 rank) and 0/13 (2 ranks), 0.9.0 1/9
     # and 2/15.
     assert attempts[0.8] <= 0.4 * attempts[0.0] and attempts[0.0] >= 6
+
+
+@pytest.mark.parametrize("gdim", [2, 3])
+def test_the_owner_of_each_boundary_facet_is_found_with_its_opposite_vertex(gdim):
+    # Against a search over every cell, for the facets of a random Delaunay mesh.
+    import itertools
+
+    import scipy.spatial
+
+    from pfem_dolfinx.volume import _opposite_vertices
+
+    rng = np.random.default_rng(7)
+    x = rng.random((60, gdim))
+    cells = scipy.spatial.Delaunay(x).simplices.astype(np.int64)
+    facets = np.array([np.delete(cell, k) for cell in cells for k in range(gdim + 1)])
+    unique, count = np.unique(np.sort(facets, axis=1), axis=0, return_counts=True)
+    boundary = unique[count == 1][:, ::-1]      # any vertex order
+    expected = [np.setdiff1d(cells[np.isin(cells, f).sum(axis=1) == gdim][0], f)[0]
+                for f in boundary]
+    assert _opposite_vertices(boundary, cells).tolist() == expected
+    # A facet of no cell is an error that says so.
+    known = {tuple(f) for f in unique}
+    stray = next(f for f in itertools.combinations(range(60), gdim) if f not in known)
+    with pytest.raises(ValueError, match="1 free-surface facet"):
+        _opposite_vertices(np.vstack([boundary, stray]), cells)
