@@ -161,17 +161,30 @@ def _series(folder, name):
     return re.findall(r'timestep="([^"]+)" part="(\d)" file="([^"]+)"', text)
 
 
+def _run_into(comm, out, every: int, steps: int, **run):
+    """A new simulation writing to ``out`` every ``every`` steps, run ``steps`` steps."""
+    sim = _simulation(comm)
+    sim.output(out, every=every, name="run")
+    sim.run(np.inf, max_steps=steps, progress_every=0, **run)
+    return sim
+
+
+def _assert_same_series(parted_out, whole_out):
+    """The same ParaView series and files, byte for byte."""
+    assert _series(parted_out, "run") == _series(whole_out, "run")
+    files = sorted(p.name for p in parted_out.glob("run_*.vtu"))
+    assert files == sorted(p.name for p in whole_out.glob("run_*.vtu"))
+    for name in files:
+        assert (parted_out / name).read_bytes() == (whole_out / name).read_bytes(), name
+
+
 @pytest.mark.parametrize("restore_first", [True, False], ids=["restore_output", "output_restore"])
 def test_output_of_a_continued_run_is_that_of_a_run_never_stopped(comm, shared_tmp, restore_first):
     whole_out, parted_out = shared_tmp / "whole", shared_tmp / "parted"
-    whole = _simulation(comm)
-    whole.output(whole_out, every=2, name="run")
-    whole.run(np.inf, max_steps=12, progress_every=0)
+    _run_into(comm, whole_out, every=2, steps=12)
 
     path = shared_tmp / "at_6.npz"
-    first = _simulation(comm)
-    first.output(parted_out, every=2, name="run")
-    first.run(np.inf, max_steps=6, progress_every=0, checkpoint_every=6, checkpoint_path=path)
+    first = _run_into(comm, parted_out, every=2, steps=6, checkpoint_every=6, checkpoint_path=path)
     # Killed some steps after its last checkpoint: steps 7-9 are on disk, and are redone.
     first.run(np.inf, max_steps=3, progress_every=0)
     comm.barrier()
@@ -185,26 +198,18 @@ def test_output_of_a_continued_run_is_that_of_a_run_never_stopped(comm, shared_t
     comm.barrier()
 
     assert _rows(parted_out / "run_diagnostics.csv") == _rows(whole_out / "run_diagnostics.csv")
-    assert _series(parted_out, "run") == _series(whole_out, "run")
     assert len(_series(whole_out, "run")) == 2 * 6
-    files = sorted(p.name for p in parted_out.glob("run_*.vtu"))
-    assert files == sorted(p.name for p in whole_out.glob("run_*.vtu"))
-    for name in files:      # the last steps' files are those of the redone steps
-        assert (parted_out / name).read_bytes() == (whole_out / name).read_bytes(), name
+    _assert_same_series(parted_out, whole_out)    # the last steps' files: the redone steps'
 
 
 @pytest.mark.parametrize("goes_on", ["same_simulation", "restored"])
 def test_the_last_step_of_a_run_is_written_and_dropped_when_the_run_goes_on(comm, shared_tmp,
                                                                             goes_on):
     whole_out, parted_out = shared_tmp / "whole", shared_tmp / "parted"
-    whole = _simulation(comm)
-    whole.output(whole_out, every=4, name="run")
-    whole.run(np.inf, max_steps=10, progress_every=0)
+    whole = _run_into(comm, whole_out, every=4, steps=10)
 
     path = shared_tmp / "at_6.npz"
-    first = _simulation(comm)
-    first.output(parted_out, every=4, name="run")
-    first.run(np.inf, max_steps=6, progress_every=0, checkpoint_path=path)
+    first = _run_into(comm, parted_out, every=4, steps=6, checkpoint_path=path)
     comm.barrier()
     # Steps 4 and 6: the run's end is not lost, though 6 is not one of every 4.
     written = _series(parted_out, "run")
@@ -225,17 +230,11 @@ def test_the_last_step_of_a_run_is_written_and_dropped_when_the_run_goes_on(comm
 
     # Steps 4, 8 and the end, 10; step 6 and its files are gone.
     assert len(_series(whole_out, "run")) == 2 * 3
-    assert _series(parted_out, "run") == _series(whole_out, "run")
-    files = sorted(p.name for p in parted_out.glob("run_*.vtu"))
-    assert files == sorted(p.name for p in whole_out.glob("run_*.vtu"))
-    for name in files:
-        assert (parted_out / name).read_bytes() == (whole_out / name).read_bytes(), name
+    _assert_same_series(parted_out, whole_out)
 
 
 def test_a_run_that_ends_on_every_writes_its_last_step_once(comm, shared_tmp):
-    sim = _simulation(comm)
-    sim.output(shared_tmp / "out", every=3, name="run")
-    sim.run(np.inf, max_steps=6, progress_every=0)
+    sim = _run_into(comm, shared_tmp / "out", every=3, steps=6)
     comm.barrier()
     times = [float(t) for t, part, _ in _series(shared_tmp / "out", "run") if part == "0"]
     assert times == pytest.approx([sim.history[2]["t"], sim.t], rel=1e-10)
