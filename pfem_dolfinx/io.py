@@ -10,6 +10,7 @@ is written to a temporary name and renamed, so a crash leaves it complete or abs
 from __future__ import annotations
 
 import base64
+import glob
 import os
 import uuid
 from pathlib import Path
@@ -217,6 +218,23 @@ def _pvd_entries(path: Path) -> list[tuple[float, int, str]]:
         entries.append((float(t), int(part), name))
     # Whole steps only (mesh and particles): the numbering goes on after them.
     return entries[: 2 * (len(entries) // 2)]
+
+
+def snapshot_path(folder, name: str, step: int) -> Path:
+    """The PNG snapshot of step ``step`` of the series ``name``."""
+    return Path(folder) / f"{name}_{step:06d}.png"
+
+
+def remove_snapshots(folder, name: str, keep) -> None:
+    """Remove the PNG snapshots of the series ``name`` in ``folder`` whose step
+    ``keep(step)`` rejects (an earlier run's, or those a continued run writes again)."""
+    import re
+
+    pattern = re.compile(rf"{re.escape(name)}_(\d{{6}})\.png")
+    for path in Path(folder).glob(f"{glob.escape(name)}_*.png"):
+        match = pattern.fullmatch(path.name)
+        if match and not keep(int(match.group(1))):
+            path.unlink()
 
 
 def plot_alpha_shape(path, cloud: ParticleCloud, shape, title: str = "") -> None:

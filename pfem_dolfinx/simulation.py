@@ -194,7 +194,7 @@ class Simulation:
                  "step_count", "volume0", "extractors", "history", "_series", "_csv",
                  "_out", "_output_name", "_png_every", "_vtk_every", "_previous_volume", "dt_limit",
                  "flying", "volume_escaped", "_columns", "_restored", "_written_to",
-                 "_last_of_run")
+                 "_last_of_run", "_end_png")
 
     def __init__(self, comm, cloud: ParticleCloud, fluid: FluidSettings | None = None,
                  remesh: RemeshSettings | None = None, time_settings: TimeSettings | None = None,
@@ -222,6 +222,7 @@ class Simulation:
         self._restored = False
         self._written_to: set = set()
         self._last_of_run = False     # run() is making its last step (max_steps)
+        self._end_png = None          # the PNG of the last run's end, not one of png_every
         self.volume0 = self._initialise_mass()
         self.volume_escaped = 0.0   # taken out of the container by escaped particles
 
@@ -278,9 +279,11 @@ class Simulation:
         same ``name`` in ``folder``. Which of the two is decided at the first step.
 
         The last step of :meth:`run` (at ``t_end`` or ``max_steps``) is written to the
-        ParaView series even when it is not one of every ``every``; when the run goes on
-        (another ``run()``, or a restore from the checkpoint written there) that step is
-        dropped, so that the series is the one a run never stopped would write.
+        ParaView series and as a PNG even when it is not one of every ``every`` or
+        ``png_every``; when the run goes on (another ``run()``, or a restore from the
+        checkpoint written there) that step is dropped, so that the files are those a
+        run never stopped would write. A new run removes the PNG snapshots
+        (``<name>_<step>.png``) of an earlier one.
 
         Collective: call it on every rank, not on rank 0 alone (rank 0 writes the
         files; a call on one rank leaves the ranks' collectives unmatched, and the
@@ -318,17 +321,24 @@ class Simulation:
         resume = self.t if self.step_count and continues else None
         self._written_to.add(target)
 
+        step, every = self.step_count, self._png_every
+
         def prepare():   # the files on rank 0; the series (which writes there) everywhere
-            if self.comm.rank == 0 and csv_path.exists():
-                if resume is None:
-                    csv_path.unlink()
-                else:
-                    _keep_rows_up_to(csv_path, self.step_count)
+            if self.comm.rank == 0:
+                if csv_path.exists():
+                    if resume is None:
+                        csv_path.unlink()
+                    else:
+                        _keep_rows_up_to(csv_path, step)
+                # A new run's snapshots replace an earlier run's; a continued run keeps
+                # those up to its checkpoint, but not one that only ended a run there.
+                io.remove_snapshots(self._out, name, lambda k: resume is not None and (
+                    k < step or (k == step and bool(every) and k % every == 0)))
             return io.ParaViewSeries(self._out, name, self.comm, resume)
 
         made = _attempt(prepare)
         _publish(self.comm, 0, made, share_value=False)
-        self._series = made[0]
+        self._series, self._end_png = made[0], None
         self._columns = None        # the CSV's header, read or written with the first row
 
     # -- the loop -----------------------------------------------------------------------
@@ -726,9 +736,15 @@ class Simulation:
                 self.t, self.cloud, None if shape is None else shape.cells,
                 end_of_run=info.step % self._vtk_every != 0))
             _publish(self.comm, 0, written, share_value=False)
-        if self._png_every and info.step % self._png_every == 0 and self.cloud.gdim == 2:
-            plot = lambda: io.plot_flow(self._out / f"{self._series.name}_{info.step:06d}.png",
-                                        self.cloud, shape.cells, f"t = {self.t:.3f} s")
+        if self._png_every and (info.step % self._png_every == 0 or end) and self.cloud.gdim == 2:
+            path = io.snapshot_path(self._out, self._series.name, info.step)
+            last_end, self._end_png = self._end_png, (
+                None if info.step % self._png_every == 0 else path)
+
+            def plot():
+                if last_end is not None:     # the run went on past that end
+                    last_end.unlink(missing_ok=True)
+                io.plot_flow(path, self.cloud, shape.cells, f"t = {self.t:.3f} s")
             _run_on(self.comm, 0, plot, share_value=False)
 
     # -- checkpoints ------------------------------------------------------------------------

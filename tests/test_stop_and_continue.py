@@ -161,17 +161,22 @@ def _series(folder, name):
     return re.findall(r'timestep="([^"]+)" part="(\d)" file="([^"]+)"', text)
 
 
-def _run_into(comm, out, every: int, steps: int, **run):
+def _run_into(comm, out, every: int, steps: int, png_every: int = 0, **run):
     """A new simulation writing to ``out`` every ``every`` steps, run ``steps`` steps."""
     sim = _simulation(comm)
-    sim.output(out, every=every, name="run")
+    sim.output(out, every=every, png_every=png_every, name="run")
     sim.run(np.inf, max_steps=steps, progress_every=0, **run)
     return sim
 
 
+def _snapshots(folder):
+    return sorted(p.name for p in folder.glob("run_*.png"))
+
+
 def _assert_same_series(parted_out, whole_out):
-    """The same ParaView series and files, byte for byte."""
+    """The same ParaView series and files, byte for byte, and the same PNG snapshots."""
     assert _series(parted_out, "run") == _series(whole_out, "run")
+    assert _snapshots(parted_out) == _snapshots(whole_out)
     files = sorted(p.name for p in parted_out.glob("run_*.vtu"))
     assert files == sorted(p.name for p in whole_out.glob("run_*.vtu"))
     for name in files:
@@ -206,11 +211,12 @@ def test_output_of_a_continued_run_is_that_of_a_run_never_stopped(comm, shared_t
 def test_the_last_step_of_a_run_is_written_and_dropped_when_the_run_goes_on(comm, shared_tmp,
                                                                             goes_on):
     whole_out, parted_out = shared_tmp / "whole", shared_tmp / "parted"
-    whole = _run_into(comm, whole_out, every=4, steps=10)
+    whole = _run_into(comm, whole_out, every=4, steps=10, png_every=4)
 
     path = shared_tmp / "at_6.npz"
-    first = _run_into(comm, parted_out, every=4, steps=6, checkpoint_path=path)
+    first = _run_into(comm, parted_out, every=4, steps=6, png_every=4, checkpoint_path=path)
     comm.barrier()
+    assert _snapshots(parted_out) == ["run_000004.png", "run_000006.png"]
     # Steps 4 and 6: the run's end is not lost, though 6 is not one of every 4.
     written = _series(parted_out, "run")
     assert [float(t) for t, part, _ in written if part == "0"] == pytest.approx(
@@ -224,12 +230,13 @@ def test_the_last_step_of_a_run_is_written_and_dropped_when_the_run_goes_on(comm
     else:
         second = _simulation(comm)
         second.restore(path)
-        second.output(parted_out, every=4, name="run")
+        second.output(parted_out, every=4, png_every=4, name="run")
         second.run(np.inf, max_steps=4, progress_every=0)
     comm.barrier()
 
     # Steps 4, 8 and the end, 10; step 6 and its files are gone.
     assert len(_series(whole_out, "run")) == 2 * 3
+    assert _snapshots(whole_out) == ["run_000004.png", "run_000008.png", "run_000010.png"]
     _assert_same_series(parted_out, whole_out)
 
 
@@ -239,3 +246,18 @@ def test_a_run_that_ends_on_every_writes_its_last_step_once(comm, shared_tmp):
     times = [float(t) for t, part, _ in _series(shared_tmp / "out", "run") if part == "0"]
     assert times == pytest.approx([sim.history[2]["t"], sim.t], rel=1e-10)
     assert "end of a run" not in (shared_tmp / "out" / "run.pvd").read_text()
+
+
+def test_a_new_run_replaces_the_snapshots_of_an_earlier_one(comm, shared_tmp):
+    out = shared_tmp / "out"
+    _run_into(comm, out, every=0, steps=6, png_every=2)
+    comm.barrier()
+    assert _snapshots(out) == ["run_000002.png", "run_000004.png", "run_000006.png"]
+    if comm.rank == 0:      # not the series' own: kept
+        (out / "run_2_000001.png").write_bytes(b"")
+        (out / "run_000003_notes.png").write_bytes(b"")
+    comm.barrier()
+    _run_into(comm, out, every=0, steps=3, png_every=2)
+    comm.barrier()
+    assert _snapshots(out) == ["run_000002.png", "run_000003.png", "run_000003_notes.png",
+                               "run_2_000001.png"]
