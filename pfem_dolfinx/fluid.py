@@ -126,8 +126,8 @@ class FluidSettings:
             particles that wet them, with the traction of the free-surface facets where
             it is not zero (:mod:`~pfem_dolfinx.waterline`: water at rest stays at rest
             whatever the walls' spacing), or ``"zero"`` (the paper's p = 0 on the whole
-            free surface). None: ``"hydrostatic"`` in 2-D with the bounded tau,
-            ``"zero"`` otherwise (:meth:`dry_walls`).
+            free surface). None: ``"hydrostatic"`` with the bounded tau (2-D and
+            3-D), ``"zero"`` with the paper's (:meth:`dry_walls`).
         projection: ``"implicit"`` (Step 2 also carries ``-Q M^_d^-1 Q^T dp``, so the
             pressure does not wait for pi over the iterations: about 4 iterations a step
             instead of 10; Step 4 is unchanged) or ``"lagged"`` (the paper: pi^j in
@@ -274,19 +274,20 @@ class FluidSettings:
     def dry_walls(self) -> str:
         """``dry_wall_pressure`` in use: the field, or its default.
 
-        ``"hydrostatic"`` in 2-D with the bounded tau: water at rest in a tank whose
-        wall particles miss the water line stays at rest (it moved at 0.2 sqrt(g H)
-        with p = 0 there), and the dam break and the falling square do not change
-        beyond their draws' spread (docs/measured.md). ``"zero"`` in 3-D, where it
-        also keeps such water at rest (0.34 sqrt(g H) and 2 retried steps otherwise)
-        but the lattice column of the tests drifted 1.92 % on average against 0.33 %,
-        and with ``tau="paper"``, whose pressure inside collapses (see the module) and
-        then disagrees with a hydrostatic one at the walls: the lagged iterations of
-        the column's first step stopped converging.
+        ``"hydrostatic"`` with the bounded tau, in 2-D and 3-D: water at rest in a tank
+        whose wall particles miss the water line stays at rest (it moved at 0.2 sqrt(g H)
+        in 2-D and 0.34 sqrt(g H) in 3-D with p = 0 there), and the dam break and the
+        falling square do not change beyond their draws' spread (docs/measured.md). In
+        3-D it came with the dry wall cells kept (``RemeshSettings.keep_dry_wall_cells``):
+        with them dropped the lattice column of the tests drifted 1.92 % on average
+        against 0.33 % with p = 0, with them kept 0.21 %. ``"zero"`` with
+        ``tau="paper"``, whose pressure inside collapses (see the module) and then
+        disagrees with a hydrostatic one at the walls: the lagged iterations of the
+        column's first step stopped converging.
         """
         if self.dry_wall_pressure is not None:
             return self.dry_wall_pressure
-        return "hydrostatic" if self.gdim == 2 and self.tau == "bounded" else "zero"
+        return "hydrostatic" if self.tau == "bounded" else "zero"
 
     def pressure_stop(self) -> float:
         """The pressure tolerance in use: ``pressure_tolerance``, or its default.

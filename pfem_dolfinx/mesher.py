@@ -78,9 +78,9 @@ class RemeshSettings:
         keep_dry_wall_cells: keep cells made of a wall facet above one free-surface
             fluid node (dropped when False and the caller gives the up direction: with
             p = 0 at the dry wall node they glue the free surface to the wall above it).
-            None: kept in 2-D, where the dry wall node's hydrostatic pressure carries
-            them (``FluidSettings.dry_wall_pressure``), dropped in 3-D
-            (:meth:`keeps_dry_wall_cells`).
+            None: kept, in 2-D and 3-D: the dry wall node's hydrostatic pressure
+            carries them (``FluidSettings.dry_wall_pressure``;
+            :meth:`keeps_dry_wall_cells`).
         remove_distance: a fluid particle closer than ``remove_distance * h`` to another
             fluid particle is merged into it (near-coincident particles ruin the
             conditioning). None: 0.5 in 2-D, 0.2 in 3-D (see :meth:`cloud_health`).
@@ -143,12 +143,14 @@ class RemeshSettings:
         water at rest in a tank whose wall particles do not stand at the heights of the
         water's rows moved (1.5e-2 sqrt(g H) after 40 steps, h = 0.04 m, a tank 0.51 m
         high, water 0.32 m deep). Kept, with the dry wall node at its hydrostatic pressure, the water stays
-        at rest (:mod:`~pfem_dolfinx.waterline`). In 3-D the cells of two free-surface
-        fluid nodes and two wall nodes are judged too, and they are still dropped.
+        at rest (:mod:`~pfem_dolfinx.waterline`). In 3-D, where the cells of two
+        free-surface fluid nodes and two wall nodes are judged too, they are kept since
+        the twenty-second session, with the hydrostatic dry-wall pressure (before: both
+        off); ``gdim`` is kept for the call's sake.
         """
         if self.keep_dry_wall_cells is not None:
             return bool(self.keep_dry_wall_cells)
-        return gdim == 2
+        return True
 
     def flat_measure(self, gdim: int) -> float:
         """``min_measure`` for cells of dimension ``gdim`` (its default if None)."""

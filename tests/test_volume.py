@@ -196,11 +196,12 @@ def test_3d_column_keeps_its_volume_with_recovery_and_not_without(comm):
                          TimeSettings(dt_max=2.5e-3, courant=1.0))
         sim.run(np.inf, max_steps=30, progress_every=0)
         drift[recovery] = np.array([abs(r["total_volume"] / sim.volume0 - 1) for r in sim.history])
-    # Measured with the inversion bound on dt (0.5.2, 1 and 2 ranks): with the recovery
-    # mean 0.31-0.34 %, largest 0.97-1.08 % (the dead band is 0.75 % here); without mean
-    # 0.99-1.01 %, largest 2.6-3.0 % (0.9.0 on 2 ranks: mean 0.88 %).
+    # Measured with the inversion bound on dt and the dry walls' hydrostatic pressure
+    # (0.5.2, 1 rank): with the recovery mean 0.21 %, largest 0.72 %; without mean
+    # 0.55 %. With p = 0 at dry walls (before the twenty-second session), 1 and 2 ranks:
+    # with it 0.31-0.34 % and 0.97-1.08 %, without 0.99-1.01 % (0.9.0 on 2 ranks: 0.88 %).
     assert drift[True].mean() < 6e-3 and drift[True].max() < 2e-2
-    assert drift[False].mean() > 6e-3 and drift[False].max() > 1.5e-2
+    assert drift[False].mean() > 3e-3 and drift[False].max() > 1e-2
     assert drift[True].mean() < 0.5 * drift[False].mean()
 
 

@@ -56,11 +56,11 @@ def test_the_papers_zero_pressure_at_dry_walls_moves_that_water(comm):
 
 def test_water_at_rest_in_3d_whatever_the_wall_spacing(comm):
     # A tank 0.42 m high at h = 0.04: the side walls' particles miss the water line
-    # (with p = 0 there, the 3-D default: 0.34 sqrt(g H) after 40 steps, 2 steps
-    # retried, 7.9 % drift). Not the default in 3-D: see FluidSettings.dry_walls.
+    # (with p = 0 there, the 3-D default until the twenty-second session: 0.34 sqrt(g H)
+    # after 40 steps, 2 steps retried, 7.9 % drift).
     water = geometry.box([H, H, H], [0.32, 0.24, 0.24], H)
     cloud = ParticleCloud.concatenate([water, geometry.tank([0.32 + H, 0.24 + H, 0.42], H, layers=2)])
-    sim, _ = _at_rest(comm, cloud, FluidSettings(gravity=(0.0, 0.0, -G), dry_wall_pressure="hydrostatic"),
+    sim, _ = _at_rest(comm, cloud, FluidSettings(gravity=(0.0, 0.0, -G)),
                       RemeshSettings(min_measure=1e-3))
     c = sim.cloud
     assert np.linalg.norm(c.v[c.kind == Kind.FLUID], axis=1).max() < 1e-3 * np.sqrt(G * 0.24)
@@ -109,10 +109,10 @@ def test_the_traction_of_a_free_surface_facet_where_p_is_not_zero():
 
 
 def test_the_dry_wall_settings():
-    assert RemeshSettings().keeps_dry_wall_cells(2) and not RemeshSettings().keeps_dry_wall_cells(3)
+    assert RemeshSettings().keeps_dry_wall_cells(2) and RemeshSettings().keeps_dry_wall_cells(3)
     assert not RemeshSettings(keep_dry_wall_cells=False).keeps_dry_wall_cells(2)
     assert FluidSettings().dry_walls() == "hydrostatic"
-    assert FluidSettings(gravity=(0.0, 0.0, -G)).dry_walls() == "zero"
+    assert FluidSettings(gravity=(0.0, 0.0, -G)).dry_walls() == "hydrostatic"
     assert FluidSettings(tau="paper").dry_walls() == "zero"
     assert FluidSettings(tau="paper", dry_wall_pressure="hydrostatic").dry_walls() == "hydrostatic"
     with pytest.raises(ValueError, match="dry_wall_pressure must be one of"):
