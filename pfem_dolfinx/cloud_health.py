@@ -46,8 +46,10 @@ def cloud_checks(cloud: ParticleCloud, settings: RemeshSettings, down=None):
     remove, judged at the moved positions."""
     escaped = behind_wall(cloud, down=down)
     pushed = wall_pushes(cloud, settings, escaped)
-    moved = cloud.copy()
-    moved.x[pushed[0]] = pushed[1]
+    moved = cloud
+    if pushed[0].size:      # most steps move none: no copy of the cloud for them
+        moved = cloud.copy()
+        moved.x[pushed[0]] = pushed[1]
     return escaped, pushed, removals(moved, settings, escaped)
 
 

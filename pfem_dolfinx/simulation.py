@@ -194,7 +194,7 @@ class Simulation:
                  "step_count", "volume0", "extractors", "history", "_series", "_csv",
                  "_out", "_output_name", "_png_every", "_vtk_every", "_previous_volume", "dt_limit",
                  "flying", "volume_escaped", "_columns", "_restored", "_written_to",
-                 "_last_of_run", "_end_png")
+                 "_end_png")
 
     def __init__(self, comm, cloud: ParticleCloud, fluid: FluidSettings | None = None,
                  remesh: RemeshSettings | None = None, time_settings: TimeSettings | None = None,
@@ -221,7 +221,6 @@ class Simulation:
         # this simulation wrote to itself (see _open_output).
         self._restored = False
         self._written_to: set = set()
-        self._last_of_run = False     # run() is making its last step (max_steps)
         self._end_png = None          # the PNG of the last run's end, not one of png_every
         self.volume0 = self._initialise_mass()
         self.volume_escaped = 0.0   # taken out of the container by escaped particles
@@ -375,11 +374,7 @@ class Simulation:
             last.keep(self)
         with StopAtStepEnd(self.comm, on_signal=last and last.write) as stop:
             while self.t < t_end - 1e-12 and (max_steps is None or steps < max_steps):
-                self._last_of_run = max_steps is not None and steps + 1 >= max_steps
-                try:
-                    info = self.step(t_end)
-                finally:
-                    self._last_of_run = False
+                info = self._step(t_end, max_steps is not None and steps + 1 >= max_steps)
                 if last is not None:
                     last.keep(self)
                 steps += 1
@@ -419,6 +414,11 @@ class Simulation:
             ValueError: ``t_end`` is not after the present time (the step would take a
                 dt of zero or below, which ended in six failed retries).
         """
+        return self._step(t_end, last=False)
+
+    def _step(self, t_end: float, last: bool) -> StepInfo:
+        """:meth:`step`; ``last``: the last step ``run()`` makes (its ``max_steps``),
+        written to the output as a step that reaches ``t_end`` is."""
         if not (checks.is_real(t_end) and t_end > self.t):
             raise ValueError(f"Simulation.step: t_end ({t_end!r}) must be a time after the present "
                              f"time t={self.t:.6g}; run(t_end) does nothing there instead")
@@ -539,7 +539,7 @@ class Simulation:
         info.volume_solve = info.volume - volume_start
         info.volume_remesh = volume_start - self._previous_volume
         self._previous_volume = info.volume
-        self._write_fields(info, shape, t_end)
+        self._write_fields(info, shape, last or self.t >= t_end - 1e-12)
         # Health last: the cloud alone is then the state to restart.
         info.pushed = int(pushed[0].size)
         info.removed, info.inserted = self._keep_cloud_healthy(pushed, remove, new)
@@ -723,12 +723,11 @@ class Simulation:
             writer.writerow(row)
         self._columns = columns
 
-    def _write_fields(self, info: StepInfo, shape, t_end: float) -> None:
+    def _write_fields(self, info: StepInfo, shape, end: bool) -> None:
+        """The output of every N steps, and of the step that ends a run (``end``): its
+        last state would be missing otherwise (dropped again if the run goes on)."""
         if self._out is None:
             return
-        # The step that ends the run too: its last state would be missing from the
-        # series otherwise (the series drops it if the run goes on).
-        end = self._last_of_run or self.t >= t_end - 1e-12
         if self._vtk_every and (info.step % self._vtk_every == 0 or end):
             # Collective (the cells are gathered), then rank 0 writes: its error is
             # everyone's.

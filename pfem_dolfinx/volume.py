@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .mesher import _mask
 from .particles import Kind, ParticleCloud
 
 __all__ = ["free_surface_normals", "facet_normals", "signed_measure", "time_to_inversion",
@@ -140,9 +141,7 @@ def _opposite_vertices(facets: np.ndarray, cells: np.ndarray) -> np.ndarray:
     # Only cells with a vertex of a wanted facet can own one: sorting the facets of
     # every cell took 2.5 ms a step at a/38 for the few facets at dry walls.
     n = int(max(cells.max(initial=-1), facets.max(initial=-1))) + 1
-    touching = np.zeros(n, dtype=bool)
-    touching[facets[:, 0]] = True
-    cells = cells[touching[cells].any(axis=1)]
+    cells = cells[_mask(n, facets[:, 0])[cells].any(axis=1)]
     cell_facets = np.concatenate([np.delete(cells, k, axis=1) for k in range(nv)])
     opposite = np.concatenate([cells[:, k] for k in range(nv)])
     keys, wanted = _row_keys(cell_facets, n), _row_keys(facets, n)

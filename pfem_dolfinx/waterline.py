@@ -99,7 +99,7 @@ def dry_wall_pressure(cloud: ParticleCloud, shape: AlphaShape, rho: np.ndarray,
 def _nodal_gradient(x: np.ndarray, cells: np.ndarray, p: np.ndarray, nodes: np.ndarray) -> np.ndarray:
     """The gradient of the P1 interpolant of ``p`` at ``nodes``: the mean of their
     cells' gradients weighted by measure (the lumped projection of grad p)."""
-    mine = cells[np.isin(cells, nodes).any(axis=1)]
+    mine = cells[_mask(len(x), nodes)[cells].any(axis=1)]
     edges = x[mine[:, 1:]] - x[mine[:, :1]]                      # (c, d, d), rows e_k
     jumps = p[mine[:, 1:]] - p[mine[:, :1]]                      # (c, d)
     grad = np.linalg.solve(edges, jumps[..., None])[..., 0]      # e_k . grad = jump_k
