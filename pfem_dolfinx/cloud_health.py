@@ -5,12 +5,13 @@ PFEM's particles are its mesh nodes, so the cloud must stay fit to mesh:
 * **merging**: two fluid particles closer than ``remove_distance * h`` become one (the
   higher number goes); two nodes that close make cells that Eq. (33) turns into a
   vanishing time step;
-* **walls**: a fluid particle closer than ``wall_distance * h`` to a wall particle
-  is moved back out along the wall's normal to that distance, its velocity into the
-  wall taken away (it keeps its mass: a drop that hits a wall runs down it instead of
-  vanishing); one that close to a body particle, or to a wall particle without a
-  normal, goes, and so does one inside or behind a wall (escaped: it cannot come
-  back through it);
+* **walls**: a fluid particle closer than ``wall_distance * h`` to a wall particle,
+  or behind the wall's surface (between two of its particles, or through it in the
+  step), is moved back out along the wall's normal to that distance, its velocity
+  into the wall taken away (it keeps its mass: a drop that hits a wall runs down it
+  instead of vanishing); one that close to a body particle, or to a wall particle
+  without a normal, goes, and so does one inside or behind a wall that did not cross
+  it in the step (escaped: it cannot come back through it);
 * **insertion**: a particle at the centroid of each fluid cell grown past
   ``insert_factor`` times the regular cell of its spacing, with the state
   interpolated there; in 2-D also in grown cells of the contact layer (one wall
@@ -32,20 +33,29 @@ import scipy.spatial
 from .mesher import RemeshSettings, _mask
 from .particles import Kind, ParticleCloud
 from .volume import signed_measure
-from .walls import behind_wall
+from .walls import behind_wall, surface_depth
 
-__all__ = ["cloud_checks", "new_particles", "wall_refined_spacing",
+__all__ = ["cloud_checks", "crossed_walls", "new_particles", "wall_refined_spacing",
            "removals", "wall_pushes", "insertions"]
 
 
-def cloud_checks(cloud: ParticleCloud, settings: RemeshSettings, down=None):
+def cloud_checks(cloud: ParticleCloud, settings: RemeshSettings, down=None, start=None):
     """What the cloud alone decides: the escaped particles (inside or behind a wall, or
     below every wall along ``down``, the direction of gravity:
     :func:`~pfem_dolfinx.walls.behind_wall`), the fluid particles moved out from the
     walls (:func:`wall_pushes`: indices, positions, velocities) and the particles to
-    remove, judged at the moved positions."""
-    escaped = behind_wall(cloud, down=down)
-    pushed = wall_pushes(cloud, settings, escaped)
+    remove, judged at the moved positions.
+
+    ``start``, the particles' positions at the start of the step, if given: a fluid
+    particle behind a wall's surface that was in front of it there crossed it in the
+    step (a droplet through the gap between two wall particles, or a step longer than
+    the wall is thick) and is put back out, not removed as escaped.
+    """
+    depth = surface_depth(cloud)
+    escaped = behind_wall(cloud, down=down, depth=depth)
+    if start is not None:
+        escaped &= ~crossed_walls(cloud, start, depth)
+    pushed = wall_pushes(cloud, settings, escaped, depth)
     moved = cloud
     if pushed[0].size:      # most steps move none: no copy of the cloud for them
         moved = cloud.copy()
@@ -53,16 +63,45 @@ def cloud_checks(cloud: ParticleCloud, settings: RemeshSettings, down=None):
     return escaped, pushed, removals(moved, settings, escaped)
 
 
-def wall_pushes(cloud: ParticleCloud, settings: RemeshSettings, escaped,
+def crossed_walls(cloud: ParticleCloud, start, depth=None) -> np.ndarray:
+    """Fluid particles behind a wall's surface now that were in front of the same wall
+    particle's plane at ``start`` (their positions at the start of the step).
+
+    Args:
+        cloud: the particles, at the end of the step.
+        start: ``(n, gdim)`` positions of the same particles at its start.
+        depth: :func:`~pfem_dolfinx.walls.surface_depth` of ``cloud``, if known.
+
+    Returns:
+        ``(n,)`` bool mask.
+    """
+    start = np.asarray(start, dtype=float)
+    if start.shape != cloud.x.shape:
+        raise ValueError(f"start must have the cloud's shape {cloud.x.shape}, got {start.shape}")
+    inside, under = surface_depth(cloud) if depth is None else depth
+    behind = np.flatnonzero(inside > 0)
+    wall = under[behind]
+    before = np.einsum("md,md->m", start[behind] - cloud.x[wall], cloud.normal[wall])
+    crossed = np.zeros(cloud.n, dtype=bool)
+    crossed[behind[before >= 0]] = True
+    return crossed
+
+
+def wall_pushes(cloud: ParticleCloud, settings: RemeshSettings, escaped, depth=None,
                 rounds: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Fluid particles closer than ``wall_distance * h`` to a wall particle with a
-    normal, moved out along that normal to ``wall_distance * h`` in front of it, with
-    the velocity into the wall (relative to the wall's) taken away.
+    normal, or behind the wall's surface, moved out along that normal to
+    ``wall_distance * h`` in front of it, with the velocity into the wall (relative to
+    the wall's) taken away.
 
     A particle between wall particles is pushed from the plane of the nearest one's
-    surface, which is at least as far as from every particle in it. At a corner the
-    next round pushes it from the other face. The escaped particles are not moved
-    (they go).
+    surface, which is at least as far as from every particle in it. One behind the
+    surface (``depth``: :func:`~pfem_dolfinx.walls.surface_depth`, computed when not
+    given), farther than that from every wall particle, is pushed from the plane of
+    the one it is behind: through the middle of the gap between two wall particles a
+    droplet is never nearer than half the spacing to either, and went on through the
+    wall to be removed as escaped. At a corner the next round pushes it from the other
+    face. The escaped particles are not moved (they go).
 
     Returns:
         ``(indices, x, v)`` of the moved particles, sorted by index.
@@ -74,6 +113,10 @@ def wall_pushes(cloud: ParticleCloud, settings: RemeshSettings, escaped,
     moved = np.zeros(cloud.n, dtype=bool)
     if wall_distance <= 0 or walls.size == 0 or subjects.size == 0:
         return np.empty(0, np.int64), x[:0], v[:0]
+    inside, under = surface_depth(cloud) if depth is None else depth
+    behind = subjects[inside[subjects] > 0]
+    _push(cloud, x, v, behind, under[behind], wall_distance)
+    moved[behind] = True
     tree = scipy.spatial.cKDTree(cloud.x[walls])
     reach = wall_distance * max(cloud.h[walls].max(), cloud.h[subjects].max())
     # Most fluid particles are far from every wall: only the nearest one asked first.
@@ -95,16 +138,24 @@ def wall_pushes(cloud: ParticleCloud, settings: RemeshSettings, escaped,
         deficit[~close] = -np.inf
         best = np.argmax(deficit, axis=1)
         rows = np.flatnonzero(close.any(axis=1))
-        i, pick = subjects[rows], best[rows]
-        wall, normal = w[rows, pick], n[rows, pick]
-        # 1e-9 of the limit past it: the removal's test (distance < limit) clears it.
-        x[i] += (deficit[rows, pick] + 1e-9 * limit[rows, pick])[:, None] * normal
-        into = np.einsum("md,md->m", v[i] - cloud.v[wall], normal)
-        v[i] -= np.minimum(into, 0.0)[:, None] * normal
+        i = subjects[rows]
+        _push(cloud, x, v, i, w[rows, best[rows]], wall_distance)
         moved[i] = True
         subjects = i          # only those can still be near a wall: the next face
     index = np.flatnonzero(moved)
     return index, x[index], v[index]
+
+
+def _push(cloud: ParticleCloud, x, v, i, wall, wall_distance: float) -> None:
+    """Particles ``i`` out to ``wall_distance * h`` in front of the plane of wall
+    particles ``wall`` (in ``x``, ``v``, in place), their velocity into it taken away."""
+    normal = cloud.normal[wall]
+    limit = wall_distance * np.minimum(cloud.h[i], cloud.h[wall])
+    deficit = limit - np.einsum("md,md->m", x[i] - cloud.x[wall], normal)
+    # 1e-9 of the limit past it: the removal's test (distance < limit) clears it.
+    x[i] += (deficit + 1e-9 * limit)[:, None] * normal
+    into = np.einsum("md,md->m", v[i] - cloud.v[wall], normal)
+    v[i] -= np.minimum(into, 0.0)[:, None] * normal
 
 
 def new_particles(cloud: ParticleCloud, settings: RemeshSettings, shape):

@@ -511,6 +511,7 @@ class Simulation:
         # The dt that worked bounds the next step's; the bound then grows back.
         self.dt_limit = dt if cut else min(self.time_settings.dt_max,
                                            self.dt_limit * self.time_settings.growth)
+        x_start = self.cloud.x
         self.cloud.x, self.cloud.v, self.cloud.p = x, v, p
         self._fly(isolated, dt)
         self.t += dt
@@ -521,8 +522,8 @@ class Simulation:
         # The cloud's health, decided from this step's cloud and mesh and applied last.
         # What needs only the cloud (behind a wall, pairs too close) the helper rank
         # decides while rank 0 measures the mesh and picks the cells to insert in.
-        checked = (_attempt(lambda: cloud_health.cloud_checks(self.cloud, self.remesh,
-                                                              _down(self.fluid.gravity)))
+        checked = (_attempt(lambda: cloud_health.cloud_checks(
+            self.cloud, self.remesh, _down(self.fluid.gravity), x_start))
                    if self.comm.rank == helper else None)
         grown = (_attempt(lambda: cloud_health.new_particles(self.cloud, self.remesh, shape))
                  if self.comm.rank == 0 else None)

@@ -23,6 +23,11 @@ lies under the fluid particle, in the wedge beyond the corner. Only the first la
 takes the decision away: between the layers at a 3-D edge, the second layer's face
 particles are in front of the fluid particle and would clear it.
 
+The same judgement, with the depth behind the surface instead of a yes or no, is
+:func:`surface_depth`: :func:`behind_wall` reports a particle deeper than ``tolerance *
+h`` behind it, and the fluid pushes of :func:`~pfem_dolfinx.cloud_health.wall_pushes`
+put one less deep back out, and one that crossed the surface in the step.
+
 Beyond ``reach * h`` of every wall, being behind a wall is not decidable from the
 particles nearby; what is decidable is that a fluid particle below the lowest wall
 particle has left the container (it flew over the top and fell outside). "Below" is
@@ -42,7 +47,8 @@ import scipy.spatial
 
 from .particles import Kind, ParticleCloud
 
-__all__ = ["behind_wall", "beside_every_wall", "slip_normals", "surface_particles"]
+__all__ = ["behind_wall", "beside_every_wall", "slip_normals", "surface_depth",
+           "surface_particles"]
 
 # A fluid particle "lies over" a wall particle when its offset along the wall is below
 # this fraction of h: half the spacing covers the gap between two wall particles,
@@ -72,7 +78,7 @@ def surface_particles(cloud: ParticleCloud) -> np.ndarray:
 
 
 def behind_wall(cloud: ParticleCloud, tolerance: float = 0.25, reach: float = 2.0,
-                down=None) -> np.ndarray:
+                down=None, depth=None) -> np.ndarray:
     """Fluid particles inside or behind a wall, or below every wall (see the module).
 
     Args:
@@ -86,6 +92,7 @@ def behind_wall(cloud: ParticleCloud, tolerance: float = 0.25, reach: float = 2.
             (any length but zero); None: minus the last axis (-y in 2-D, -z in 3-D).
             With gravity along x, water that fell past every wall along x never was
             below the lowest wall in y, and fell on for the rest of the run.
+        depth: :func:`surface_depth` ``(cloud, reach)``, when the caller has it.
 
     Returns:
         ``(n,)`` bool mask, True for the fluid particles that escaped.
@@ -104,18 +111,46 @@ def behind_wall(cloud: ParticleCloud, tolerance: float = 0.25, reach: float = 2.
     fluid = np.flatnonzero(cloud.kind == Kind.FLUID)
     if not walls.any() or fluid.size == 0:
         return escaped
-    surface = surface_particles(cloud)
-    if surface.size == 0:
+    if surface_particles(cloud).size == 0:
         escaped[fluid] = _outside_box(cloud.x[fluid], cloud.x[walls])
         return escaped
     if down is None:
         lowest = cloud.x[walls, -1].min()
         below = cloud.x[fluid, -1] < lowest - tolerance * cloud.h[walls].max()
     else:
-        depth = cloud.x @ (down / np.linalg.norm(down))    # grows along gravity
-        below = depth[fluid] > depth[walls].max() + tolerance * cloud.h[walls].max()
-    escaped[fluid] = below | _behind(cloud, fluid, surface, tolerance, reach)
+        depth_along = cloud.x @ (down / np.linalg.norm(down))    # grows along gravity
+        below = depth_along[fluid] > depth_along[walls].max() + tolerance * cloud.h[walls].max()
+    inside = (surface_depth(cloud, reach) if depth is None else depth)[0]
+    escaped[fluid] = below | (inside[fluid] > tolerance)
     return escaped
+
+
+def surface_depth(cloud: ParticleCloud, reach: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """How far each fluid particle is behind the surface of the walls, and the wall
+    particle it is judged behind (see the module for how corners are judged).
+
+    The depth is along the normal of a wall particle the fluid particle lies over, so
+    between two wall particles it is the depth behind the plane of their surface.
+    :func:`behind_wall` reports the particles deeper than its tolerance;
+    :func:`~pfem_dolfinx.cloud_health.wall_pushes` puts back out those less deep, and
+    those that crossed the surface in the step.
+
+    Args:
+        cloud: the particles; walls are :attr:`Kind.WALL` particles with normals.
+        reach: only wall particles within ``reach * h`` of a fluid particle count.
+
+    Returns:
+        ``(depth, under)``, both ``(n,)``: the largest depth in units of the judged
+        wall particle's h (0 in front of every wall particle, and for the other
+        kinds), and that wall particle's index (-1 where the depth is 0).
+    """
+    depth = np.zeros(cloud.n)
+    under = np.full(cloud.n, -1, dtype=np.int64)
+    fluid = np.flatnonzero(cloud.kind == Kind.FLUID)
+    surface = surface_particles(cloud)
+    if fluid.size and surface.size:
+        depth[fluid], under[fluid] = _deepest(cloud, fluid, surface, reach)
+    return depth, under
 
 
 def beside_every_wall(cloud: ParticleCloud, gravity, margin: float = 2.0) -> np.ndarray:
@@ -162,8 +197,10 @@ def _outside_box(x: np.ndarray, wall_x: np.ndarray) -> np.ndarray:
     return outside.any(axis=1)
 
 
-def _behind(cloud, fluid, surface, tolerance, reach) -> np.ndarray:
-    """Per fluid particle: behind a wall particle it lies over (first-layer faces veto corners)."""
+def _deepest(cloud, fluid, surface, reach) -> tuple[np.ndarray, np.ndarray]:
+    """Per fluid particle: the largest depth behind a wall particle it lies over, in
+    that particle's h (0 when in front of all), and that particle (-1 when none);
+    first-layer faces veto corners."""
     xf = cloud.x[fluid]
     xw, nw, hw = cloud.x[surface], cloud.normal[surface], cloud.h[surface]
     tree = scipy.spatial.cKDTree(xw)
@@ -171,23 +208,29 @@ def _behind(cloud, fluid, surface, tolerance, reach) -> np.ndarray:
         tree, reach * hw.max(), output_type="ndarray")
     i, j = pairs["i"], pairs["j"]
     offset = xf[i] - xw[j]
-    depth = np.einsum("ij,ij->i", offset, nw[j])            # > 0 on the fluid side
-    along = np.linalg.norm(offset - depth[:, None] * nw[j], axis=1)
+    height = np.einsum("ij,ij->i", offset, nw[j])            # > 0 on the fluid side
+    along = np.linalg.norm(offset - height[:, None] * nw[j], axis=1)
     over = along <= _FOOTPRINT * hw[j]
     suspect = np.zeros(fluid.size, dtype=bool)
-    suspect[i[over & (depth < -tolerance * hw[j])]] = True
+    suspect[i[over & (height < 0)]] = True
     # Usually nobody is behind anything; the wall particles are classified only for
     # the suspects (in 3-D that is most of the cost).
     keep = over & suspect[i]
-    i, j, depth = i[keep], j[keep], depth[keep]
+    i, j, height = i[keep], j[keep], height[keep]
     subjects, local = np.unique(j, return_inverse=True)
     flat, front = _classify(xw, nw, hw, subjects, tree)
     # A corner's averaged normal cuts the corner: it decides only where no face
     # particle of the first layer lies under the fluid particle.
     has_face = np.bincount(i[(flat & front)[local]], minlength=fluid.size) > 0
-    judged = flat[local] | ~has_face[i]
-    behind = judged & (depth < -tolerance * hw[j])
-    return np.bincount(i[behind], minlength=fluid.size) > 0
+    judged = (flat[local] | ~has_face[i]) & (height < 0)
+    i, j, depth = i[judged], j[judged], -height[judged] / hw[j[judged]]
+    deepest = np.zeros(fluid.size)
+    under = np.full(fluid.size, -1, dtype=np.int64)
+    order = np.lexsort((-depth, i))                 # by particle, the deepest first
+    first = order[np.unique(i[order], return_index=True)[1]]
+    deepest[i[first]] = depth[first]
+    under[i[first]] = surface[j[first]]
+    return deepest, under
 
 
 def _classify(x, normal, h, subjects, tree) -> tuple[np.ndarray, np.ndarray]:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry
-from pfem_dolfinx.cloud_health import cloud_checks, wall_pushes
+from pfem_dolfinx.cloud_health import cloud_checks, crossed_walls, wall_pushes
 from pfem_dolfinx.fluid import FluidSettings
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
@@ -48,6 +48,56 @@ def test_a_particle_in_a_corner_is_put_back_from_both_faces():
     corner = np.array([1.0, 1.0]) / np.sqrt(2.0)
     assert x[0] - [0.02, 0.03] == pytest.approx(np.linalg.norm(x[0] - [0.02, 0.03]) * corner)
     assert v[0] @ corner == pytest.approx(0.0, abs=1e-12)
+
+
+def test_a_droplet_between_two_wall_particles_is_put_back_over_the_surface():
+    # Through the middle of the gap between two floor particles a droplet is never
+    # nearer than 0.5 h to either: behind the floor's plane it is put back over it.
+    floor = geometry.wall([[0.0, 0.0], [1.0, 0.0]], H, layers=2)
+    points = [[0.45, 0.02], [0.55, -0.01], [0.65, -0.02], [0.25, -0.04]]
+    velocities = [[0.1, -1.0]] * 4
+    _, index, x, v = _pushed(floor, points, velocities, escaped=[False] * 3 + [True])
+    # The first is in front of the floor (and 0.54 h from its particles), the last
+    # escaped (0.4 h deep: it goes).
+    assert index.tolist() == [1, 2]
+    assert x == pytest.approx(np.array([[0.55, 0.05], [0.65, 0.05]]), abs=1e-9)
+    assert v == pytest.approx(np.array([[0.1, 0.0], [0.1, 0.0]]), abs=1e-15)
+
+
+def test_a_particle_that_crossed_a_wall_in_the_step_is_put_back_not_removed():
+    floor = geometry.wall([[0.0, 0.0], [1.0, 0.0]], H, layers=2)
+    # Deeper than behind_wall's tolerance (0.25 h) now: over the floor at the start
+    # of the step, under its first layer at the end; and one under it all along.
+    end = [[0.45, -0.06], [0.52, -0.12], [0.35, -0.06]]
+    start = np.array([[0.45, 0.03], [0.52, 0.06], [0.35, -0.08]])
+    fluid = ParticleCloud(np.asarray(end, float), H, v=np.tile([0.0, -1.0], (3, 1)))
+    cloud = ParticleCloud.concatenate([fluid, floor])
+    start = np.vstack([start, floor.x])
+    assert crossed_walls(cloud, start)[:3].tolist() == [True, True, False]
+    escaped, (index, x, v), remove = cloud_checks(cloud, RemeshSettings(), start=start)
+    assert escaped[:3].tolist() == [False, False, True]
+    assert index.tolist() == [0, 1] and 2 in remove and not {0, 1} & set(remove)
+    assert x[:, 1] == pytest.approx([0.05, 0.05], abs=1e-9) and (v[:, 1] == 0).all()
+    # Without the start positions the first two are escaped, as before.
+    assert cloud_checks(cloud, RemeshSettings())[0][:3].tolist() == [True, True, True]
+    with pytest.raises(ValueError, match="start must have the cloud's shape"):
+        crossed_walls(cloud, start[:3])
+
+
+@pytest.mark.parametrize("x0", [0.2, 0.205, 0.21, 0.2149])
+def test_a_droplet_lands_on_the_floor_wherever_it_falls(comm, x0):
+    # Before, the one falling through the middle of two floor particles (x0 = 0.21)
+    # went through the floor and was removed as escaped: the run ran out of fluid.
+    h = 0.02
+    drop = ParticleCloud(np.array([[x0, 0.1]]), h, v=np.array([[0.0, -1.0]]))
+    sim = Simulation(comm, ParticleCloud.concatenate([drop, geometry.tank([0.6, 0.4], h)]),
+                     FluidSettings(), RemeshSettings(),
+                     TimeSettings(dt_max=5e-3, courant=1.0, viscous_number=0.0))
+    sim.run(0.3, progress_every=0)
+    assert sim.cloud.kind[0] == Kind.FLUID and sum(row["escaped"] for row in sim.history) == 0
+    assert sim.cloud.x[0, 0] == pytest.approx(x0, abs=1e-12)
+    assert 0.0 <= sim.cloud.x[0, 1] <= 0.5 * h * (1 + 1e-6)
+    assert sum(row["pushed"] for row in sim.history) > 5
 
 
 def test_the_velocity_into_a_moving_wall_is_that_relative_to_it():
