@@ -128,7 +128,7 @@ class ParaViewSeries:
             return
         if resume is not None:
             # Steps written after the checkpoint, by the run that was stopped, are redone.
-            entries, end_of_run = _pvd_entries(self.pvd_path), _end_of_run_file(self.pvd_path)
+            entries, end_of_run = _read_pvd(self.pvd_path)
             self._entries = [e for e in entries if e[0] <= resume * (1 + 1e-12)]
             if self._entries and self._entries[-1][2] == end_of_run:
                 # The end of the run that wrote the checkpoint: the continued run goes on
@@ -194,30 +194,25 @@ class ParaViewSeries:
 _END_OF_RUN = "<!-- the end of a run, not one of every N steps: "
 
 
-def _end_of_run_file(path: Path) -> str | None:
-    """The particles file of the step a ``.pvd`` marks as only the end of a run."""
-    if not path.exists():
-        return None
-    text = path.read_text()
-    at = text.find(_END_OF_RUN)
-    return text[at + len(_END_OF_RUN):].split(" ", 1)[0] if at >= 0 else None
-
-
-def _pvd_entries(path: Path) -> list[tuple[float, int, str]]:
+def _read_pvd(path: Path) -> tuple[list[tuple[float, int, str]], str | None]:
     """``(time, part, file)`` of the data sets of a ``.pvd`` this module wrote, up to
-    the first whose file is missing (none if there is no such file)."""
+    the first whose file is missing, and the particles file of the step it marks as
+    only the end of a run (none of either if there is no such file)."""
     import re
 
     if not path.exists():
-        return []
+        return [], None
+    text = path.read_text()
     pattern = re.compile(r'<DataSet timestep="([^"]+)" part="(\d+)" file="([^"]+)"/>')
     entries = []
-    for t, part, name in pattern.findall(path.read_text()):
+    for t, part, name in pattern.findall(text):
         if not (path.parent / name).exists():
             break
         entries.append((float(t), int(part), name))
+    at = text.find(_END_OF_RUN)
+    end_of_run = text[at + len(_END_OF_RUN):].split(" ", 1)[0] if at >= 0 else None
     # Whole steps only (mesh and particles): the numbering goes on after them.
-    return entries[: 2 * (len(entries) // 2)]
+    return entries[: 2 * (len(entries) // 2)], end_of_run
 
 
 def snapshot_path(folder, name: str, step: int) -> Path:
