@@ -543,7 +543,7 @@ class Simulation:
         self._write_fields(info, shape, last or self.t >= t_end - 1e-12)
         # Health last: the cloud alone is then the state to restart.
         info.pushed = int(pushed[0].size)
-        info.removed, info.inserted = self._keep_cloud_healthy(pushed, remove, new)
+        info.removed, info.inserted = self._keep_cloud_healthy(pushed, remove, new, escaped)
         elapsed = time.perf_counter() - start
         phases = np.array([elapsed, remesh_time, solver_time["assembly"], solver_time["solve"]])
         self.comm.Allreduce(MPI.IN_PLACE, phases, op=MPI.MAX)
@@ -630,11 +630,15 @@ class Simulation:
         return float(volume), float(after)
 
     # -- cloud health ---------------------------------------------------------------------
-    def _keep_cloud_healthy(self, pushed, remove: np.ndarray, new) -> tuple[int, int]:
-        """Move the particles pushed out from the walls, add the new particles, then
-        remove (indices of the cloud before the adding)."""
+    def _keep_cloud_healthy(self, pushed, remove: np.ndarray, new, escaped) -> tuple[int, int]:
+        """Move the particles pushed out from the walls, hand the mass of merged flying
+        particles on, add the new particles, then remove (indices of the cloud before
+        the adding)."""
         index, x, v = pushed
         self.cloud.x[index], self.cloud.v[index] = x, v
+        heirs, masses = cloud_health.flying_mass_heirs(self.cloud, self.remesh, remove,
+                                                       self.flying, escaped)
+        np.add.at(self.cloud.mass, heirs, masses)
         if new is not None and new.n:
             self.cloud.add(new)
             self.flying = np.concatenate([self.flying, np.zeros(new.n, dtype=bool)])

@@ -163,6 +163,22 @@ def test_a_spray_with_no_mesh_flies_and_rests_where_it_lands(comm):
     assert (gaps >= 0.5 * h).all() and (sim.cloud.x[fluid, 1] > 0).all()
 
 
+def test_two_droplets_that_meet_in_the_air_keep_their_water(comm):
+    # Two droplets closing at 2 m/s, in no cell: after one step they are 0.1 h apart
+    # and merge. The one kept takes the other's mass (before, that water was gone: a
+    # drift of -50 %); a mesh particle's mass is taken from the mesh again anyway.
+    h, dt = 0.02, 5e-3
+    drops = ParticleCloud(np.array([[0.3, 0.3], [0.3 + 0.6 * h, 0.3]]), h,
+                          v=np.array([[1.0, 0.0], [-1.0, 0.0]]))
+    sim = _simulation(comm, ParticleCloud.concatenate([drops, geometry.tank([0.6, 0.6], h)]),
+                      dt=dt)
+    sim.run(np.inf, max_steps=3, progress_every=0)
+    assert sim.history[0]["removed"] == 1
+    assert (sim.cloud.kind == Kind.FLUID).sum() == 1
+    assert sim.cloud.mass[0] == pytest.approx(2 * 1000.0 * h**2, rel=1e-12)
+    assert all(abs(row["volume_drift"]) < 1e-12 for row in sim.history)
+
+
 def test_a_cloud_with_no_fluid_left_stops(comm):
     # Droplets over a gap in the floor fall below it and are removed as escaped: with
     # nothing left, the run stops by name.
