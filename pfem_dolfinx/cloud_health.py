@@ -244,8 +244,10 @@ def flying_mass_heirs(cloud: ParticleCloud, settings: RemeshSettings, remove, fl
     remove = np.asarray(remove, dtype=np.int64)
     fluid = cloud.kind == Kind.FLUID
     gone = remove[fluid[remove] & np.asarray(flying, bool)[remove] & ~np.asarray(escaped, bool)[remove]]
+    if gone.size == 0:      # most steps: no search over the kept particles for them
+        return np.empty(0, np.int64), np.empty(0)
     keep = np.flatnonzero(fluid & ~_mask(cloud.n, remove))
-    if gone.size == 0 or keep.size == 0:
+    if keep.size == 0:
         return np.empty(0, np.int64), np.empty(0)
     distance, nearest = scipy.spatial.cKDTree(cloud.x[keep]).query(cloud.x[gone])
     heir = keep[nearest]
