@@ -33,7 +33,7 @@ import scipy.spatial
 from .mesher import RemeshSettings, _mask
 from .particles import Kind, ParticleCloud
 from .volume import signed_measure
-from .walls import behind_wall, surface_depth
+from .walls import behind_wall, surface_depth, surface_particles
 
 __all__ = ["cloud_checks", "crossed_walls", "flying_mass_heirs", "new_particles",
            "wall_refined_spacing", "removals", "wall_pushes", "insertions"]
@@ -65,7 +65,14 @@ def cloud_checks(cloud: ParticleCloud, settings: RemeshSettings, down=None, star
 
 def crossed_walls(cloud: ParticleCloud, start, depth=None) -> np.ndarray:
     """Fluid particles behind a wall's surface now that were in front of the same wall
-    particle's plane at ``start`` (their positions at the start of the step).
+    particle's plane at ``start`` (their positions at the start of the step), and
+    whose straight path went through that plane on the wall: within half a spacing of
+    one of its particles, half the diagonal of a face's square in 3-D.
+
+    The last condition is for the open end of a wall. Water that goes over a tank's
+    rim less than 0.75 h above its top particle is judged behind the inner face (it
+    lies over that particle) as soon as it is on the dry side; it went over the
+    wall, not through it, and is not put back inside the tank.
 
     Args:
         cloud: the particles, at the end of the step.
@@ -82,8 +89,17 @@ def crossed_walls(cloud: ParticleCloud, start, depth=None) -> np.ndarray:
     behind = np.flatnonzero(inside > 0)
     wall = under[behind]
     before = np.einsum("md,md->m", start[behind] - cloud.x[wall], cloud.normal[wall])
+    behind, wall, before = behind[before >= 0], wall[before >= 0], before[before >= 0]
     crossed = np.zeros(cloud.n, dtype=bool)
-    crossed[behind[before >= 0]] = True
+    if behind.size == 0:
+        return crossed
+    after = np.einsum("md,md->m", cloud.x[behind] - cloud.x[wall], cloud.normal[wall])
+    s = before / (before - after)                     # after < 0 <= before
+    through = start[behind] + s[:, None] * (cloud.x[behind] - start[behind])
+    surface = surface_particles(cloud)
+    gap = scipy.spatial.cKDTree(cloud.x[surface]).query(through)[0]
+    half_cell = 0.5 * math.sqrt(cloud.gdim - 1) * cloud.h[wall]
+    crossed[behind[gap <= half_cell * (1 + 1e-9)]] = True
     return crossed
 
 

@@ -37,7 +37,8 @@ particles span, open at the top.
 
 Limits: a wall has one fluid side (a thin baffle with fluid on both sides is made as a
 closed obstacle, walked with the fluid on the left); a fluid particle just over the
-open end of a wall (a tank's rim), on its dry side, counts as behind it.
+open end of a wall (a tank's rim), on its dry side, counts as behind it (it went over
+the wall: :func:`~pfem_dolfinx.cloud_health.crossed_walls` does not put it back).
 """
 
 from __future__ import annotations

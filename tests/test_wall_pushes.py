@@ -84,6 +84,30 @@ def test_a_particle_that_crossed_a_wall_in_the_step_is_put_back_not_removed():
         crossed_walls(cloud, start[:3])
 
 
+
+@pytest.mark.parametrize("over_the_top, put_back", [(0.3, True), (0.7, False)])
+def test_water_that_goes_over_a_rim_is_not_put_back_inside(over_the_top, put_back):
+    # Over the left wall of a tank, from the wet side to beyond its outer layer, in one
+    # step. Within 0.75 h of the top particle it lies over the inner face's top
+    # particle, so it is behind that face at the end. Its path went through the face's
+    # plane 0.3 h above the top particle (through the wall's top half-cell: it hit
+    # the rim) or 0.7 h above it (over the wall): only the first is put back inside.
+    h = 0.02
+    tank = geometry.tank([0.4, 0.3], h, layers=2)
+    top = tank.x[:, 1].max()
+    y = top + over_the_top * h
+    fluid = ParticleCloud(np.array([[-0.03, y]]), h, v=np.array([[-2.0, 0.0]]))
+    cloud = ParticleCloud.concatenate([fluid, tank])
+    start = cloud.x.copy()
+    start[0] = [0.02, y]
+    assert crossed_walls(cloud, start)[0] == put_back
+    escaped, (index, x, _), remove = cloud_checks(cloud, RemeshSettings(), start=start)
+    if put_back:
+        assert index.tolist() == [0] and x[0, 0] > 0 and 0 not in remove
+    else:
+        # Past the rim on the dry side: escaped, as water that went over the top.
+        assert escaped[0] and 0 in remove and 0 not in index
+
 @pytest.mark.parametrize("x0", [0.2, 0.205, 0.21, 0.2149])
 def test_a_droplet_lands_on_the_floor_wherever_it_falls(comm, x0):
     # Before, the one falling through the middle of two floor particles (x0 = 0.21)

@@ -77,8 +77,10 @@ def summary(h: float, sim, failure: str, demo) -> str:
             f"= solve {last('solve'):+.2f} % + remesh {last('remesh'):+.2f} % "
             f"+ flying {last('flying'):+.2f} % + escaped {last('escaped'):+.2f} %")
     peaks, p_max = pressure_peaks(sim)
+    # How far above: a node at 1.6 times its neighbours and one at 20 times count alike.
+    higher = ", ".join(f"{pressure_peaks(sim, k)[0]} over {k:g}" for k in (2, 3, 5))
     line += (f"; {peaks} steps with a single-node pressure peak (over 1.5 times its "
-             f"largest neighbour's), largest p {p_max / 1e3:.1f} kPa")
+             f"largest neighbour's; {higher}), largest p {p_max / 1e3:.1f} kPa")
     return line + (f"  STOPPED: {failure}" if failure else "")
 
 
@@ -153,9 +155,12 @@ def spread(draws: dict, jitter: float, demo) -> str:
     for h in sizes:
         drifts = [100 * demo.largest_drift(runs[h][0]) for runs in draws.values()]
         peaks = [pressure_peaks(runs[h][0])[0] for runs in draws.values()]
+        twice = [pressure_peaks(runs[h][0], 2.0)[0] for runs in draws.values()]
         lines.append(f"h = {h:<6g} largest |volume drift| {statistics.mean(drifts):.2f} % "
                      f"[{min(drifts):.2f}, {max(drifts):.2f}]; single-node peak steps "
-                     f"{statistics.mean(peaks):.1f} [{min(peaks)}, {max(peaks)}]")
+                     f"{statistics.mean(peaks):.1f} [{min(peaks)}, {max(peaks)}], "
+                     f"of them over twice the neighbours' {statistics.mean(twice):.1f} "
+                     f"[{min(twice)}, {max(twice)}]")
     return "\n".join(lines)
 
 
