@@ -50,7 +50,7 @@ import scipy.spatial
 from mpi4py import MPI
 
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry, io
-from pfem_dolfinx.cli import fraction, positive
+from pfem_dolfinx.cli import fraction, positive, random_seed, refinement
 from pfem_dolfinx.fluid import FluidSettings
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
@@ -182,14 +182,17 @@ def main(argv=None):
                         help="leave the free surface where the alpha shape puts it")
     parser.add_argument("--remesh-projection", action="store_true",
                         help="correct v^n onto each new mesh before the step (FluidSettings.remesh_projection)")
-    parser.add_argument("--wall-refinement", type=float, default=1.0,
+    parser.add_argument("--wall-refinement", type=refinement, default=1.0,
                         help="fluid spacing near walls as a fraction of theirs, e.g. 0.5 "
                              "(RemeshSettings.wall_refinement; 1 is off)")
     parser.add_argument("--jitter", type=fraction, default=0.0,
                         help="move the column's particles off the lattice at random by up to "
                              "this fraction of h (0: the exact lattice)")
-    parser.add_argument("--seed", type=int, default=1, help="random seed of --jitter")
+    parser.add_argument("--seed", type=random_seed, default=1, help="random seed of --jitter")
     args = parser.parse_args(argv)
+    if args.length <= 1:
+        # The column is a wide: in a shorter tank it starts inside the right wall.
+        parser.error(f"argument --length: must be above 1 (the column is a wide), got {args.length:g}")
     if args.ci:
         args.resolution, args.t_end = 10, 0.06
 

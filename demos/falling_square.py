@@ -59,7 +59,7 @@ import numpy as np
 from mpi4py import MPI
 
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry, io
-from pfem_dolfinx.cli import fraction, positive
+from pfem_dolfinx.cli import fraction, positive, random_seed
 from pfem_dolfinx.fluid import FluidSettings
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
@@ -237,7 +237,7 @@ def main(argv=None):
     parser.add_argument("--jitter", type=fraction, default=0.0,
                         help="move the square's particles off the lattice at random by up to "
                              "this fraction of h (0: the exact lattice)")
-    parser.add_argument("--seed", type=int, default=1, help="random seed of --jitter")
+    parser.add_argument("--seed", type=random_seed, default=1, help="random seed of --jitter")
     args = parser.parse_args(argv)
     comm = MPI.COMM_WORLD
     steps = vtk_every = png_every = None

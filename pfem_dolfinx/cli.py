@@ -15,8 +15,8 @@ import os
 import shlex
 import subprocess
 
-__all__ = ["positive", "positive_int", "fraction", "add_draw_options", "draw_seeds",
-           "mpirun_prefix"]
+__all__ = ["positive", "positive_int", "random_seed", "fraction", "refinement", "add_draw_options",
+           "draw_seeds", "mpirun_prefix"]
 
 
 def _number(text: str) -> float:
@@ -45,6 +45,25 @@ def positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
     if value <= 0:
         raise argparse.ArgumentTypeError(f"must be a positive whole number, got {text!r}")
+    return value
+
+
+def random_seed(text: str) -> int:
+    """A whole number at least zero (a random seed, as ``geometry.box`` takes it)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text!r}")
+    return value
+
+
+def refinement(text: str) -> float:
+    """A number in [0.1, 1], as ``RemeshSettings.wall_refinement`` takes it (1 is off)."""
+    value = _number(text)
+    if not 0.1 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"must be in [0.1, 1] (1 is off), got {text!r}")
     return value
 
 

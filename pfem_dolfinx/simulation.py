@@ -298,7 +298,12 @@ class Simulation:
             if out.exists() and not out.is_dir():
                 raise ValueError(f"Simulation.output: {str(out)!r} is a file, not a folder; "
                                  "give the folder the files go into")
-            out.mkdir(parents=True, exist_ok=True)
+            try:
+                out.mkdir(parents=True, exist_ok=True)
+            except OSError as err:
+                # mkdir's own "No such file or directory" for /proc/x names no folder.
+                raise type(err)(err.errno, f"Simulation.output cannot make the folder "
+                                           f"{str(out)!r}: {err.strerror}") from None
 
         # Rank 0 makes the folder; its error (a file in the way, no permission) is
         # every rank's, or the others would wait for it in the first step.
@@ -464,8 +469,13 @@ class Simulation:
         # on a sliver of a step: with dt small, p takes up within it whatever the new
         # mesh left of divergence, rho |dv| h / dt (the falling square's last step, dt
         # 5.7e-5 s: 147 kPa, 1.6 times its neighbours').
-        if dt < t_end - self.t < 2 * dt:
-            dt = 0.5 * (t_end - self.t)
+        # What is left may exceed a whole dt by the rounding of t (t_end = 10 dt_max
+        # ended on two half steps): within 1e-9 of dt it is one step.
+        left = t_end - self.t
+        if dt * (1 + 1e-9) < left < 2 * dt:
+            dt = 0.5 * left
+        elif dt < left <= dt * (1 + 1e-9):
+            dt = left
 
         fixed = self.cloud.kind != Kind.FLUID
         surface = np.zeros(self.cloud.n, dtype=bool)
@@ -597,7 +607,17 @@ class Simulation:
         dt = min(ts.dt_max, ts.courant * limit)
         if ts.viscous_number > 0 and fluid.any():
             rho, mu = (table[self.cloud.material[fluid]] for table in self.fluid.properties())
-            dt = min(dt, ts.viscous_number * float(np.min(rho * self.cloud.h[fluid] ** 2 / mu)))
+            bound = ts.viscous_number * rho * self.cloud.h[fluid] ** 2 / mu
+            k = int(np.argmin(bound))
+            if bound[k] < ts.dt_min:
+                # Otherwise the run crawls at that dt for ever (rho = 1e-30: 5e-32 s a step).
+                raise ValueError(
+                    f"the viscous bound of the time step, viscous_number * rho h^2 / mu = "
+                    f"{ts.viscous_number:g} * {rho[k]:g} * {self.cloud.h[fluid][k]:g}^2 / "
+                    f"{mu[k]:g} = {bound[k]:.3g} s, is below TimeSettings.dt_min = "
+                    f"{ts.dt_min:g} s: check the fluid's rho [kg/m^3] and mu [Pa s], or "
+                    f"turn the bound off with TimeSettings(viscous_number=0)")
+            dt = min(dt, float(bound[k]))
         return float(dt)
 
     def _fly(self, isolated: np.ndarray, dt: float) -> None:
@@ -916,6 +936,8 @@ _UNREADABLE = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error)
 
 def _checkpoint(path) -> dict:
     """Every array of a checkpoint file, read, or a ``ValueError`` that says it is not one."""
+    if not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"a checkpoint path is a str or a path, got {type(path).__name__} {path!r}")
     try:
         data = np.load(path)
     except FileNotFoundError:

@@ -50,6 +50,18 @@ def test_a_demo_refuses_a_bad_argument_by_its_name(path, shared_tmp, capsys):
     assert not (shared_tmp / "never").exists()
 
 
+@pytest.mark.parametrize("bad", [["--wall-refinement", "5"], ["--wall-refinement", "0.05"],
+                                 ["--seed", "-3"], ["--length", "0.5"]])
+def test_the_dam_break_demo_refuses_its_other_bad_options_by_name(bad, shared_tmp, capsys):
+    # They ended in tracebacks from RemeshSettings, geometry.box and the cloud's checks.
+    demo = _load(DEMOS[[p.stem for p in DEMOS].index("dam_break")])
+    with pytest.raises(SystemExit) as stop:
+        demo.main(bad + ["--out", str(shared_tmp / "never")])
+    assert stop.value.code == 2
+    assert f"argument {bad[0]}: must be" in capsys.readouterr().err
+    assert not (shared_tmp / "never").exists()
+
+
 def test_draw_options_give_one_lattice_run_one_jittered_run_or_n_draws():
     import argparse
 

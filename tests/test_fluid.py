@@ -667,6 +667,8 @@ def test_a_file_that_is_not_a_fitting_checkpoint_is_a_clear_error(comm, shared_t
         sim.restore(deep)
     with pytest.raises(FileNotFoundError):
         sim.restore(shared_tmp / "missing.npz")
+    with pytest.raises(TypeError, match="a checkpoint path is a str or a path, got int 123"):
+        sim.restore(123)      # numpy's own TypeError named neither the path nor the call
     assert sim.step_count == 0 and sim.t == 0.0     # nothing changed
 
 
@@ -1287,6 +1289,9 @@ def test_output_into_a_file_is_a_clear_error_on_every_rank(comm, shared_tmp):
     with pytest.raises((ValueError, RuntimeError), match="is a file, not a folder"):
         sim.output(in_the_way)
     assert in_the_way.read_text() == "not a folder"
+    # A folder that cannot be made: mkdir's own message named none.
+    with pytest.raises((OSError, RuntimeError), match="Simulation.output cannot make the folder ./proc/pfem."):
+        sim.output("/proc/pfem")
 
 
 def test_arguments_in_the_wrong_place_are_named(comm):
@@ -1556,6 +1561,27 @@ def test_a_run_to_t_end_does_not_end_on_a_sliver_of_a_step(comm):
     assert sim.t == pytest.approx(10.1 * dt, abs=1e-15)
     assert dts[:9] == pytest.approx([dt] * 9, rel=1e-12)
     assert dts[9:] == pytest.approx([0.55 * dt] * 2, rel=1e-9)
+
+
+def test_a_run_of_whole_steps_to_t_end_is_not_split_by_the_rounding_of_t(comm):
+    # 10 dt_max to t_end: after nine steps what is left is dt_max and a few 1e-18 s of
+    # rounding, which took it for "between one and two steps": two half steps.
+    dt = 5e-3
+    sim = _simulation(comm, _tank(0.04), dt=dt)
+    sim.run(10 * dt, progress_every=0)
+    assert sim.step_count == 10
+    assert [r["dt"] for r in sim.history] == pytest.approx([dt] * 10, rel=1e-9)
+    assert sim.t == pytest.approx(10 * dt, abs=1e-15)
+
+
+@pytest.mark.parametrize("fluid", [dict(rho=1e-30), dict(mu=1e30)])
+def test_a_density_or_viscosity_far_out_of_range_is_refused_not_crawled_through(comm, fluid):
+    # The viscous bound 0.03 rho h^2 / mu was 5e-32 s a step: the run went on at t = 0
+    # for ever (8,075 steps in two minutes), with no message.
+    cloud = _tank(0.04)
+    sim = Simulation(comm, cloud, FluidSettings(**fluid), RemeshSettings(), TimeSettings())
+    with pytest.raises(ValueError, match=r"viscous bound of the time step.*below TimeSettings.dt_min"):
+        sim.run(0.01, progress_every=0)
 
 
 def _viscous_dam_break(comm, viscous_number):

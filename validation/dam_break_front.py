@@ -31,7 +31,7 @@ import numpy as np
 from mpi4py import MPI
 
 from pfem_dolfinx import io
-from pfem_dolfinx.cli import add_draw_options, draw_seeds, positive
+from pfem_dolfinx.cli import add_draw_options, draw_seeds, positive, refinement
 
 DEMO = Path(__file__).resolve().parents[1] / "demos" / "dam_break.py"
 A = 0.146   # the demo's column width [m]
@@ -119,7 +119,7 @@ def main(argv=None):
                         help="leave the free surface where the alpha shape puts it")
     parser.add_argument("--remesh-projection", action="store_true",
                         help="correct v^n onto each new mesh before the step (FluidSettings.remesh_projection)")
-    parser.add_argument("--wall-refinement", type=float, default=1.0,
+    parser.add_argument("--wall-refinement", type=refinement, default=1.0,
                         help="fluid spacing near walls as a fraction of theirs (RemeshSettings.wall_refinement)")
     parser.add_argument("--checkpoints", type=Path, default=None,
                         help="folder of one checkpoint per resolution (a<r>.npz); a stopped "
