@@ -470,12 +470,10 @@ class Simulation:
         # mesh left of divergence, rho |dv| h / dt (the falling square's last step, dt
         # 5.7e-5 s: 147 kPa, 1.6 times its neighbours').
         # What is left may exceed a whole dt by the rounding of t (t_end = 10 dt_max
-        # ended on two half steps): within 1e-9 of dt it is one step.
+        # ended on two half steps): within run()'s 1e-12 s of the end it is one step.
         left = t_end - self.t
-        if dt * (1 + 1e-9) < left < 2 * dt:
+        if dt + 1e-12 < left < 2 * dt:
             dt = 0.5 * left
-        elif dt < left <= dt * (1 + 1e-9):
-            dt = left
 
         fixed = self.cloud.kind != Kind.FLUID
         surface = np.zeros(self.cloud.n, dtype=bool)
