@@ -37,12 +37,16 @@ def positive(text: str) -> float:
     return value
 
 
-def positive_int(text: str) -> int:
-    """A whole number above zero (steps, ranks, repeats)."""
+def _whole(text: str) -> int:
     try:
-        value = int(text)
+        return int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+
+
+def positive_int(text: str) -> int:
+    """A whole number above zero (steps, ranks, repeats)."""
+    value = _whole(text)
     if value <= 0:
         raise argparse.ArgumentTypeError(f"must be a positive whole number, got {text!r}")
     return value
@@ -50,20 +54,20 @@ def positive_int(text: str) -> int:
 
 def random_seed(text: str) -> int:
     """A whole number at least zero (a random seed, as ``geometry.box`` takes it)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+    value = _whole(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text!r}")
     return value
 
 
 def refinement(text: str) -> float:
-    """A number in [0.1, 1], as ``RemeshSettings.wall_refinement`` takes it (1 is off)."""
+    """A number in the range ``RemeshSettings.wall_refinement`` takes (1 is off)."""
+    from .mesher import WALL_REFINEMENT_RANGE
+
+    low, high = WALL_REFINEMENT_RANGE
     value = _number(text)
-    if not 0.1 <= value <= 1:
-        raise argparse.ArgumentTypeError(f"must be in [0.1, 1] (1 is off), got {text!r}")
+    if not low <= value <= high:
+        raise argparse.ArgumentTypeError(f"must be in [{low:g}, {high:g}] (1 is off), got {text!r}")
     return value
 
 

@@ -24,6 +24,9 @@ import scipy.spatial
 from . import checks
 from .particles import Kind, ParticleCloud
 
+# The fluid spacing near walls as a fraction of theirs that RemeshSettings takes (1 is off).
+WALL_REFINEMENT_RANGE = (0.1, 1.0)
+
 __all__ = ["RemeshSettings", "AlphaShape", "delaunay", "alpha_shape", "circumradius_and_measure",
            "FlatSimplexWarning"]
 
@@ -267,9 +270,10 @@ class RemeshSettings:
         if self.volume_recovery_offset is not None and not (0 < self.volume_recovery_offset <= 1.0):
             raise ValueError(f"RemeshSettings.volume_recovery_offset must be in (0, 1] or None, got "
                              f"{self.volume_recovery_offset!r}")
-        if not (0.1 <= self.wall_refinement <= 1.0):
-            raise ValueError(f"RemeshSettings.wall_refinement must be in [0.1, 1] (1 is off), got "
-                             f"{self.wall_refinement!r}")
+        low, high = WALL_REFINEMENT_RANGE
+        if not (low <= self.wall_refinement <= high):
+            raise ValueError(f"RemeshSettings.wall_refinement must be in [{low:g}, {high:g}] (1 is "
+                             f"off), got {self.wall_refinement!r}")
         if not (math.isfinite(self.wall_refinement_band) and self.wall_refinement_band > 0):
             raise ValueError(f"RemeshSettings.wall_refinement_band must be a positive number of "
                              f"spacings, got {self.wall_refinement_band!r}")

@@ -605,13 +605,14 @@ class Simulation:
         dt = min(ts.dt_max, ts.courant * limit)
         if ts.viscous_number > 0 and fluid.any():
             rho, mu = (table[self.cloud.material[fluid]] for table in self.fluid.properties())
-            bound = ts.viscous_number * rho * self.cloud.h[fluid] ** 2 / mu
+            h = self.cloud.h[fluid]
+            bound = ts.viscous_number * rho * h ** 2 / mu
             k = int(np.argmin(bound))
             if bound[k] < ts.dt_min:
                 # Otherwise the run crawls at that dt for ever (rho = 1e-30: 5e-32 s a step).
                 raise ValueError(
                     f"the viscous bound of the time step, viscous_number * rho h^2 / mu = "
-                    f"{ts.viscous_number:g} * {rho[k]:g} * {self.cloud.h[fluid][k]:g}^2 / "
+                    f"{ts.viscous_number:g} * {rho[k]:g} * {h[k]:g}^2 / "
                     f"{mu[k]:g} = {bound[k]:.3g} s, is below TimeSettings.dt_min = "
                     f"{ts.dt_min:g} s: check the fluid's rho [kg/m^3] and mu [Pa s], or "
                     f"turn the bound off with TimeSettings(viscous_number=0)")
