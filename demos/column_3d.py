@@ -20,15 +20,17 @@
 # its initial value, and the kinetic energy rises as the column falls, peaks when the
 # surge runs along the floor and is dissipated at the far wall. 3-D is expensive: a
 # particle spacing $h = 0.02$ m gives 200 fluid and about 1700 wall particles; each
-# step tetrahedralises all of them. So coarse a column moves its volume by up to 5 %
-# when cells are remade (each of its cells is about half a percent of it); at
+# step tetrahedralises all of them. So coarse a column moves its volume by up to 3 %
+# when cells are remade (its alpha shape gains or drops up to 2 % of the volume in
+# one step, and the volume recovery takes it back over the next ones); at
 # `--h 0.01` (1,800 fluid particles, 580 steps, about 4 minutes on 2 ranks) the
 # largest drift is 0.57 %.
 #
 # Run it: `mpirun -n 2 python3 demos/column_3d.py` (to $t = 0.4$ s, when the surge has
-# hit the far wall and fallen back: about 190 steps, one minute). It writes to
+# hit the far wall and fallen back: about 220 steps, under a minute). It writes to
 # `output/column_3d/`: `column_3d.pvd` for ParaView (part 0 the tetrahedral mesh,
-# part 1 the particles), `column_3d_diagnostics.csv` and `diagnostics.png`, the
+# part 1 the particles), PNG snapshots of the particles every 40 steps
+# (`column_3d_<step>.png`), `column_3d_diagnostics.csv` and `diagnostics.png`, the
 # volume drift, the energies and the surge front against time.
 
 # +
@@ -53,12 +55,13 @@ G = 9.81
 # 2-D dam break), so its width across the tank is $w - 2h$ in particles; the tank is
 # open at the top. Two things differ from 2-D, both about degenerate tetrahedra:
 #
-# * eight corners of a lattice cube lie on one sphere and Qhull splits such a cube
-#   with flat tetrahedra, which the alpha shape drops (no volume to integrate on). One
-#   enclosed by kept tetrahedra is a crack inside the water, not a boundary: the
-#   mesher does not take the faces around it as free surface, so the exact
-#   $5 \times 4 \times 10$ lattice has its free surface on the top and the open side
-#   only, as a jittered one (and it warns that the cloud is degenerate);
+# * eight corners of a lattice cube lie on one sphere, and Qhull's Delaunay fills
+#   such ties with flat tetrahedra. The mesher breaks the ties with a tiny lift that
+#   depends only on each point's position, so the exact
+#   $5 \times 4 \times 10$ lattice is split into thick tetrahedra, the same ones on
+#   every run, and has its free surface on the top and the open side only, as a
+#   jittered one. Once the lattice has moved it makes slivers (below), and the
+#   mesher warns that the cloud is degenerate;
 # * tetrahedra smaller than $10^{-3} h^3$ are dropped as flat (`min_measure`, whose
 #   default is $10^{-3}$ in 3-D and $10^{-6}$ for triangles). Slivers, tetrahedra with
 #   four nearly coplanar nodes, are the rule in 3-D Delaunay meshes; they carry no
@@ -155,7 +158,8 @@ def main(argv=None):
                      extractors=[front(a)])
     if args.checkpoint and args.checkpoint.exists():
         sim.restore(args.checkpoint)
-    sim.output(args.out, every=2 if args.ci else 10, name="column_3d")
+    sim.output(args.out, every=2 if args.ci else 10, png_every=3 if args.ci else 40,
+               name="column_3d")
     if comm.rank == 0:
         fluid = int((sim.cloud.kind == Kind.FLUID).sum())
         print(f"3-D column: h = {args.h:.4g} m, {fluid} fluid + {sim.cloud.n - fluid} wall "

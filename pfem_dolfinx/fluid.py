@@ -47,6 +47,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from types import MappingProxyType
 
 import dolfinx
 import dolfinx.fem.petsc
@@ -61,7 +62,7 @@ from .fem_mesh import FemMesh
 from .particles import Kind
 from .volume import signed_measure
 
-__all__ = ["Fluid", "FluidSettings", "FractionalStep", "StepResult", "INVERTED"]
+__all__ = ["Fluid", "FluidSettings", "FractionalStep", "StepResult", "INVERTED", "PRESSURE_KSP_OPTIONS"]
 
 INVERTED = "a cell turned inside out"   # StepResult.failure when the nodes moved too far
 
@@ -98,6 +99,14 @@ class Fluid:
         return (Fluid, (self.rho, self.mu))
 
 
+# The pressure solve's options unless FluidSettings.petsc_options give others: CG
+# with block-Jacobi/ICC(0), rebuilt every step (at 3k particles 15 ms a step against
+# 35-50 ms for hypre or GAMG, see the README).
+PRESSURE_KSP_OPTIONS = MappingProxyType({
+    "ksp_type": "cg", "pc_type": "bjacobi", "sub_pc_type": "icc",
+    "ksp_atol": 1e-14, "ksp_max_it": 1000})
+
+
 @dataclass(frozen=True)
 class FluidSettings:
     """Material and solver parameters of the fluid (checked when made: a number may
@@ -108,7 +117,8 @@ class FluidSettings:
         mu: dynamic viscosity [Pa s] of material 0 when ``fluids`` is empty.
         fluids: one :class:`Fluid` per material, ``fluids[k]`` for the particles of
             ``material == k``; empty (the default) for the single fluid ``Fluid(rho,
-            mu)``. When given, ``rho`` and ``mu`` are not used.
+            mu)``. When given, ``rho`` and ``mu`` are not used, and one given other
+            than its default is refused.
         gravity: body acceleration [m/s^2], one entry per dimension.
         tau: ``"bounded"`` (default) or ``"paper"`` (Eq. 15), see the module doc.
         tau_inertia: c in the bounded ``1/tau = 8 mu / (3 h^2) + c rho / dt``. None:
@@ -165,8 +175,10 @@ class FluidSettings:
         tolerance: relative change of v that ends the iterations.
         pressure_tolerance: relative change of p that ends them. None: 1e-3 in 2-D,
             ``tolerance`` in 3-D (:meth:`pressure_stop`).
-        petsc_options: options of the pressure solve, under ``petsc_prefix``. Without
-            a ``ksp_rtol`` (here or on the command line) the relative tolerance is
+        petsc_options: options of the pressure solve, under ``petsc_prefix``, on top
+            of :data:`PRESSURE_KSP_OPTIONS` (CG with block-Jacobi/ICC(0)): a key given
+            here wins, the others stay (:meth:`pressure_options`). Without a
+            ``ksp_rtol`` (here or on the command line) the relative tolerance is
             :meth:`pressure_ksp_rtol`.
         petsc_prefix: PETSc options prefix of the pressure KSP.
     """
@@ -189,9 +201,7 @@ class FluidSettings:
     max_iterations: int = 20
     tolerance: float = 1e-4
     pressure_tolerance: float | None = None
-    petsc_options: dict = field(default_factory=lambda: {
-        "ksp_type": "cg", "pc_type": "bjacobi", "sub_pc_type": "icc",
-        "ksp_atol": 1e-14, "ksp_max_it": 1000})
+    petsc_options: dict = field(default_factory=dict)
     petsc_prefix: str = "pfem_pressure_"
 
     def __post_init__(self):
@@ -240,6 +250,15 @@ class FluidSettings:
         for k, fluid in enumerate(self.fluids):
             if not isinstance(fluid, Fluid):
                 raise ValueError(f"FluidSettings.fluids[{k}] must be a Fluid(rho, mu), got {fluid!r}")
+        # With fluids, rho and mu are not used: a rho given beside them was dropped
+        # without a word (FluidSettings(rho=500.0, fluids=(Fluid(1000.0, 1e-3),))).
+        for name in ("rho", "mu"):
+            default = type(self).__dataclass_fields__[name].default
+            if self.fluids and getattr(self, name) != default:
+                raise ValueError(
+                    f"FluidSettings: {name}={getattr(self, name)!r} is the single fluid's and "
+                    f"is not used when fluids are given; set it in each Fluid(rho, mu) of "
+                    f"fluids instead")
 
     def _check_gravity(self) -> None:
         """``gravity`` as a tuple of 2 or 3 finite floats (an array would not compare)."""
@@ -313,6 +332,12 @@ class FluidSettings:
         front to three digits, with 25 % more KSP time).
         """
         return self.pressure_stop() / 100.0
+
+    def pressure_options(self) -> dict:
+        """The pressure KSP's options: :data:`PRESSURE_KSP_OPTIONS` with
+        ``petsc_options`` over them. Given alone, ``{"ksp_monitor": None}`` ran
+        GMRES with ILU, PETSc's own defaults, where CG with ICC was meant."""
+        return {**PRESSURE_KSP_OPTIONS, **self.petsc_options}
 
     @property
     def gdim(self) -> int:
@@ -500,12 +525,12 @@ class FractionalStep:
             self._pressure_ksp().destroy()
         except PETSc.Error as err:
             raise ValueError(
-                f"FluidSettings.petsc_options {self.settings.petsc_options} (prefix "
+                f"FluidSettings.petsc_options {self.settings.pressure_options()} (prefix "
                 f"{self.settings.petsc_prefix!r}) were refused by PETSc: {err}") from None
 
     def _options(self) -> "_ScopedOptions":
         """The settings' PETSc options, in PETSc's database while a step's KSP reads them."""
-        return _ScopedOptions(self.settings.petsc_prefix, self.settings.petsc_options)
+        return _ScopedOptions(self.settings.petsc_prefix, self.settings.pressure_options())
 
     def _pressure_ksp(self):
         ksp = PETSc.KSP().create(self.comm)

@@ -26,10 +26,15 @@ from __future__ import annotations
 import os
 import signal
 import threading
+from pathlib import Path
 
 from mpi4py import MPI
 
-__all__ = ["StopAtStepEnd", "raise_for"]
+__all__ = ["StopAtStepEnd", "launcher_pid", "raise_for"]
+
+# The names mpirun's process has: Open MPI 5 and later run it as prterun (mpirun is a
+# link), so ``pgrep mpirun`` finds nothing there.
+_LAUNCHERS = ("mpirun", "mpiexec", "orterun", "prterun")
 
 
 class StopAtStepEnd:
@@ -89,6 +94,18 @@ class StopAtStepEnd:
     def requested(self) -> int:
         """The signal any rank got (0 for none): collective, call it on every rank."""
         return int(self.comm.allreduce(self._received, op=MPI.MAX))
+
+
+def launcher_pid() -> int | None:
+    """The pid to send SIGUSR1 to: this process's parent when it is an Open MPI
+    launcher (mpirun, mpiexec, orterun, prterun), else None (not started by mpirun on
+    this node, or no ``/proc``)."""
+    parent = os.getppid()
+    try:
+        name = Path(f"/proc/{parent}/comm").read_text().strip()
+    except OSError:
+        return None
+    return parent if name in _LAUNCHERS else None
 
 
 def raise_for(signum: int) -> None:

@@ -263,7 +263,8 @@ def plot_alpha_shape(path, cloud: ParticleCloud, shape, title: str = "") -> None
 
 
 def plot_flow(path, cloud: ParticleCloud, cells, title: str = "") -> None:
-    """A PNG of a 2-D flow: the fluid mesh and particles coloured by pressure, walls black."""
+    """A PNG of a flow: in 2-D the fluid mesh and particles coloured by pressure, walls
+    black; in 3-D an oblique view of the particles (:func:`_plot_flow_3d`)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -272,6 +273,9 @@ def plot_flow(path, cloud: ParticleCloud, cells, title: str = "") -> None:
     from .particles import Kind
 
     x = cloud.x
+    if cloud.gdim == 3:
+        _plot_flow_3d(plt, path, cloud, title)
+        return
     fig, ax = plt.subplots(figsize=_fitted_size(x, extra_width=1.8), dpi=110)
     if cells is not None and len(cells):
         ax.triplot(x[:, 0], x[:, 1], cells, lw=0.2, color="0.7")
@@ -280,6 +284,38 @@ def plot_flow(path, cloud: ParticleCloud, cells, title: str = "") -> None:
     fig.colorbar(points, ax=ax, label="p [Pa]", shrink=0.8)
     ax.plot(x[~fluid, 0], x[~fluid, 1], "s", ms=1.2, color="k")
     ax.set_aspect("equal")
+    ax.set_title(title)
+    _save(fig, path, tight=True)
+
+
+def _plot_flow_3d(plt, path, cloud: ParticleCloud, title: str) -> None:
+    """An oblique view of a 3-D flow: fluid particles coloured by pressure, the walls'
+    and bodies' particles faint grey, at equal scale along the three axes.
+
+    Particles, not the mesh: the cells of a 3-D mesh hide one another, and the fluid's
+    shape is read from its particles as in ParaView's point view.
+    """
+    from matplotlib.ticker import MaxNLocator
+
+    from .particles import Kind
+
+    x = cloud.x
+    fig = plt.figure(figsize=(9.0, 5.5), dpi=110)
+    ax = fig.add_subplot(projection="3d")
+    fluid = cloud.kind == Kind.FLUID
+    ax.scatter(*x[~fluid].T, s=1, color="0.6", alpha=0.15, depthshade=False)
+    points = ax.scatter(*x[fluid].T, c=cloud.p[fluid], s=6, cmap="viridis", depthshade=False)
+    fig.colorbar(points, ax=ax, label="p [Pa]", shrink=0.7, pad=0.08)
+    extent = np.ptp(x, axis=0) if len(x) else np.ones(3)
+    extent = np.maximum(extent, 1e-3 * max(float(extent.max()), 1e-300))
+    ax.set_box_aspect(extent)
+    # Ticks in proportion to each axis's length: a narrow tank's labels ran together.
+    for axis, length in zip((ax.xaxis, ax.yaxis, ax.zaxis), extent / extent.max()):
+        axis.set_major_locator(MaxNLocator(max(2, int(round(6 * length)))))
+    ax.view_init(elev=20, azim=-60)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_zlabel("z [m]")
     ax.set_title(title)
     _save(fig, path, tight=True)
 

@@ -59,7 +59,7 @@ import scipy.spatial
 from mpi4py import MPI
 
 from . import checks, cloud_health, io, waterline
-from .interrupt import StopAtStepEnd, raise_for
+from .interrupt import StopAtStepEnd, launcher_pid, raise_for
 from .fem_mesh import create_fem_mesh
 from .fluid import INVERTED, FluidSettings, FractionalStep, StepResult
 from .mesher import RemeshSettings, alpha_shape
@@ -267,9 +267,9 @@ class Simulation:
                          if (material == k).any()))
 
     def output(self, folder, every: int = 10, png_every: int = 0, name: str = "pfem") -> None:
-        """Write ParaView files every ``every`` steps (and PNGs in 2-D every
-        ``png_every``; 0 for either: never), and the diagnostics CSV every step, to
-        ``folder``.
+        """Write ParaView files every ``every`` steps and PNG snapshots every
+        ``png_every`` (0 for either: never; in 3-D an oblique view of the particles),
+        and the diagnostics CSV every step, to ``folder``.
 
         A simulation restored from a checkpoint (:meth:`restore`, before or after this
         call) goes on with the folder's output: the CSV rows and ParaView steps up to the
@@ -369,7 +369,11 @@ class Simulation:
             _run_on(self.comm, 0, lambda: _check_checkpoint_file(checkpoint_path))
         if progress_every and checkpoint_path is not None and self.comm.size > 1 and self.comm.rank == 0:
             # mpirun gives its ranks 0.5-2 s after Ctrl-C (see interrupt.py); say what waits.
-            log(f"to stop with {checkpoint_path} written: kill -USR1 <pid of mpirun> (at the "
+            # The pid itself: Open MPI 5 runs mpirun as prterun, and pgrep mpirun finds
+            # nothing there.
+            launcher = launcher_pid()
+            target = "<pid of mpirun>" if launcher is None else str(launcher)
+            log(f"to stop with {checkpoint_path} written: kill -USR1 {target} (at the "
                 f"end of the step), or Ctrl-C (the step before it when the step outlasts "
                 f"mpirun's grace; Open MPI 6 gives none)", flush=True)
         steps, stopped, written = 0, 0, False
@@ -759,7 +763,7 @@ class Simulation:
                 self.t, self.cloud, None if shape is None else shape.cells,
                 end_of_run=info.step % self._vtk_every != 0))
             _publish(self.comm, 0, written, share_value=False)
-        if self._png_every and (info.step % self._png_every == 0 or end) and self.cloud.gdim == 2:
+        if self._png_every and (info.step % self._png_every == 0 or end):
             path = io.snapshot_path(self._out, self._series.name, info.step)
             last_end, self._end_png = self._end_png, (
                 None if info.step % self._png_every == 0 else path)
@@ -933,10 +937,25 @@ class _LastWholeStep:
 _UNREADABLE = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error)
 
 
+def _check_archive_magic(path) -> None:
+    """Refuse a file that is neither a zip archive (an .npz) nor a .npy array by its
+    first bytes: numpy takes anything else for a pickle, and its error advised loading
+    the file unsafely with ``allow_pickle=True``."""
+    try:
+        with open(path, "rb") as f:
+            start = f.read(6)
+    except (FileNotFoundError, IsADirectoryError):
+        return      # np.load says so, as before
+    if not (start.startswith(b"PK") or start == b"\x93NUMPY"):
+        raise ValueError(f"{path} is not a pfem-dolfinx checkpoint: it is not an .npz archive "
+                         f"(it starts with {start!r})")
+
+
 def _checkpoint(path) -> dict:
     """Every array of a checkpoint file, read, or a ``ValueError`` that says it is not one."""
     if not isinstance(path, (str, os.PathLike)):
         raise TypeError(f"a checkpoint path is a str or a path, got {type(path).__name__} {path!r}")
+    _check_archive_magic(path)
     try:
         data = np.load(path)
     except FileNotFoundError:

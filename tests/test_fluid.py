@@ -657,7 +657,9 @@ def test_a_file_that_is_not_a_fitting_checkpoint_is_a_clear_error(comm, shared_t
         junk.write_text("not numpy")
         np.savez(other, a=np.zeros(3))
     comm.barrier()
-    for path, message in ((junk, "is not a pfem-dolfinx checkpoint .numpy could not read"),
+    # Text: numpy took it for a pickle, and its message advised allow_pickle=True.
+    for path, message in ((junk, r"is not a pfem-dolfinx checkpoint: it is not an .npz "
+                                 r"archive \(it starts with b'not nu'\)"),
                           (other, r"is not a pfem-dolfinx checkpoint: it has no \['x', 't'")):
         with pytest.raises(ValueError, match=message):
             sim.restore(path)
@@ -943,9 +945,25 @@ def test_the_pressure_ksp_tolerance_follows_the_pressure_tolerance_and_a_given_o
     ksp = FractionalStep(comm, FluidSettings())._pressure_ksp()
     assert ksp.getTolerances()[0] == pytest.approx(1e-5)
     ksp.destroy()
-    given = FluidSettings(petsc_options={**FluidSettings().petsc_options, "ksp_rtol": 1e-9})
+    given = FluidSettings(petsc_options={"ksp_rtol": 1e-9})
     ksp = FractionalStep(comm, given)._pressure_ksp()
     assert ksp.getTolerances()[0] == pytest.approx(1e-9)
+    ksp.destroy()
+
+
+def test_given_petsc_options_go_on_top_of_the_default_ones(comm):
+    # Given alone, one option replaced them all: {"ksp_view": None} ran GMRES with ILU,
+    # PETSc's own defaults, instead of CG with block-Jacobi/ICC.
+    from pfem_dolfinx.fluid import PRESSURE_KSP_OPTIONS, FractionalStep
+
+    settings = FluidSettings(petsc_options={"ksp_max_it": 50})
+    assert settings.pressure_options() == {**PRESSURE_KSP_OPTIONS, "ksp_max_it": 50}
+    ksp = FractionalStep(comm, settings)._pressure_ksp()
+    assert (ksp.getType(), ksp.getPC().getType()) == ("cg", "bjacobi")
+    assert ksp.getTolerances()[1:] == pytest.approx((1e-14, ksp.getTolerances()[2], 50))
+    ksp.destroy()
+    ksp = FractionalStep(comm, FluidSettings(petsc_options={"ksp_type": "minres"}))._pressure_ksp()
+    assert (ksp.getType(), ksp.getPC().getType()) == ("minres", "bjacobi")
     ksp.destroy()
 
 

@@ -78,3 +78,26 @@ def test_flow_snapshots_take_the_shape_of_the_domain(tmp_path):
         plot_flow(tmp_path / f"{name}.png", cloud, alpha_shape(cloud).cells, name)
     tall, wide = _png_size(tmp_path / "tall.png"), _png_size(tmp_path / "wide.png")
     assert tall[1] > 1.3 * tall[0] and wide[0] > 2.0 * wide[1]
+
+
+def test_a_3d_run_writes_png_snapshots_too(comm, shared_tmp):
+    # png_every did nothing in 3-D, without a word, while the README promised PNGs.
+    from pfem_dolfinx import ParticleCloud, RemeshSettings
+    from pfem_dolfinx.fluid import FluidSettings
+    from pfem_dolfinx.simulation import Simulation, TimeSettings
+
+    h = 0.05
+    cloud = ParticleCloud.concatenate([
+        geometry.box([h, h, h], [0.15, 0.15, 0.2], h, jitter=0.1, seed=0),
+        geometry.tank([0.3 + h, 0.2 + h, 0.3], h, layers=2)])
+    sim = Simulation(comm, cloud, FluidSettings(gravity=(0.0, 0.0, -9.81)),
+                     RemeshSettings(), TimeSettings(dt_max=2e-3))
+    out = shared_tmp / "png_3d"
+    sim.output(out, every=0, png_every=2, name="run")
+    sim.run(1.0, max_steps=3, progress_every=0)
+    comm.barrier()
+    # Every second step, and the run's last.
+    assert sorted(p.name for p in out.glob("run_*.png")) == [
+        "run_000002.png", "run_000003.png"]
+    width, height = _png_size(out / "run_000003.png")
+    assert width > 300 and height > 200

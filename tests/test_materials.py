@@ -390,3 +390,11 @@ def test_layered_fluid_stays_at_rest_in_3d(comm):
     speed = np.linalg.norm(sim.cloud.v[sim.cloud.kind == Kind.FLUID], axis=1).max()
     assert speed < 1e-6 * np.sqrt(G * 0.24)
     assert max(abs(r["total_volume"] / sim.volume0 - 1) for r in sim.history) < 1e-9
+
+
+@pytest.mark.parametrize("name, value", [("rho", 500.0), ("mu", 0.1)])
+def test_a_single_fluids_rho_or_mu_beside_fluids_is_refused_not_dropped(name, value):
+    # It was not used, without a word: the run was of the fluids' water.
+    with pytest.raises(ValueError, match=rf"{name}={value!r} is the single fluid's and is not used"):
+        FluidSettings(fluids=(WATER,), **{name: value})
+    FluidSettings(fluids=(WATER,), rho=1000.0)      # the default, given: nothing lost

@@ -10,7 +10,7 @@ import signal
 import numpy as np
 import pytest
 
-from pfem_dolfinx import ParticleCloud, RemeshSettings, geometry
+from pfem_dolfinx import ParticleCloud, RemeshSettings, geometry, interrupt
 from pfem_dolfinx.fluid import FluidSettings
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
@@ -149,6 +149,22 @@ def test_an_ignored_signal_stays_ignored(comm, handlers):
     sim.run(np.inf, max_steps=4, progress_every=0)
     assert sim.step_count == 4
     assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+
+
+def test_the_pid_to_stop_is_that_of_mpirun_or_none(comm):
+    """``launcher_pid``, the pid the run's first line names for ``kill -USR1``: the
+    parent process when mpirun (or prterun, its name under Open MPI 5) started this
+    one, and None under plain pytest."""
+    pid = interrupt.launcher_pid()
+    parent = os.getppid()
+    with open(f"/proc/{parent}/comm") as f:
+        name = f.read().strip()
+    if name in ("mpirun", "mpiexec", "orterun", "prterun"):
+        assert pid == parent
+    else:
+        assert pid is None
+    if comm.size > 1:       # the 2-rank pytest is started by mpirun
+        assert pid == parent
 
 
 def _rows(path):

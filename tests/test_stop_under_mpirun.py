@@ -64,13 +64,18 @@ def test_a_signal_to_mpirun_leaves_the_checkpoint_of_a_whole_step(comm, tmp_path
     run = subprocess.Popen([*cli.mpirun_prefix(2), sys.executable, str(script), str(path)],
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                            env=dict(os.environ))
-    lines = []
+    lines, named = [], None
     try:
         for line in run.stdout:          # wait for a step to end, then ask for the stop
             lines.append(line)
+            found = re.match(r"to stop with .* written: kill -USR1 (\d+) ", line)
+            if found:
+                named = int(found.group(1))
             if line.startswith("step     1 "):
                 time.sleep(0.3)          # inside step 2, which takes 2.5 s more
-                run.send_signal(signum)
+                # SIGUSR1 to the pid the run named, as a user would copy it (Open MPI
+                # 5 names mpirun prterun: pgrep mpirun found nothing there).
+                os.kill(named if signum == signal.SIGUSR1 and named else run.pid, signum)
                 break
         lines += run.stdout.readlines()
         run.wait(timeout=120)
@@ -78,6 +83,7 @@ def test_a_signal_to_mpirun_leaves_the_checkpoint_of_a_whole_step(comm, tmp_path
         if run.poll() is None:
             run.kill()
     text = "".join(lines)
+    assert named == run.pid, text        # the first line names mpirun's pid
     assert run.returncode != 0, text     # SystemExit(128 + SIGUSR1), or killed
     if signum == signal.SIGUSR1:
         stopped = [line for line in lines if line.startswith("stopped by SIGUSR1 after step ")]
