@@ -270,7 +270,7 @@ def main() -> None:
     parser.add_argument("--case", choices=list(CASES), help="the case of a worker")
     parser.add_argument("--cases", nargs="+", choices=list(CASES), help="cases to run (default: all)")
     parser.add_argument("--quick", action="store_true", help="the smallest case, a few steps")
-    parser.add_argument("--warmup", type=int, default=None, help="steps left out (default 5, quick 2)")
+    parser.add_argument("--warmup", type=cli.count, default=None, help="steps left out (default 5, quick 2)")
     parser.add_argument("--steps", type=cli.positive_int, default=None,
                         help="measured steps (default 100, 20 in 3-D; quick 3)")
     parser.add_argument("--t-end", type=cli.positive, default=None,
@@ -280,7 +280,7 @@ def main() -> None:
                         help="runs of every case and rank count, interleaved; the table gives "
                              "the median run and the spread (this machine's speed varies)")
     parser.add_argument("--timeout", type=cli.positive, default=1800, help="seconds per case and rank count")
-    parser.add_argument("--out", type=Path, default=None,
+    parser.add_argument("--out", type=cli.file_path, default=None,
                         help="JSON file (default results/fluid.json, results/fluid_to_t.json with --t-end)")
     args = parser.parse_args()
     warmup = args.warmup if args.warmup is not None else (2 if args.quick else 5)

@@ -118,7 +118,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="small sizes only")
     parser.add_argument("--repeat", type=cli.positive_int, default=5)
     parser.add_argument("--ranks", type=cli.positive_int, nargs="+", default=[1, 2])
-    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "remesh.json")
+    parser.add_argument("--out", type=cli.file_path, default=Path(__file__).parent / "results" / "remesh.json")
     args = parser.parse_args()
     sizes = QUICK if args.quick else SIZES
     try:

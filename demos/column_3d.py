@@ -42,7 +42,7 @@ import numpy as np
 from mpi4py import MPI
 
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry
-from pfem_dolfinx.cli import positive
+from pfem_dolfinx.cli import file_path, folder, positive
 from pfem_dolfinx.fluid import FluidSettings
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
@@ -132,14 +132,19 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description="PFEM 3-D water column collapse")
     parser.add_argument("--h", type=positive, default=0.02, help="particle spacing [m]")
     parser.add_argument("--t-end", type=positive, default=0.4, help="end time [s]")
-    parser.add_argument("--out", type=Path, default=Path("output/column_3d"))
-    parser.add_argument("--checkpoint", type=Path, default=None,
+    parser.add_argument("--out", type=folder, default=Path("output/column_3d"))
+    parser.add_argument("--checkpoint", type=file_path, default=None,
                         help="write a checkpoint here every 20 steps, at the end and on "
                              "Ctrl-C; go on from it if it exists")
     parser.add_argument("--ci", action="store_true", help="a few steps, for CI")
     parser.add_argument("--remesh-projection", action="store_true",
                         help="correct v^n onto each new mesh before the step (FluidSettings.remesh_projection)")
     args = parser.parse_args(argv)
+    if args.h >= 0.05:
+        # The column starts h from the walls of a tank 0.1 m wide: from 0.05 m on there
+        # is no column, and geometry.box said so with corners no option named.
+        parser.error(f"argument --h: must be below 0.05 m (the column is 0.1 m wide and "
+                     f"starts h from the walls), got {args.h:g}")
     steps = None
     if args.ci:
         # A few steps of the default cloud. A coarser one (h = 0.1/3, the coarsest with
@@ -172,6 +177,10 @@ def main(argv=None):
     except RuntimeError as err:   # a step that did not converge: keep what was computed
         failure = str(err)
     wall = time.perf_counter() - start
+    if sim.step_count == first_step and not failure:   # restarted at or past t_end
+        if comm.rank == 0:
+            print(f"nothing to run: t = {sim.t:.4f} s is already at --t-end {args.t_end:g}", flush=True)
+        return sim
     if comm.rank == 0 and sim.history:
         plot_diagnostics(args.out / "diagnostics.png", sim)
         drift = max(abs(r["volume_drift"]) for r in sim.history)

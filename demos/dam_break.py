@@ -41,6 +41,7 @@
 import argparse
 import math
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -50,7 +51,7 @@ import scipy.spatial
 from mpi4py import MPI
 
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry, io
-from pfem_dolfinx.cli import fraction, positive, random_seed, refinement
+from pfem_dolfinx.cli import file_path, folder, fraction, positive, random_seed, refinement
 from pfem_dolfinx.fluid import FluidSettings
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
@@ -116,9 +117,23 @@ def front_and_column(a: float, h: float, alpha: float = 1.4):
     return extract
 
 
+def load_reference(path) -> np.ndarray:
+    """The experiment's table, ``(points, 2)``: T and Z, after its six header lines."""
+    try:
+        with warnings.catch_warnings():     # an empty file: the error below says so
+            warnings.simplefilter("ignore", UserWarning)
+            data = np.loadtxt(path, delimiter=",", comments="#", skiprows=6, ndmin=2)
+    except (OSError, ValueError) as err:
+        raise ValueError(f"{path} is not a table of T, Z rows after six header lines ({err})") from None
+    if data.shape[0] == 0 or data.shape[1] != 2:
+        raise ValueError(f"{path} is not a table of T, Z rows after six header lines "
+                         f"(read {data.shape[0]} rows of {data.shape[1]} columns)")
+    return data
+
+
 def front_error(history, a: float, reference=REFERENCE, key: str = "front"):
     """RMS relative error of Z (column ``key``) at the data points within the history (T <= 3.3)."""
-    data = np.loadtxt(reference, delimiter=",", comments="#", skiprows=6)
+    data = load_reference(reference)
     T = np.array([r["t"] for r in history]) * np.sqrt(2 * G / a)
     Z = np.array([r[key] for r in history]) / a
     # A history that starts late (restored from a checkpoint of before the history was
@@ -130,18 +145,18 @@ def front_error(history, a: float, reference=REFERENCE, key: str = "front"):
     return float(np.sqrt(np.mean(((z - data[reached, 1]) / data[reached, 1]) ** 2))), data, T, Z
 
 
-def plot_front(path, history, a: float) -> float:
+def plot_front(path, history, a: float, reference=REFERENCE) -> float:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 4.5), dpi=110)
-    if REFERENCE.exists():
-        error, data, T, Z = front_error(history, a)
+    if reference.exists():
+        error, data, T, Z = front_error(history, a, reference)
         ax.plot(data[:, 0], data[:, 1], "o", label="Martin & Moyce (1952), $n^2 = 2$")
     else:  # a clone without ../shared: plot the run alone, say so
-        print(f"reference data {REFERENCE} not found: front plotted without it")
+        print(f"reference data {reference} not found: front plotted without it")
         error = float("nan")
         T = np.array([r["t"] for r in history]) * np.sqrt(2 * G / a)
         Z = np.array([r["front"] for r in history]) / a
@@ -174,8 +189,8 @@ def main(argv=None):
     parser.add_argument("--t-end", type=positive, default=0.4, help="end time [s]")
     parser.add_argument("--dt-max", type=positive, default=5e-3)
     parser.add_argument("--length", type=positive, default=5.0, help="tank length / a")
-    parser.add_argument("--out", type=Path, default=Path("output/dam_break"))
-    parser.add_argument("--checkpoint", type=Path, default=None,
+    parser.add_argument("--out", type=folder, default=Path("output/dam_break"))
+    parser.add_argument("--checkpoint", type=file_path, default=None,
                         help="write a checkpoint here every 100 steps and at the end; restart from it if it exists")
     parser.add_argument("--ci", action="store_true", help="coarse and short, for CI")
     parser.add_argument("--no-volume-recovery", action="store_true",
@@ -189,7 +204,16 @@ def main(argv=None):
                         help="move the column's particles off the lattice at random by up to "
                              "this fraction of h (0: the exact lattice)")
     parser.add_argument("--seed", type=random_seed, default=1, help="random seed of --jitter")
+    parser.add_argument("--reference", type=Path, default=REFERENCE,
+                        help="the experiment's table, T and Z after six header lines "
+                             "(default: ../shared/validation's Martin & Moyce table)")
     args = parser.parse_args(argv)
+    if args.reference != REFERENCE or REFERENCE.exists():
+        # Read before the run (without ../shared the default is plotted without).
+        try:
+            load_reference(args.reference)
+        except ValueError as err:
+            parser.error(f"argument --reference: {err}")
     if args.length <= 1:
         # The column is a wide: in a shorter tank it starts inside the right wall.
         parser.error(f"argument --length: must be above 1 (the column is a wide), got {args.length:g}")
@@ -223,8 +247,9 @@ def main(argv=None):
         return sim
     if comm.rank == 0:
         history = sim.history   # the whole run's, also after a restart
-        error = plot_front(args.out / "front.png", history, a)
-        error_any = front_error(history, a, key="front_any")[0] if REFERENCE.exists() else math.nan
+        error = plot_front(args.out / "front.png", history, a, args.reference)
+        error_any = (front_error(history, a, args.reference, key="front_any")[0]
+                     if args.reference.exists() else math.nan)
         drift = max(abs(r["volume_drift"]) for r in history)
         done = sim.step_count - first_step
         since = f" ({done} since the checkpoint)" if first_step else ""

@@ -59,7 +59,7 @@ import numpy as np
 from mpi4py import MPI
 
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry, io
-from pfem_dolfinx.cli import fraction, positive, random_seed
+from pfem_dolfinx.cli import folder, fraction, positive, random_seed
 from pfem_dolfinx.fluid import FluidSettings
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
@@ -150,7 +150,12 @@ def simulate(comm, h: float, t_end: float, out: Path, max_steps=None, vtk_every=
                 checkpoint_every=100 * scale if checkpoint else 0, checkpoint_path=checkpoint)
     except RuntimeError as err:   # raised on every rank alike: the step is collective
         failure = str(err)
-    if comm.rank == 0:
+    if comm.rank == 0 and sim.step_count == first_step and not failure:
+        # Restarted from a checkpoint at or past t_end: no step, and no cost to report.
+        log(f"h = {h} m: nothing to run: t = {sim.t:.4f} s is already at t_end {t_end:g} "
+            f"({sim.step_count} steps, largest volume drift {100 * largest_drift(sim):.2f} %)",
+            flush=True)
+    elif comm.rank == 0:
         wall = time.perf_counter() - start
         log(f"h = {h} m: {sim.step_count} steps to t = {sim.t:.3f} s in {wall:.1f} s "
             f"({1e3 * wall / max(sim.step_count - first_step, 1):.1f} ms/step); largest volume drift "
@@ -224,8 +229,8 @@ def main(argv=None):
     parser.add_argument("--sizes", type=positive, nargs="+", default=list(SIZES),
                         help="element sizes h [m]")
     parser.add_argument("--t-end", type=positive, default=1.5, help="end time [s]")
-    parser.add_argument("--out", type=Path, default=Path("output/falling_square"))
-    parser.add_argument("--checkpoints", type=Path, default=None,
+    parser.add_argument("--out", type=folder, default=Path("output/falling_square"))
+    parser.add_argument("--checkpoints", type=folder, default=None,
                         help="folder of one checkpoint per size, written every 100 steps "
                              "(scaled with 1/h), at the end and on Ctrl-C; a run goes on "
                              "from its checkpoint if it exists")

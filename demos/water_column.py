@@ -28,7 +28,8 @@
 #
 # Run it with `mpirun -n 2 python3 demos/water_column.py`; it writes
 # `output/water_column/` with `water_column.pvd` (open it in ParaView: part 0 is the
-# mesh, part 1 the particles) and PNG pictures of the first and last mesh.
+# mesh, part 1 the particles) and PNG pictures of the first, middle and last mesh
+# (`alpha_shape_<step>.png`).
 
 # +
 import argparse
@@ -42,7 +43,7 @@ from mpi4py import MPI
 
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, alpha_shape, compat
 from pfem_dolfinx import create_fem_mesh, geometry
-from pfem_dolfinx.cli import positive, positive_int
+from pfem_dolfinx.cli import alpha, folder, positive, positive_int
 from pfem_dolfinx.io import ParaViewSeries, plot_alpha_shape
 
 # -
@@ -95,13 +96,15 @@ def fly(cloud, isolated, dt, g=9.81):
 
 # +
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__)
+    # The file starts with the demo's text as comments, so it has no __doc__.
+    parser = argparse.ArgumentParser(
+        description="The PFEM remeshing cycle alone: a water column and flying droplets")
     parser.add_argument("--a", type=positive, default=0.146, help="column width [m]")
     parser.add_argument("--h", type=positive, default=0.146 / 38, help="particle spacing [m]")
-    parser.add_argument("--alpha", type=positive, default=1.4)
+    parser.add_argument("--alpha", type=alpha, default=1.4)
     parser.add_argument("--steps", type=positive_int, default=60)
     parser.add_argument("--dt", type=positive, default=5e-3)
-    parser.add_argument("--out", type=Path, default=Path("output/water_column"))
+    parser.add_argument("--out", type=folder, default=Path("output/water_column"))
     parser.add_argument("--ci", action="store_true", help="coarse and short, for CI")
     args = parser.parse_args(argv)
     if args.ci:

@@ -14,9 +14,10 @@ import math
 import os
 import shlex
 import subprocess
+from pathlib import Path
 
-__all__ = ["positive", "positive_int", "random_seed", "fraction", "refinement", "add_draw_options",
-           "draw_seeds", "mpirun_prefix"]
+__all__ = ["positive", "positive_int", "count", "random_seed", "fraction", "refinement",
+           "alpha", "folder", "file_path", "add_draw_options", "draw_seeds", "mpirun_prefix"]
 
 
 def _number(text: str) -> float:
@@ -52,6 +53,14 @@ def positive_int(text: str) -> int:
     return value
 
 
+def count(text: str) -> int:
+    """A whole number at least zero (steps left out of a measurement)."""
+    value = _whole(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text!r}")
+    return value
+
+
 def random_seed(text: str) -> int:
     """A whole number at least zero (a random seed, as ``geometry.box`` takes it)."""
     value = _whole(text)
@@ -69,6 +78,46 @@ def refinement(text: str) -> float:
     if not low <= value <= high:
         raise argparse.ArgumentTypeError(f"must be in [{low:g}, {high:g}] (1 is off), got {text!r}")
     return value
+
+
+def alpha(text: str) -> float:
+    """A number in the range ``RemeshSettings.alpha`` takes."""
+    from .mesher import ALPHA_RANGE
+
+    low, high = ALPHA_RANGE
+    value = _number(text)
+    if not low <= value <= high:
+        raise argparse.ArgumentTypeError(f"must be in [{low:g}, {high:g}], got {text!r}")
+    return value
+
+
+def _file_in_the_way(path: Path) -> Path | None:
+    """The first existing ancestor of ``path`` that is not a folder, if any: the
+    folders to make there could not be made (a ``FileExistsError`` after the work)."""
+    for parent in path.parents:
+        if parent.exists():
+            return None if parent.is_dir() else parent
+    return None
+
+
+def folder(text: str) -> Path:
+    """A folder to write into, made when needed: not a file, nor inside one."""
+    path = Path(text)
+    blocker = path if path.exists() and not path.is_dir() else _file_in_the_way(path)
+    if blocker is not None:
+        raise argparse.ArgumentTypeError(f"{str(blocker)!r} is a file, not a folder: got {text!r}")
+    return path
+
+
+def file_path(text: str) -> Path:
+    """A file to write, its folders made when needed: not a folder, nor inside a file."""
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"is a folder; give the file to write, got {text!r}")
+    blocker = _file_in_the_way(path)
+    if blocker is not None:
+        raise argparse.ArgumentTypeError(f"{str(blocker)!r} is a file, not a folder: got {text!r}")
+    return path
 
 
 def fraction(text: str) -> float:

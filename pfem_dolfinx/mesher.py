@@ -26,6 +26,9 @@ from .particles import Kind, ParticleCloud
 
 # The fluid spacing near walls as a fraction of theirs that RemeshSettings takes (1 is off).
 WALL_REFINEMENT_RANGE = (0.1, 1.0)
+# alpha and contact_alpha: below 0.5 even a regular lattice falls apart, above 10 the
+# fluid fills its convex hull.
+ALPHA_RANGE = (0.5, 10.0)
 
 __all__ = ["RemeshSettings", "AlphaShape", "delaunay", "alpha_shape", "circumradius_and_measure",
            "FlatSimplexWarning"]
@@ -246,12 +249,14 @@ class RemeshSettings:
         self._check_types()
         if not (math.isfinite(self.alpha) and self.alpha > 0):
             raise ValueError(f"RemeshSettings.alpha must be a positive number, got {self.alpha!r}")
-        if not (0.5 <= self.contact_alpha <= 10):
-            raise ValueError(f"RemeshSettings.contact_alpha must be in [0.5, 10], got {self.contact_alpha!r}")
-        if self.alpha < 0.5 or self.alpha > 10:
+        low, high = ALPHA_RANGE
+        if not (low <= self.contact_alpha <= high):
+            raise ValueError(f"RemeshSettings.contact_alpha must be in [{low:g}, {high:g}], got "
+                             f"{self.contact_alpha!r}")
+        if self.alpha < low or self.alpha > high:
             raise ValueError(
-                f"RemeshSettings.alpha={self.alpha} is outside [0.5, 10]: below 0.5 even a "
-                "regular lattice falls apart, above 10 the fluid fills its convex hull"
+                f"RemeshSettings.alpha={self.alpha} is outside [{low:g}, {high:g}]: below {low:g} "
+                f"even a regular lattice falls apart, above {high:g} the fluid fills its convex hull"
             )
         if self.min_measure is not None and not (
                 math.isfinite(self.min_measure) and 0 <= self.min_measure < 0.1):

@@ -367,7 +367,8 @@ class Simulation:
         if checkpoint_path is not None:
             # Rank 0 writes it: a folder in the way is its error, and every rank's.
             _run_on(self.comm, 0, lambda: _check_checkpoint_file(checkpoint_path))
-        if progress_every and checkpoint_path is not None and self.comm.size > 1 and self.comm.rank == 0:
+        if (progress_every and checkpoint_path is not None and self.comm.size > 1
+                and self.comm.rank == 0 and self.t < t_end - 1e-12):
             # mpirun gives its ranks 0.5-2 s after Ctrl-C (see interrupt.py); say what waits.
             # The pid itself: Open MPI 5 runs mpirun as prterun, and pgrep mpirun finds
             # nothing there.
@@ -1378,10 +1379,17 @@ def _check_run_arguments(t_end, max_steps, progress_every, checkpoint_every,
 
 
 def _check_checkpoint_file(path) -> None:
-    """Raise when ``path`` is an existing folder (the rename into it failed after step 1)."""
+    """Raise when ``path`` is an existing folder (the rename into it failed after step 1)
+    or lies inside a file (making its folder failed at the first checkpoint)."""
     if Path(path).is_dir():
         raise ValueError(f"Simulation.run: checkpoint_path {str(path)!r} is a folder; give the "
                          f"file to write, e.g. {str(Path(path) / 'run.npz')!r}")
+    for parent in Path(path).parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(f"Simulation.run: checkpoint_path {str(path)!r} lies inside "
+                                 f"{str(parent)!r}, which is a file, not a folder")
+            break
 
 
 def _nearest_distance(cloud: ParticleCloud, nodes: np.ndarray) -> np.ndarray:

@@ -230,7 +230,7 @@ def test_dam_break_demo_continued_from_its_checkpoint_keeps_the_whole_run(shared
     assert second.history[-1]["front"] == rows[-1]["front"]
 
 
-def test_falling_square_demo_goes_on_from_its_checkpoints(shared_tmp, comm):
+def test_falling_square_demo_goes_on_from_its_checkpoints(shared_tmp, comm, capsys):
     demo = _load(DEMOS[[p.stem for p in DEMOS].index("falling_square")])
     out, folder = shared_tmp / "fs_continued", shared_tmp / "fs_checkpoints"
     common = ["--sizes", "0.05", "--out", str(out), "--checkpoints", str(folder)]
@@ -241,9 +241,15 @@ def test_falling_square_demo_goes_on_from_its_checkpoints(shared_tmp, comm):
     assert [r["step"] for r in second.history] == list(range(1, second.step_count + 1))
     assert (folder / "falling_square_h50mm.npz").exists()
     assert demo.largest_drift(second) >= demo.largest_drift(first)
+    # Run again to the same end: nothing to run, said so (it reported a run of 0 s).
+    capsys.readouterr()
+    third = demo.main(common + ["--t-end", "0.04"])[0.05]
+    assert third.step_count == second.step_count
+    if comm.rank == 0:
+        assert "nothing to run: t = 0.0400 s is already at t_end 0.04" in capsys.readouterr().out
 
 
-def test_column_3d_demo_goes_on_from_its_checkpoint(shared_tmp, comm):
+def test_column_3d_demo_goes_on_from_its_checkpoint(shared_tmp, comm, capsys):
     demo = _load(DEMOS[[p.stem for p in DEMOS].index("column_3d")])
     out, checkpoint = shared_tmp / "c3_continued", shared_tmp / "c3_continued.npz"
     common = ["--out", str(out), "--checkpoint", str(checkpoint)]
@@ -254,3 +260,74 @@ def test_column_3d_demo_goes_on_from_its_checkpoint(shared_tmp, comm):
     comm.barrier()
     assert second.step_count > first.step_count and second.t == pytest.approx(0.02)
     assert [r["step"] for r in second.history] == list(range(1, second.step_count + 1))
+    capsys.readouterr()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FlatSimplexWarning)
+        third = demo.main(common + ["--t-end", "0.02"])
+    assert third.step_count == second.step_count
+    if comm.rank == 0:
+        assert "nothing to run: t = 0.0200 s is already at --t-end 0.02" in capsys.readouterr().out
+
+
+def _script(folder: str, stem: str):
+    return _load(Path(__file__).parents[1] / folder / f"{stem}.py")
+
+
+@pytest.mark.parametrize("folder, stem, bad", [
+    ("demos", "dam_break", ["--checkpoint", "{afile}/run.npz"]),
+    ("demos", "dam_break", ["--out", "{afile}/out"]),
+    ("demos", "dam_break", ["--reference", "{afile}"]),
+    ("demos", "falling_square", ["--checkpoints", "{afile}"]),
+    ("demos", "column_3d", ["--h", "0.5"]),
+    ("demos", "water_column", ["--alpha", "20"]),
+    ("validation", "dam_break_front", ["--reference", "{afile}"]),
+    ("validation", "falling_square_volume", ["--checkpoints", "{afile}/ck"]),
+])
+def test_scripts_refuse_paths_and_ranges_by_name_before_any_work(folder, stem, bad, shared_tmp,
+                                                                 comm, capsys):
+    # Each failed late before: a FileExistsError at the first checkpoint (100 steps in),
+    # an IndexError after every run (a reference that is no table), or a ValueError from
+    # RemeshSettings or geometry.box that named no option.
+    afile = shared_tmp / "afile"
+    if comm.rank == 0:
+        afile.write_text("")
+    comm.barrier()
+    argv = [arg.format(afile=afile) for arg in bad]
+    with pytest.raises(SystemExit) as stop:
+        _script(folder, stem).main(argv + (["--out", str(shared_tmp / "never")]
+                                           if "--out" not in argv else []))
+    assert stop.value.code == 2
+    assert f"argument {bad[0]}: " in capsys.readouterr().err
+    assert not (shared_tmp / "never").exists()
+
+
+def test_a_benchmark_refuses_a_bad_warmup_and_an_output_inside_a_file(tmp_path, comm):
+    # --warmup -1 measured one step of three and recorded warmup -1; an --out inside a
+    # file failed after the whole benchmark had run, and its JSON was lost.
+    import subprocess
+    import sys
+
+    if comm.size > 1:
+        pytest.skip("starts the benchmark's driver itself: run from the 1-rank pytest")
+    (tmp_path / "afile").write_text("")
+    bench = Path(__file__).parents[1] / "bench"
+    for script, bad in (("bench_fluid.py", ["--warmup", "-1"]),
+                        ("bench_fluid.py", ["--out", str(tmp_path / "afile" / "x.json")]),
+                        ("bench_remesh.py", ["--out", str(tmp_path / "afile" / "x.json")])):
+        done = subprocess.run([sys.executable, str(bench / script), "--quick", *bad],
+                              capture_output=True, text=True, timeout=60)
+        assert done.returncode == 2, done.stderr
+        assert f"argument {bad[0]}: " in done.stderr
+
+
+def test_the_front_validation_takes_the_cost_from_the_whole_history():
+    # After a restart it divided this call's wall time by every step: half the cost.
+    validation = _script("validation", "dam_break_front")
+    demo = validation.load_demo()
+    history = [{"t": 0.01 * k, "front": 0.146, "front_any": 0.146, "volume_drift": 0.0,
+                "fluid_particles": 100, "ms": 80.0} for k in range(1, 11)]
+    sim = SimpleNamespace(history=history, step_count=10, t=0.1)
+    reference = SimpleNamespace()   # not read: front_error is replaced below
+    demo.front_error = lambda *args, **kwargs: (0.1, None, None, None)
+    line = validation.summary(demo, 38, sim, 0.4, "", reference)
+    assert "10 steps to t = 0.100 s in 1 s (80 ms/step)" in line

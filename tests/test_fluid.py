@@ -392,11 +392,17 @@ def test_a_run_with_a_checkpoint_path_ends_with_a_checkpoint(comm, shared_tmp):
     ("folder", r"checkpoint_path '.*' is a folder; give the file to write, e.g. '.*run.npz'"),
     ("empty", "checkpoint_path is empty"),
     ("number", r"checkpoint_path must be a str or a path, got 5 \(int\)"),
+    ("inside a file", r"checkpoint_path '.*afile/run.npz' lies inside '.*afile', which is a file"),
 ])
 def test_a_bad_checkpoint_path_is_refused_before_the_first_step(comm, shared_tmp, where, message):
     # Before: IsADirectoryError on the temporary file's rename, "PosixPath('.') has an
-    # empty name" or a TypeError, each after step 1 (or hundreds of steps later).
-    path = {"folder": shared_tmp, "empty": "", "number": 5}[where]
+    # empty name" or a TypeError, each after step 1 (or hundreds of steps later); inside
+    # a file, a FileExistsError from making its folder at the first checkpoint.
+    if comm.rank == 0:
+        (shared_tmp / "afile").write_text("")
+    comm.barrier()
+    path = {"folder": shared_tmp, "empty": "", "number": 5,
+            "inside a file": shared_tmp / "afile" / "run.npz"}[where]
     sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2))
     with pytest.raises(ValueError, match=message):
         sim.run(np.inf, max_steps=2, progress_every=0, checkpoint_every=1, checkpoint_path=path)

@@ -31,7 +31,7 @@ import numpy as np
 from mpi4py import MPI
 
 from pfem_dolfinx import io
-from pfem_dolfinx.cli import add_draw_options, draw_seeds, positive, refinement
+from pfem_dolfinx.cli import add_draw_options, draw_seeds, folder, positive, refinement
 
 DEMO = Path(__file__).resolve().parents[1] / "demos" / "dam_break.py"
 A = 0.146   # the demo's column width [m]
@@ -63,8 +63,12 @@ def summary(demo, resolution, sim, wall, failure, reference) -> str:
     error_any = demo.front_error(sim.history, A, reference, key="front_any")[0]
     drift = max(abs(r["volume_drift"]) for r in sim.history)
     fluid = sim.history[0]["fluid_particles"]
+    # From the history, which a run continued from its checkpoint has whole: the wall
+    # time of this call alone, over every step, gave half the cost after a restart.
+    seconds = 1e-3 * sum(r["ms"] for r in sim.history)
+    ms = 1e3 * seconds / max(len(sim.history), 1)
     return (f"a/{resolution:g}: {fluid} fluid particles, {sim.step_count} steps to "
-            f"t = {sim.t:.3f} s in {wall:.0f} s ({1e3 * wall / max(sim.step_count, 1):.0f} "
+            f"t = {sim.t:.3f} s in {seconds:.0f} s ({ms:.0f} "
             f"ms/step): front RMS relative error {100 * error:.1f} % (any mesh particle "
             f"{100 * error_any:.1f} %), largest volume drift {100 * drift:.2f} %")
 
@@ -114,14 +118,14 @@ def main(argv=None):
     parser.add_argument("--resolutions", type=positive, nargs="+", default=None,
                         help="the resolutions a/h to run (instead of 38, or 38 77 with --fine)")
     parser.add_argument("--t-end", type=positive, default=0.4, help="end time [s]")
-    parser.add_argument("--out", type=Path, default=Path("output/validation/dam_break"))
+    parser.add_argument("--out", type=folder, default=Path("output/validation/dam_break"))
     parser.add_argument("--no-volume-recovery", action="store_true",
                         help="leave the free surface where the alpha shape puts it")
     parser.add_argument("--remesh-projection", action="store_true",
                         help="correct v^n onto each new mesh before the step (FluidSettings.remesh_projection)")
     parser.add_argument("--wall-refinement", type=refinement, default=1.0,
                         help="fluid spacing near walls as a fraction of theirs (RemeshSettings.wall_refinement)")
-    parser.add_argument("--checkpoints", type=Path, default=None,
+    parser.add_argument("--checkpoints", type=folder, default=None,
                         help="folder of one checkpoint per resolution (a<r>.npz); a stopped "
                              "run goes on from it")
     add_draw_options(parser, "resolution", "column")
@@ -129,12 +133,18 @@ def main(argv=None):
                         help="the experiment's table (default: the demo's, in ../shared/validation)")
     args = parser.parse_args(argv)
     demo = load_demo()
+    given = args.reference is not None
     args.reference = args.reference or demo.REFERENCE
     if not args.reference.exists():
         # Checked before the runs: the point of this script is the comparison.
         raise SystemExit(f"dam_break_front: the reference data {args.reference} is not there; "
                          "give its path with --reference")
+    try:
+        demo.load_reference(args.reference)
+    except ValueError as err:   # an empty or other file: an IndexError after every run
+        parser.error(f"argument --reference: {err}")
     extra = (["--no-volume-recovery"] if args.no_volume_recovery else []) + \
+        (["--reference", str(args.reference)] if given else []) + \
         (["--remesh-projection"] if args.remesh_projection else []) + \
         (["--wall-refinement", f"{args.wall_refinement:g}"] if args.wall_refinement != 1 else [])
 

@@ -27,7 +27,7 @@ import numpy as np
 from mpi4py import MPI
 
 from pfem_dolfinx import Kind
-from pfem_dolfinx.cli import add_draw_options, draw_seeds, positive
+from pfem_dolfinx.cli import add_draw_options, draw_seeds, folder, positive
 
 DEMO = Path(__file__).resolve().parents[1] / "demos" / "falling_square.py"
 
@@ -117,12 +117,12 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=positive, nargs="+", default=list(demo.SIZES))
     parser.add_argument("--t-end", type=positive, default=1.5, help="end time [s]")
-    parser.add_argument("--out", type=Path, default=Path("output/validation/falling_square"))
+    parser.add_argument("--out", type=folder, default=Path("output/validation/falling_square"))
     parser.add_argument("--no-volume-recovery", action="store_true",
                         help="leave the free surface where the alpha shape puts it")
     parser.add_argument("--remesh-projection", action="store_true",
                         help="correct v^n onto each new mesh before the step (FluidSettings.remesh_projection)")
-    parser.add_argument("--checkpoints", type=Path, default=None,
+    parser.add_argument("--checkpoints", type=folder, default=None,
                         help="folder of one checkpoint per size; a stopped run goes on from it")
     add_draw_options(parser, "size", "square")
     args = parser.parse_args(argv)
@@ -135,7 +135,7 @@ def main(argv=None):
                                      checkpoints=args.checkpoints, jitter=jitter, seed=seed)
                     for h in args.sizes} for seed in seeds}
     if comm.rank == 0:
-        print("\nfalling square, alpha = 1.4, V = fluid mesh + flying particles:")
+        print("\nfalling square, alpha = 1.4, V = fluid mesh + flying particles + escaped water:")
         for seed, runs in draws.items():
             lead = "" if seed is None else f"seed {seed} (jitter {jitter:g} h): "
             for h, (sim, failure) in runs.items():
