@@ -63,9 +63,14 @@ def count(text: str) -> int:
 
 def random_seed(text: str) -> int:
     """A whole number at least zero (a random seed, as ``geometry.box`` takes it)."""
-    value = _whole(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text!r}")
+    return count(text)
+
+
+def _within(text: str, bounds: tuple[float, float], note: str = "") -> float:
+    low, high = bounds
+    value = _number(text)
+    if not low <= value <= high:
+        raise argparse.ArgumentTypeError(f"must be in [{low:g}, {high:g}]{note}, got {text!r}")
     return value
 
 
@@ -73,22 +78,14 @@ def refinement(text: str) -> float:
     """A number in the range ``RemeshSettings.wall_refinement`` takes (1 is off)."""
     from .mesher import WALL_REFINEMENT_RANGE
 
-    low, high = WALL_REFINEMENT_RANGE
-    value = _number(text)
-    if not low <= value <= high:
-        raise argparse.ArgumentTypeError(f"must be in [{low:g}, {high:g}] (1 is off), got {text!r}")
-    return value
+    return _within(text, WALL_REFINEMENT_RANGE, " (1 is off)")
 
 
 def alpha(text: str) -> float:
     """A number in the range ``RemeshSettings.alpha`` takes."""
     from .mesher import ALPHA_RANGE
 
-    low, high = ALPHA_RANGE
-    value = _number(text)
-    if not low <= value <= high:
-        raise argparse.ArgumentTypeError(f"must be in [{low:g}, {high:g}], got {text!r}")
-    return value
+    return _within(text, ALPHA_RANGE)
 
 
 def _file_in_the_way(path: Path) -> Path | None:
