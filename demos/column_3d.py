@@ -19,8 +19,8 @@
 # What to look at: the total fluid volume (mesh plus flying particles) should stay at
 # its initial value, and the kinetic energy rises as the column falls, peaks when the
 # surge runs along the floor and is dissipated at the far wall. 3-D is expensive: a
-# particle spacing $h = 0.02$ m gives 200 fluid and about 1700 wall particles; each
-# step tetrahedralises all of them. So coarse a column moves its volume by up to 3 %
+# particle spacing $h = 0.02$ m gives 200 fluid and 1988 wall particles; each
+# step tetrahedralises all of them. So coarse a column moves its volume by up to 3.6 %
 # when cells are remade (its alpha shape gains or drops up to 2 % of the volume in
 # one step, and the volume recovery takes it back over the next ones); at
 # `--h 0.01` (1,800 fluid particles, 580 steps, about 4 minutes on 2 ranks) the

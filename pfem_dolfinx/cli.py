@@ -97,9 +97,15 @@ def _file_in_the_way(path: Path) -> Path | None:
     return None
 
 
+def _dangling(path: Path) -> bool:
+    return path.is_symlink() and not path.exists()
+
+
 def folder(text: str) -> Path:
     """A folder to write into, made when needed: not a file, nor inside one."""
     path = Path(text)
+    if _dangling(path):
+        raise argparse.ArgumentTypeError(f"is a link to nothing, got {text!r}")
     blocker = path if path.exists() and not path.is_dir() else _file_in_the_way(path)
     if blocker is not None:
         raise argparse.ArgumentTypeError(f"{str(blocker)!r} is a file, not a folder: got {text!r}")
@@ -111,6 +117,8 @@ def file_path(text: str) -> Path:
     path = Path(text)
     if path.is_dir():
         raise argparse.ArgumentTypeError(f"is a folder; give the file to write, got {text!r}")
+    if _dangling(path.parent):
+        raise argparse.ArgumentTypeError(f"{str(path.parent)!r} is a link to nothing, got {text!r}")
     blocker = _file_in_the_way(path)
     if blocker is not None:
         raise argparse.ArgumentTypeError(f"{str(blocker)!r} is a file, not a folder: got {text!r}")

@@ -525,7 +525,7 @@ class FractionalStep:
             self._pressure_ksp().destroy()
         except PETSc.Error as err:
             raise ValueError(
-                f"FluidSettings.petsc_options {self.settings.pressure_options()} (prefix "
+                f"the pressure KSP's options {self.settings.pressure_options()} (prefix "
                 f"{self.settings.petsc_prefix!r}) were refused by PETSc: {err}") from None
 
     def _options(self) -> "_ScopedOptions":

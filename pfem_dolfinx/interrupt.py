@@ -32,8 +32,8 @@ from mpi4py import MPI
 
 __all__ = ["StopAtStepEnd", "launcher_pid", "raise_for"]
 
-# The names mpirun's process has: Open MPI 5 and later run it as prterun (mpirun is a
-# link), so ``pgrep mpirun`` finds nothing there.
+# The names mpirun's process has: Open MPI 5's mpirun runs prterun in its place, so
+# ``pgrep mpirun`` finds nothing there; Debian's alternatives add ".openmpi".
 _LAUNCHERS = ("mpirun", "mpiexec", "orterun", "prterun")
 
 
@@ -105,7 +105,7 @@ def launcher_pid() -> int | None:
         name = Path(f"/proc/{parent}/comm").read_text().strip()
     except OSError:
         return None
-    return parent if name in _LAUNCHERS else None
+    return parent if name.split(".")[0] in _LAUNCHERS else None
 
 
 def raise_for(signum: int) -> None:

@@ -306,11 +306,12 @@ def _plot_flow_3d(plt, path, cloud: ParticleCloud, title: str) -> None:
     ax.scatter(*x[~fluid].T, s=1, color="0.6", alpha=0.15, depthshade=False)
     points = ax.scatter(*x[fluid].T, c=cloud.p[fluid], s=6, cmap="viridis", depthshade=False)
     fig.colorbar(points, ax=ax, label="p [Pa]", shrink=0.7, pad=0.08)
-    extent = np.ptp(x, axis=0) if len(x) else np.ones(3)
-    extent = np.maximum(extent, 1e-3 * max(float(extent.max()), 1e-300))
-    ax.set_box_aspect(extent)
+    extent = np.ptp(x, axis=0) if len(x) else np.zeros(3)
+    # Each axis at least a thousandth of the longest; a cloud at one point, a cube.
+    ratio = (np.maximum(extent / extent.max(), 1e-3) if extent.max() > 0 else np.ones(3))
+    ax.set_box_aspect(tuple(ratio))     # a tuple: matplotlib scales an array in place
     # Ticks in proportion to each axis's length: a narrow tank's labels ran together.
-    for axis, length in zip((ax.xaxis, ax.yaxis, ax.zaxis), extent / extent.max()):
+    for axis, length in zip((ax.xaxis, ax.yaxis, ax.zaxis), ratio):
         axis.set_major_locator(MaxNLocator(max(2, int(round(6 * length)))))
     ax.view_init(elev=20, azim=-60)
     ax.set_xlabel("x [m]")

@@ -945,8 +945,10 @@ def _check_archive_magic(path) -> None:
     try:
         with open(path, "rb") as f:
             start = f.read(6)
-    except (FileNotFoundError, IsADirectoryError):
-        return      # np.load says so, as before
+    except OSError:
+        return      # missing, a folder, unreadable: np.load says so, as before
+    if not start:
+        raise ValueError(f"{path} is not a pfem-dolfinx checkpoint: it is empty")
     if not (start.startswith(b"PK") or start == b"\x93NUMPY"):
         raise ValueError(f"{path} is not a pfem-dolfinx checkpoint: it is not an .npz archive "
                          f"(it starts with {start!r})")

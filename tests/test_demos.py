@@ -282,17 +282,20 @@ def _script(folder: str, stem: str):
     ("demos", "water_column", ["--alpha", "20"]),
     ("validation", "dam_break_front", ["--reference", "{afile}"]),
     ("validation", "falling_square_volume", ["--checkpoints", "{afile}/ck"]),
+    ("demos", "dam_break", ["--out", "{dangling}"]),
 ])
 def test_scripts_refuse_paths_and_ranges_by_name_before_any_work(folder, stem, bad, shared_tmp,
                                                                  comm, capsys):
     # Each failed late before: a FileExistsError at the first checkpoint (100 steps in),
     # an IndexError after every run (a reference that is no table), or a ValueError from
     # RemeshSettings or geometry.box that named no option.
-    afile = shared_tmp / "afile"
+    afile, dangling = shared_tmp / "afile", shared_tmp / "dangling"
     if comm.rank == 0:
         afile.write_text("")
+        if not dangling.is_symlink():
+            dangling.symlink_to(shared_tmp / "nothing")   # a link to nothing
     comm.barrier()
-    argv = [arg.format(afile=afile) for arg in bad]
+    argv = [arg.format(afile=afile, dangling=dangling) for arg in bad]
     with pytest.raises(SystemExit) as stop:
         _script(folder, stem).main(argv + (["--out", str(shared_tmp / "never")]
                                            if "--out" not in argv else []))

@@ -659,10 +659,14 @@ def test_extractors_that_are_not_a_list_are_refused(comm, extractors, message):
 def test_a_file_that_is_not_a_fitting_checkpoint_is_a_clear_error(comm, shared_tmp):
     sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2))
     junk, other, deep = shared_tmp / "junk.npz", shared_tmp / "other.npz", shared_tmp / "3d.npz"
+    empty = shared_tmp / "empty.npz"
     if comm.rank == 0:
         junk.write_text("not numpy")
+        empty.write_bytes(b"")
         np.savez(other, a=np.zeros(3))
     comm.barrier()
+    with pytest.raises(ValueError, match="is not a pfem-dolfinx checkpoint: it is empty"):
+        sim.restore(empty)
     # Text: numpy took it for a pickle, and its message advised allow_pickle=True.
     for path, message in ((junk, r"is not a pfem-dolfinx checkpoint: it is not an .npz "
                                  r"archive \(it starts with b'not nu'\)"),

@@ -101,3 +101,8 @@ def test_a_3d_run_writes_png_snapshots_too(comm, shared_tmp):
         "run_000002.png", "run_000003.png"]
     width, height = _png_size(out / "run_000003.png")
     assert width > 300 and height > 200
+    # A cloud of no extent (one particle) is a cube, not a NaN aspect.
+    if comm.rank == 0:
+        from pfem_dolfinx.io import plot_flow
+        plot_flow(out / "one.png", ParticleCloud(np.zeros((1, 3)), h), None, "one particle")
+        assert _png_size(out / "one.png")[0] > 300

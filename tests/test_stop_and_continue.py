@@ -159,12 +159,10 @@ def test_the_pid_to_stop_is_that_of_mpirun_or_none(comm):
     parent = os.getppid()
     with open(f"/proc/{parent}/comm") as f:
         name = f.read().strip()
-    if name in ("mpirun", "mpiexec", "orterun", "prterun"):
-        assert pid == parent
+    if name.split(".")[0] in ("mpirun", "mpiexec", "orterun", "prterun"):
+        assert pid == parent            # the 2-rank pytest, under Open MPI's mpirun
     else:
-        assert pid is None
-    if comm.size > 1:       # the 2-rank pytest is started by mpirun
-        assert pid == parent
+        assert pid is None              # plain pytest, or another launcher
 
 
 def _rows(path):

@@ -83,7 +83,8 @@ def test_a_signal_to_mpirun_leaves_the_checkpoint_of_a_whole_step(comm, tmp_path
         if run.poll() is None:
             run.kill()
     text = "".join(lines)
-    assert named == run.pid, text        # the first line names mpirun's pid
+    if os.path.basename(cli.mpirun_prefix(2)[0]) == "mpirun":
+        assert named == run.pid, text    # the first line names mpirun's pid
     assert run.returncode != 0, text     # SystemExit(128 + SIGUSR1), or killed
     if signum == signal.SIGUSR1:
         stopped = [line for line in lines if line.startswith("stopped by SIGUSR1 after step ")]

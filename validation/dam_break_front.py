@@ -65,7 +65,8 @@ def summary(demo, resolution, sim, wall, failure, reference) -> str:
     fluid = sim.history[0]["fluid_particles"]
     # From the history, which a run continued from its checkpoint has whole: the wall
     # time of this call alone, over every step, gave half the cost after a restart.
-    seconds = 1e-3 * sum(r["ms"] for r in sim.history)
+    times = [r.get("ms") for r in sim.history]
+    seconds = 1e-3 * sum(times) if None not in times else wall   # a hand-edited history
     ms = 1e3 * seconds / max(len(sim.history), 1)
     return (f"a/{resolution:g}: {fluid} fluid particles, {sim.step_count} steps to "
             f"t = {sim.t:.3f} s in {seconds:.0f} s ({ms:.0f} "
