@@ -17,7 +17,8 @@ import subprocess
 from pathlib import Path
 
 __all__ = ["positive", "positive_int", "count", "random_seed", "fraction", "refinement",
-           "alpha", "folder", "file_path", "add_draw_options", "draw_seeds", "mpirun_prefix"]
+           "alpha", "folder", "file_path", "file_in_the_way", "add_draw_options", "draw_seeds",
+           "mpirun_prefix"]
 
 
 def _number(text: str) -> float:
@@ -88,7 +89,7 @@ def alpha(text: str) -> float:
     return _within(text, ALPHA_RANGE)
 
 
-def _file_in_the_way(path: Path) -> Path | None:
+def file_in_the_way(path: Path) -> Path | None:
     """The first existing ancestor of ``path`` that is not a folder, if any: the
     folders to make there could not be made (a ``FileExistsError`` after the work)."""
     for parent in path.parents:
@@ -106,7 +107,7 @@ def folder(text: str) -> Path:
     path = Path(text)
     if _dangling(path):
         raise argparse.ArgumentTypeError(f"is a link to nothing, got {text!r}")
-    blocker = path if path.exists() and not path.is_dir() else _file_in_the_way(path)
+    blocker = path if path.exists() and not path.is_dir() else file_in_the_way(path)
     if blocker is not None:
         raise argparse.ArgumentTypeError(f"{str(blocker)!r} is a file, not a folder: got {text!r}")
     return path
@@ -119,7 +120,7 @@ def file_path(text: str) -> Path:
         raise argparse.ArgumentTypeError(f"is a folder; give the file to write, got {text!r}")
     if _dangling(path.parent):
         raise argparse.ArgumentTypeError(f"{str(path.parent)!r} is a link to nothing, got {text!r}")
-    blocker = _file_in_the_way(path)
+    blocker = file_in_the_way(path)
     if blocker is not None:
         raise argparse.ArgumentTypeError(f"{str(blocker)!r} is a file, not a folder: got {text!r}")
     return path

@@ -58,7 +58,7 @@ import scipy.sparse.csgraph
 import scipy.spatial
 from mpi4py import MPI
 
-from . import checks, cloud_health, io, waterline
+from . import checks, cli, cloud_health, io, waterline
 from .interrupt import StopAtStepEnd, launcher_pid, raise_for
 from .fem_mesh import create_fem_mesh
 from .fluid import INVERTED, FluidSettings, FractionalStep, StepResult
@@ -1386,12 +1386,10 @@ def _check_checkpoint_file(path) -> None:
     if Path(path).is_dir():
         raise ValueError(f"Simulation.run: checkpoint_path {str(path)!r} is a folder; give the "
                          f"file to write, e.g. {str(Path(path) / 'run.npz')!r}")
-    for parent in Path(path).parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise ValueError(f"Simulation.run: checkpoint_path {str(path)!r} lies inside "
-                                 f"{str(parent)!r}, which is a file, not a folder")
-            break
+    blocker = cli.file_in_the_way(Path(path))
+    if blocker is not None:
+        raise ValueError(f"Simulation.run: checkpoint_path {str(path)!r} lies inside "
+                         f"{str(blocker)!r}, which is a file, not a folder")
 
 
 def _nearest_distance(cloud: ParticleCloud, nodes: np.ndarray) -> np.ndarray:
