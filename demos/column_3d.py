@@ -41,9 +41,10 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry
+from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry, io
 from pfem_dolfinx.cli import file_path, folder, positive
 from pfem_dolfinx.fluid import FluidSettings
+from pfem_dolfinx.interrupt import closing_output
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
 G = 9.81
@@ -117,9 +118,7 @@ def plot_diagnostics(path, sim: Simulation) -> None:
     for ax in (top, middle, bottom):
         ax.grid(alpha=0.3)
     fig.suptitle(f"3-D column collapse, {sim.history[0]['fluid_particles']} fluid particles")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    io.save_figure(fig, path)
 
 
 # -
@@ -177,16 +176,22 @@ def main(argv=None):
     except RuntimeError as err:   # a step that did not converge: keep what was computed
         failure = str(err)
     wall = time.perf_counter() - start
-    if sim.step_count == first_step and not failure:   # restarted at or past t_end
-        if comm.rank == 0:
+    done = sim.step_count - first_step
+    # A stop signal from here on waits for the plot (the run itself is over).
+    with closing_output(comm):
+        if comm.rank == 0 and sim.history:
+            # After a restart at or past --t-end, from the checkpoint's history.
+            plot_diagnostics(args.out / "diagnostics.png", sim)
+            drift = max(abs(r["volume_drift"]) for r in sim.history)
+            numbers = f"largest volume drift {100 * drift:.2f} %; wrote {args.out}"
+            if done or failure:
+                print(f"{sim.step_count} steps to t = {sim.t:.3f} s in {wall:.1f} s "
+                      f"({1e3 * wall / max(done, 1):.0f} ms/step); {numbers}", flush=True)
+            else:
+                print(f"nothing to run: t = {sim.t:.4f} s is already at --t-end {args.t_end:g}; "
+                      f"the checkpoint's {sim.step_count} steps: {numbers}", flush=True)
+        elif comm.rank == 0 and not done and not failure:
             print(f"nothing to run: t = {sim.t:.4f} s is already at --t-end {args.t_end:g}", flush=True)
-        return sim
-    if comm.rank == 0 and sim.history:
-        plot_diagnostics(args.out / "diagnostics.png", sim)
-        drift = max(abs(r["volume_drift"]) for r in sim.history)
-        print(f"{sim.step_count} steps to t = {sim.t:.3f} s in {wall:.1f} s "
-              f"({1e3 * wall / max(sim.step_count - first_step, 1):.0f} ms/step); largest volume drift "
-              f"{100 * drift:.2f} %; wrote {args.out}", flush=True)
     if failure:
         raise RuntimeError(f"3-D column stopped at t = {sim.t:.3f} s: {failure}")
     return sim

@@ -53,6 +53,7 @@ from mpi4py import MPI
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry, io
 from pfem_dolfinx.cli import file_path, folder, fraction, positive, random_seed, refinement
 from pfem_dolfinx.fluid import FluidSettings
+from pfem_dolfinx.interrupt import closing_output
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
 REFERENCE = Path(__file__).resolve().parents[1].parent / "shared" / "validation" / \
@@ -182,6 +183,29 @@ def plot_front(path, history, a: float, reference=REFERENCE) -> float:
 
 
 # +
+def report(sim: Simulation, args, wall: float, done: int) -> None:
+    """Plot the front and print the run's numbers (rank 0). A run restarted from a
+    checkpoint at or past ``--t-end`` made no step: its plot comes from the
+    checkpoint's history, which is the whole run's."""
+    history, a = sim.history, args.a
+    if not history:
+        print(f"nothing to run: t = {sim.t:.4f} s is already at --t-end {args.t_end:g}", flush=True)
+        return
+    error = plot_front(args.out / "front.png", history, a, args.reference)
+    error_any = (front_error(history, a, args.reference, key="front_any")[0]
+                 if args.reference.exists() else math.nan)
+    drift = max(abs(r["volume_drift"]) for r in history)
+    numbers = (f"front RMS error {100 * error:.1f} % (any mesh particle: {100 * error_any:.1f} %); "
+               f"largest volume drift {100 * drift:.2f} %; wrote {args.out}")
+    if not done:
+        print(f"nothing to run: t = {sim.t:.4f} s is already at --t-end {args.t_end:g}; "
+              f"the checkpoint's {sim.step_count} steps: {numbers}", flush=True)
+        return
+    since = f" ({done} since the checkpoint)" if done < sim.step_count else ""
+    print(f"{sim.step_count} steps{since} in {wall:.1f} s ({1e3 * wall / done:.1f} ms/step); "
+          + numbers, flush=True)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description="PFEM dam break (Martin & Moyce 1952)")
     parser.add_argument("--a", type=positive, default=0.146, help="column width [m]")
@@ -241,22 +265,10 @@ def main(argv=None):
     sim.run(args.t_end, progress_every=20, checkpoint_every=100 if args.checkpoint else 0,
             checkpoint_path=args.checkpoint)
     wall = time.perf_counter() - start
-    if sim.step_count == first_step:   # restarted from a checkpoint at or past t_end
+    # A stop signal from here on waits for the plot (the run itself is over).
+    with closing_output(comm):
         if comm.rank == 0:
-            print(f"nothing to run: t = {sim.t:.4f} s is already at --t-end {args.t_end:g}", flush=True)
-        return sim
-    if comm.rank == 0:
-        history = sim.history   # the whole run's, also after a restart
-        error = plot_front(args.out / "front.png", history, a, args.reference)
-        error_any = (front_error(history, a, args.reference, key="front_any")[0]
-                     if args.reference.exists() else math.nan)
-        drift = max(abs(r["volume_drift"]) for r in history)
-        done = sim.step_count - first_step
-        since = f" ({done} since the checkpoint)" if first_step else ""
-        print(f"{sim.step_count} steps{since} in {wall:.1f} s ({1e3 * wall / done:.1f} "
-              f"ms/step); front RMS error {100 * error:.1f} % (any mesh particle: "
-              f"{100 * error_any:.1f} %); largest volume drift {100 * drift:.2f} %; wrote {args.out}",
-              flush=True)
+            report(sim, args, wall, sim.step_count - first_step)
     return sim
 
 

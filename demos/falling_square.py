@@ -61,6 +61,7 @@ from mpi4py import MPI
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry, io
 from pfem_dolfinx.cli import folder, fraction, positive, random_seed
 from pfem_dolfinx.fluid import FluidSettings
+from pfem_dolfinx.interrupt import closing_output
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
 G = 9.81
@@ -255,9 +256,10 @@ def main(argv=None):
                         checkpoints=args.checkpoints, jitter=args.jitter,
                         seed=args.seed if args.jitter else None)
             for h in args.sizes}
-    if comm.rank == 0:
-        plot_volume(args.out / "volume.png", runs)
-        print(f"wrote {args.out}", flush=True)
+    with closing_output(comm):   # a stop signal waits for the plot
+        if comm.rank == 0:
+            plot_volume(args.out / "volume.png", runs)
+            print(f"wrote {args.out}", flush=True)
     failed = {h: failure for h, (_, failure) in runs.items() if failure}
     if failed:
         raise RuntimeError(f"falling square: the runs for h = {sorted(failed)} m stopped early: "

@@ -19,10 +19,16 @@ step that ends in time then writes its own. SIGUSR1 is why the third signal is c
 mpirun forwards it to every rank and kills nothing (Open MPI 4.1, 5.0 and 6.0 alike), so
 ``kill -USR1 <mpirun's pid>`` stops a run at the end of its step however long the
 step is.
+
+After a run, :func:`closing_output` holds them the same way while a script writes what
+it made of the run (plots, tables): outside ``run()`` SIGUSR1's default action ends the
+process at once, and a batch system's early warning (``sbatch --signal=USR1@60``) that
+came just after the last step lost the plot being written.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import threading
@@ -30,7 +36,7 @@ from pathlib import Path
 
 from mpi4py import MPI
 
-__all__ = ["StopAtStepEnd", "launcher_pid", "raise_for"]
+__all__ = ["StopAtStepEnd", "closing_output", "launcher_pid", "raise_for"]
 
 # The names mpirun's process has: Open MPI 5's mpirun runs prterun in its place, so
 # ``pgrep mpirun`` finds nothing there; Debian's alternatives add ".openmpi".
@@ -114,3 +120,28 @@ def raise_for(signum: int) -> None:
     if signum == signal.SIGINT:
         raise KeyboardInterrupt
     raise SystemExit(128 + signum)
+
+
+@contextlib.contextmanager
+def closing_output(comm, log=print):
+    """A block of closing output after a run, which a stop signal lets finish.
+
+    SIGINT, SIGTERM or SIGUSR1 in the block is noted (a second one acts at once, as in
+    a run); at its end the ranks agree on it, and every rank then raises what the
+    signal would have (:func:`raise_for`), so that the script stops as a stopped run
+    does, with its output written. Collective: enter and leave it on every rank,
+    also where only rank 0 writes.
+
+    Args:
+        comm: the communicator whose ranks stop together.
+        log: where rank 0 says that a signal waits for the output.
+    """
+    def say(signum):
+        if comm.rank == 0:
+            log(f"{signal.Signals(signum).name}: stopping once the output is written", flush=True)
+
+    with StopAtStepEnd(comm, on_signal=say) as stop:
+        yield
+        received = stop.requested()
+    if received:
+        raise_for(received)

@@ -1,6 +1,7 @@
 """Every demo runs, coarse and short, on the ranks pytest runs on (1, and 2 under mpirun)."""
 
 import csv
+import os
 import importlib.util
 import warnings
 from types import SimpleNamespace
@@ -228,6 +229,54 @@ def test_dam_break_demo_continued_from_its_checkpoint_keeps_the_whole_run(shared
     # The restored history is the whole run's too, the same as the CSV's.
     assert [r["step"] for r in second.history] == list(range(1, second.step_count + 1))
     assert second.history[-1]["front"] == rows[-1]["front"]
+
+
+def test_the_dam_break_demo_plots_a_run_its_checkpoint_had_ended(shared_tmp, comm, capsys):
+    """A run stopped in its last step ends with its checkpoint and without its plot:
+    the same command again has nothing to run, and plots the checkpoint's history."""
+    demo = _load(DEMOS[[p.stem for p in DEMOS].index("dam_break")])
+    out, checkpoint = shared_tmp / "db_ended", shared_tmp / "db_ended.npz"
+    common = ["--resolution", "10", "--t-end", "0.02", "--out", str(out),
+              "--checkpoint", str(checkpoint)]
+    first = demo.main(common)
+    comm.barrier()
+    if comm.rank == 0:
+        (out / "front.png").unlink()
+    capsys.readouterr()
+    again = demo.main(common)
+    comm.barrier()
+    assert again.step_count == first.step_count
+    if comm.rank == 0:
+        said = capsys.readouterr().out
+        assert f"nothing to run: t = 0.0200 s is already at --t-end 0.02; the checkpoint's " \
+               f"{first.step_count} steps: front RMS error" in said
+        assert (out / "front.png").stat().st_size > 0
+
+
+def test_a_stop_signal_during_the_dam_break_plot_waits_for_it(shared_tmp, comm, monkeypatch):
+    """SIGUSR1 (mpirun forwards it to every rank) that comes while the demo plots: the
+    plot is written whole, then the demo stops with SIGUSR1's code."""
+    import signal
+
+    demo = _load(DEMOS[[p.stem for p in DEMOS].index("dam_break")])
+    plot_front = demo.plot_front
+
+    def signalled(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGUSR1)
+        return plot_front(*args, **kwargs)
+
+    monkeypatch.setattr(demo, "plot_front", signalled)
+    out = shared_tmp / "db_signalled"
+    before = signal.signal(signal.SIGUSR1, signal.SIG_DFL)
+    try:
+        with pytest.raises(SystemExit) as stop:
+            demo.main(["--ci", "--out", str(out)])
+    finally:
+        signal.signal(signal.SIGUSR1, before)
+    assert stop.value.code == 128 + signal.SIGUSR1
+    if comm.rank == 0:
+        assert (out / "front.png").stat().st_size > 0
+        assert not list(out.glob(".front.png*"))
 
 
 def test_falling_square_demo_goes_on_from_its_checkpoints(shared_tmp, comm, capsys):

@@ -26,7 +26,7 @@ def _shortened(example: str, old: str, new: str) -> str:
 
 def test_the_readme_examples_run_as_written(shared_tmp, monkeypatch):
     examples = _examples()
-    assert len(examples) == 3, "a README example was added or removed: test it here"
+    assert len(examples) == 4, "a README example was added or removed: test it here"
     monkeypatch.chdir(shared_tmp)   # the examples write output/ and run.npz where they run
     namespace: dict = {}
 
@@ -51,8 +51,15 @@ def test_the_readme_examples_run_as_written(shared_tmp, monkeypatch):
     fem.from_function(p, back)
     assert np.array_equal(back[fem.particles], cloud.x[fem.particles, 0])
 
-    # 3. Two fluids, one step.
-    exec(compile(examples[2] + "\nsim.run(0.002)\n", f"{README}, example 3", "exec"),
+    # 3. The first run continued, with closing output that a stop signal lets finish:
+    # to 0.02 s instead of 0.5.
+    steps = namespace["sim"].step_count
+    more = _shortened(examples[2], "sim.run(0.5,", "sim.run(0.02,")
+    exec(compile(more, f"{README}, example 3", "exec"), namespace)
+    assert namespace["sim"].step_count > steps and namespace["sim"].t > 0.0199
+
+    # 4. Two fluids, one step.
+    exec(compile(examples[3] + "\nsim.run(0.002)\n", f"{README}, example 4", "exec"),
          namespace)
     two_fluids = namespace["sim"]
     assert len(two_fluids.history) >= 1

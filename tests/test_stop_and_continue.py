@@ -151,6 +151,31 @@ def test_an_ignored_signal_stays_ignored(comm, handlers):
     assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN
 
 
+@pytest.mark.parametrize("signum, raised", [(signal.SIGUSR1, SystemExit),
+                                            (signal.SIGINT, KeyboardInterrupt)])
+def test_a_signal_during_the_closing_output_waits_for_it(comm, shared_tmp, handlers, signum,
+                                                         raised):
+    """After a run, SIGUSR1's default would end the process in the middle of its plot:
+    in ``closing_output`` the block ends first, then every rank stops as a run does."""
+    path = shared_tmp / f"closing_{signal.Signals(signum).name}.txt"
+    lines = []
+    with pytest.raises(raised) as stop:
+        with interrupt.closing_output(comm, log=lambda text, **_: lines.append(text)):
+            if comm.rank == 0:
+                os.kill(os.getpid(), signum)
+                path.write_text("the whole plot")
+    if raised is SystemExit:
+        assert stop.value.code == 128 + signum
+    assert signal.getsignal(signal.SIGUSR1) == signal.SIG_DFL
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    if comm.rank == 0:
+        assert path.read_text() == "the whole plot"
+        assert lines == [f"{signal.Signals(signum).name}: stopping once the output is written"]
+    # No signal: nothing is raised.
+    with interrupt.closing_output(comm):
+        pass
+
+
 def test_the_pid_to_stop_is_that_of_mpirun_or_none(comm):
     """``launcher_pid``, the pid the run's first line names for ``kill -USR1``: the
     parent process when mpirun (or prterun, its name under Open MPI 5) started this

@@ -32,6 +32,7 @@ from mpi4py import MPI
 
 from pfem_dolfinx import io
 from pfem_dolfinx.cli import add_draw_options, draw_seeds, folder, positive, refinement
+from pfem_dolfinx.interrupt import closing_output
 
 DEMO = Path(__file__).resolve().parents[1] / "demos" / "dam_break.py"
 A = 0.146   # the demo's column width [m]
@@ -164,12 +165,13 @@ def main(argv=None):
 
     draws = {seed: {r: run(demo, r, args.t_end, args.out / name(r, seed), options(r, seed))
                     for r in resolutions} for seed in seeds}
-    if comm.rank == 0:
-        report(demo, draws, resolutions, args.reference, jitter)
-        if any(sim is not None for results in draws.values() for sim, _, _ in results.values()):
-            args.out.mkdir(parents=True, exist_ok=True)
-            plot(args.out / "front.png", demo, draws, args.reference)
-            print(f"wrote {args.out / 'front.png'}", flush=True)
+    with closing_output(comm):   # a stop signal waits for the report and the plot
+        if comm.rank == 0:
+            report(demo, draws, resolutions, args.reference, jitter)
+            if any(sim is not None for results in draws.values() for sim, _, _ in results.values()):
+                args.out.mkdir(parents=True, exist_ok=True)
+                plot(args.out / "front.png", demo, draws, args.reference)
+                print(f"wrote {args.out / 'front.png'}", flush=True)
     return draws[seeds[0]] if len(seeds) == 1 else draws
 
 

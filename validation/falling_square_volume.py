@@ -26,8 +26,9 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from pfem_dolfinx import Kind
+from pfem_dolfinx import Kind, io
 from pfem_dolfinx.cli import add_draw_options, draw_seeds, folder, positive
+from pfem_dolfinx.interrupt import closing_output
 
 DEMO = Path(__file__).resolve().parents[1] / "demos" / "falling_square.py"
 
@@ -107,9 +108,7 @@ def plot(path, runs: dict, demo) -> None:
         ax.set_xlabel("t [s]")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, ncol=1 if ax is left else 3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    io.save_figure(fig, path)
 
 
 def main(argv=None):
@@ -134,17 +133,23 @@ def main(argv=None):
                                      remesh_projection=args.remesh_projection,
                                      checkpoints=args.checkpoints, jitter=jitter, seed=seed)
                     for h in args.sizes} for seed in seeds}
-    if comm.rank == 0:
-        print("\nfalling square, alpha = 1.4, V = fluid mesh + flying particles + escaped water:")
-        for seed, runs in draws.items():
-            lead = "" if seed is None else f"seed {seed} (jitter {jitter:g} h): "
-            for h, (sim, failure) in runs.items():
-                print(lead + summary(h, sim, failure, demo))
-        if len(draws) > 1:
-            print(spread(draws, jitter, demo))
-        plot(args.out / "volume.png", draws[seeds[0]], demo)
-        print(f"wrote {args.out / 'volume.png'}", flush=True)
+    with closing_output(comm):   # a stop signal waits for the summary and the plot
+        if comm.rank == 0:
+            write_summary(args, draws, jitter, seeds, demo)
     return draws[seeds[0]] if len(seeds) == 1 else draws
+
+
+def write_summary(args, draws: dict, jitter: float, seeds: list, demo) -> None:
+    """Print each run's numbers (and the draws' spread) and plot the first draw."""
+    print("\nfalling square, alpha = 1.4, V = fluid mesh + flying particles + escaped water:")
+    for seed, runs in draws.items():
+        lead = "" if seed is None else f"seed {seed} (jitter {jitter:g} h): "
+        for h, (sim, failure) in runs.items():
+            print(lead + summary(h, sim, failure, demo))
+    if len(draws) > 1:
+        print(spread(draws, jitter, demo))
+    plot(args.out / "volume.png", draws[seeds[0]], demo)
+    print(f"wrote {args.out / 'volume.png'}", flush=True)
 
 
 def spread(draws: dict, jitter: float, demo) -> str:
