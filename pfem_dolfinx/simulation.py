@@ -65,7 +65,7 @@ from .fluid import INVERTED, FluidSettings, FractionalStep, StepResult
 from .mesher import RemeshSettings, alpha_shape
 from .particles import Kind, ParticleCloud
 from .volume import facet_normals, recover_volume, signed_measure, time_to_inversion
-from .walls import behind_wall, beside_every_wall, slip_normals
+from .walls import behind_wall, beside_every_wall, slip_normals, surface_depth
 
 __all__ = ["TimeSettings", "Simulation", "StepInfo", "SparseFluidWarning"]
 
@@ -1465,9 +1465,40 @@ def _check_nothing_behind_walls(cloud: ParticleCloud, gravity) -> None:
     wall's gap); in the cloud a run starts from they are a set-up mistake, and removing
     them would silently take water the user asked for.
     """
-    _refuse_fluid(cloud, behind_wall(cloud, down=_down(gravity)),
-                  "inside or behind a wall or below every wall (on the side its normals do "
-                  "not point to)", "move them to the fluid side of the walls or leave them out")
+    behind = behind_wall(cloud, down=_down(gravity))
+    remedy = "move them to the fluid side of the walls or leave them out"
+    turned = _walls_turned_away(cloud, behind, gravity) if behind.any() else []
+    if turned:
+        # A polyline walked the wrong way has its normals pointing away from the fluid
+        # (and its extra layers laid on the fluid's side): the error said only that the
+        # fluid was behind a wall.
+        remedy = (f"the normals of wall body {', '.join(str(b) for b in turned)} point away "
+                  "from this fluid (and its extra layers lie on the fluid's side): walk its "
+                  "geometry.wall polyline the other way, with the fluid on the left of travel "
+                  "(a tank down its left wall, along the floor, up its right wall; a closed "
+                  "obstacle clockwise, a closed container counter-clockwise)")
+    _refuse_fluid(cloud, behind, "inside or behind a wall or below every wall (on the side "
+                  "its normals do not point to)", remedy)
+
+
+def _walls_turned_away(cloud: ParticleCloud, behind: np.ndarray, gravity) -> list[int]:
+    """The wall bodies whose normals, turned round, would leave no fluid particle behind
+    any wall (where the starting fluid is behind them): walls walked the wrong way.
+
+    Water truly inside an obstacle is not one: turned round, the obstacle's normals put
+    the water around it behind it instead."""
+    _, under = surface_depth(cloud)
+    judged = under[behind & (under >= 0)]
+    turned = []
+    for body in np.unique(cloud.body[judged]):
+        flipped = cloud.copy()
+        own = (cloud.kind == Kind.WALL) & (cloud.body == body)
+        flipped.normal[own] *= -1.0
+        still = behind_wall(flipped, down=_down(gravity))
+        if not still[cloud.body[np.maximum(surface_depth(flipped)[1], 0)] == body].any() \
+                and still.sum() < behind.sum():
+            turned.append(int(body))
+    return turned
 
 
 def _check_nothing_beside_every_wall(cloud: ParticleCloud, gravity) -> None:

@@ -170,3 +170,42 @@ def test_water_that_fell_past_every_wall_along_gravity_escapes():
     with pytest.raises(ValueError, match="below every wall"):
         Simulation(MPI.COMM_WORLD, ParticleCloud.concatenate([cloud, ParticleCloud([[2.0, 0.2]], h)]),
                    FluidSettings(gravity=(9.81, 0.0)))
+
+
+def _start(cloud):
+    from mpi4py import MPI
+
+    from pfem_dolfinx.simulation import Simulation
+
+    return Simulation(MPI.COMM_WORLD, cloud)
+
+
+def _square(x0, x1, y0, y1):          # clockwise
+    return np.array([[x0, y0], [x0, y1], [x1, y1], [x1, y0]])
+
+
+def test_a_wall_walked_the_wrong_way_is_named_as_such():
+    # The error said only that the fluid started behind a wall: not that the tank's
+    # polyline was walked with the fluid on its right, nor which wall.
+    h = 0.02
+    water = geometry.box([h, h], [0.2, 0.2], h)
+    backwards = geometry.wall([[0.4, 0.4], [0.4, 0.0], [0.0, 0.0], [0.0, 0.4]], h, layers=2)
+    with pytest.raises(ValueError, match="normals of wall body 0 point away .* the other way"):
+        _start(ParticleCloud.concatenate([water, backwards]))
+    # An obstacle walked counter-clockwise (body 1) in a right tank (body 0).
+    pool = geometry.box([h, h], [0.38, 0.2], h)
+    away = np.maximum(np.maximum(0.25 - pool.x[:, 0], pool.x[:, 0] - 0.33),
+                      np.maximum(0.05 - pool.x[:, 1], pool.x[:, 1] - 0.13)) >= 2 * h - 1e-9
+    pool = pool.subset(np.flatnonzero(away))
+    square = _square(0.25, 0.33, 0.05, 0.13)
+    tank = geometry.tank([0.4, 0.4], h, layers=2)
+    with pytest.raises(ValueError, match="normals of wall body 1 point away"):
+        _start(ParticleCloud.concatenate([
+            pool, geometry.wall(square[::-1], h, layers=2, closed=True, body=1), tank]))
+    _start(ParticleCloud.concatenate([pool, geometry.wall(square, h, layers=2, closed=True,
+                                                          body=1), tank]))
+    # Water truly inside a (clockwise) obstacle is not a wall walked the wrong way.
+    block = geometry.wall(_square(0.1, 0.18, 0.05, 0.13), h, layers=2, closed=True, body=1)
+    with pytest.raises(ValueError, match="start inside or behind a wall") as error:
+        _start(ParticleCloud.concatenate([water, block, tank]))
+    assert "the other way" not in str(error.value)
