@@ -14,13 +14,19 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 
 import numpy as np
 
 from .checks import is_real
 from .particles import Kind, ParticleCloud
 
-__all__ = ["box", "polygon", "wall", "tank", "gmsh_nodes", "from_gmsh"]
+__all__ = ["box", "polygon", "wall", "tank", "gmsh_nodes", "from_gmsh", "CornerSlipWarning"]
+
+
+class CornerSlipWarning(UserWarning):
+    """``wall(..., slip=True)`` left half or more of its particles no-slip: they are
+    corners, vertices where the polyline turns (a curve given as a polyline)."""
 
 # Qhull (scipy's Delaunay) and Triangle number the points of a triangulation with
 # int32: a cloud of more points cannot be meshed at all.
@@ -315,7 +321,9 @@ def wall(points, h, layers=1, body=0, kind=Kind.WALL, slip=False,
         layers: number of particle layers.
         body, kind: the wall's id and kind.
         slip: mark the particles slip (only the normal velocity prescribed), except at
-            corners, which have no single slip direction.
+            corners, which have no single slip direction: every vertex where the
+            polyline turns. A :class:`CornerSlipWarning` says when that leaves half the
+            wall or more no-slip (a curve of vertices h apart is all corners).
         closed: the polyline goes on from its last point back to its first: an obstacle
             standing in the fluid (walk it clockwise, so that the fluid is outside).
             Give each vertex once. Its layers lie inside, so it must be at least
@@ -335,17 +343,31 @@ def wall(points, h, layers=1, body=0, kind=Kind.WALL, slip=False,
     # Every layer is about as long as the first: refused before any is made.
     _count_check("wall", _polyline_count(points, h, closed) * layers, h, 2)
     if closed:
-        return _closed_wall(points, h, layers, body, kind, bool(slip))
-    line = _polyline_points(points, h, closed=False)
-    normal, corner = _polyline_normals(points, h)
-    # The layers are offset along the central-difference direction (at a corner it
-    # weighs the two segments by their spacings): positions as they have always been.
-    tangent = np.gradient(line, axis=0)
-    tangent /= np.linalg.norm(tangent, axis=1)[:, None]
-    right = np.column_stack([tangent[:, 1], -tangent[:, 0]])
-    x = np.vstack([line + k * h * right for k in range(layers)])
-    return ParticleCloud(x, h, kind=kind, body=body, normal=np.tile(normal, (layers, 1)),
-                         slip=np.tile(bool(slip) & ~corner, layers))
+        cloud = _closed_wall(points, h, layers, body, kind, bool(slip))
+    else:
+        line = _polyline_points(points, h, closed=False)
+        normal, corner = _polyline_normals(points, h)
+        # The layers are offset along the central-difference direction (at a corner it
+        # weighs the two segments by their spacings): positions as they have always been.
+        tangent = np.gradient(line, axis=0)
+        tangent /= np.linalg.norm(tangent, axis=1)[:, None]
+        right = np.column_stack([tangent[:, 1], -tangent[:, 0]])
+        x = np.vstack([line + k * h * right for k in range(layers)])
+        cloud = ParticleCloud(x, h, kind=kind, body=body, normal=np.tile(normal, (layers, 1)),
+                              slip=np.tile(bool(slip) & ~corner, layers))
+    if slip and 2 * int(cloud.slip.sum()) <= cloud.n:
+        # A half circle of vertices h apart turns at every vertex: 4 of its 190 particles
+        # slipped (the open ends) and the bowl ran as a no-slip wall without a word.
+        # Slip at such a bend, with the averaged normal, was tried and not kept: the
+        # wall's pressure force there is not along that normal, and water at rest in
+        # the bowl moved at 0.02 sqrt(g H) (h = 0.012 m, R = 0.3 m).
+        warnings.warn(
+            f"wall(..., slip=True): {cloud.n - int(cloud.slip.sum())} of its {cloud.n} "
+            "particles are corners (vertices where the polyline turns), which are never "
+            "slip, so this wall is mostly no-slip; for a slip curve give its vertices a "
+            "few h apart (3 h: two thirds of the particles slip, on the straight pieces "
+            "between them)", CornerSlipWarning, stacklevel=2)
+    return cloud
 
 
 def _closed_wall(points, h, layers, body, kind, slip) -> ParticleCloud:

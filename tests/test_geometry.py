@@ -1,3 +1,5 @@
+import warnings
+
 import numpy as np
 import pytest
 import scipy.spatial
@@ -303,3 +305,26 @@ def test_a_shape_larger_than_the_memory_is_refused(monkeypatch):
                                          r"arrays alone take 0.000918 GB, more than this machine.s 0.0005 GB"):
         geometry.box([0, 0], [1, 1], 0.01)
     assert geometry.box([0, 0], [1, 1], 0.1).n == 121
+
+
+@pytest.mark.parametrize("closed", [False, True])
+def test_a_slip_curve_that_is_all_corners_says_so(closed):
+    # A bowl of vertices h apart turns at every vertex: every vertex is a corner, and
+    # wall(arc, slip=True) was a no-slip wall but for its two open ends, without a word.
+    h, R = 0.012, 0.3
+    def arc(step):
+        if closed:      # a disc obstacle, walked clockwise
+            count = int(round(2 * np.pi * R / (step * h)))
+            angle = np.linspace(0.0, -2 * np.pi, count, endpoint=False)
+        else:           # a half-circle bowl, walked with the water on the left
+            angle = np.linspace(np.pi, 2 * np.pi, int(round(np.pi * R / (step * h))) + 1)
+        return R * np.column_stack([np.cos(angle), np.sin(angle)])
+    with pytest.warns(geometry.CornerSlipWarning, match=r"\d+ of its \d+ particles are corners"):
+        bowl = geometry.wall(arc(1), h, layers=2, slip=True, closed=closed)
+    assert bowl.slip.sum() == (0 if closed else 4)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        coarse = geometry.wall(arc(3), h, layers=2, slip=True, closed=closed)
+        geometry.wall(arc(1), h, layers=2, closed=closed)              # no slip asked
+        geometry.tank([1.0, 0.5], 0.1, layers=2, slip=True)
+    assert coarse.slip.mean() > 0.6
