@@ -67,11 +67,15 @@ from .particles import Kind, ParticleCloud
 from .volume import facet_normals, recover_volume, signed_measure, time_to_inversion
 from .walls import behind_wall, beside_every_wall, slip_normals, surface_depth
 
-__all__ = ["TimeSettings", "Simulation", "StepInfo", "SparseFluidWarning"]
+__all__ = ["TimeSettings", "Simulation", "StepInfo", "SparseFluidWarning", "CoarseWallWarning"]
 
 
 class SparseFluidWarning(UserWarning):
     """The starting fluid is much sparser than its h: it starts as spray."""
+
+
+class CoarseWallWarning(UserWarning):
+    """The walls' particles are much farther apart than the fluid's h."""
 
 
 @dataclass(frozen=True)
@@ -1270,6 +1274,7 @@ def _check_cloud(cloud: ParticleCloud, fluid: FluidSettings, remesh: RemeshSetti
     _check_nothing_beside_every_wall(cloud, fluid.gravity)
     _check_nothing_against_walls(cloud, remesh)
     _check_spacing_is_h(cloud, remesh)
+    _check_walls_as_fine_as_fluid(cloud)
     if remesh.refines_near_walls() and cloud.gdim == 3:
         # Measured: a 3-D tank at rest with wall_refinement=0.5 had its floor pressure
         # at 0.45 rho g H after 20 steps, moved at 0.39 sqrt(g H) and retried 5 steps.
@@ -1557,6 +1562,35 @@ def _check_spacing_is_h(cloud: ParticleCloud, remesh: RemeshSettings) -> None:
     if ratio > high:
         warnings.warn(said + "; with this h no cell passes the alpha shape and the fluid "
                       "flies as spray", SparseFluidWarning, stacklevel=4)
+
+
+# Walls spaced more than this many fluid h apart are said: at twice the fluid's h the
+# volume of a collapsing column (h = 0.02 m, 40 steps) jumped by 8.5 % in one remesh,
+# against at most 1.4 % with walls at its h.
+_COARSE_WALL = 1.5
+
+
+def _check_walls_as_fine_as_fluid(cloud: ParticleCloud) -> None:
+    """Warn when the wall particles are much farther apart than the fluid's h.
+
+    The fluid meets a wall through cells between fluid and wall particles, which the
+    alpha shape judges by the fluid's h: between wall particles 2 h apart they come and
+    go, and the water's volume jumps with them. Finer walls are fine (the wall
+    refinement's fluid is finer than its walls, the other way round).
+    """
+    walls = cloud.kind == Kind.WALL
+    fluid = cloud.kind == Kind.FLUID
+    if walls.sum() < 2 or not fluid.any():
+        return
+    spacing = float(np.median(scipy.spatial.cKDTree(cloud.x[walls]).query(cloud.x[walls], k=2)[0][:, 1]))
+    h = float(np.median(cloud.h[fluid]))
+    if spacing > _COARSE_WALL * h:
+        warnings.warn(
+            f"the wall particles are {spacing:.4g} apart (median nearest distance), "
+            f"{spacing / h:.3g} times the fluid's h = {h:.4g}: the cells between water "
+            "and wall then come and go and the volume jumps (8.5 % in one step measured "
+            "at twice h); make the walls with the fluid's h (geometry.tank(size, h))",
+            CoarseWallWarning, stacklevel=4)
 
 
 def _refuse_fluid(cloud: ParticleCloud, mask: np.ndarray, where: str, remedy: str) -> None:

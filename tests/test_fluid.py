@@ -1,12 +1,14 @@
 """The fractional-step fluid solver and the simulation loop: physics with tolerances."""
 
+import warnings
+
 import numpy as np
 import pytest
 from mpi4py import MPI
 
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry
 from pfem_dolfinx.fluid import FluidSettings, FractionalStep
-from pfem_dolfinx.simulation import SparseFluidWarning, Simulation, TimeSettings
+from pfem_dolfinx.simulation import CoarseWallWarning, SparseFluidWarning, Simulation, TimeSettings
 
 from conftest import lattice_tank_3d
 
@@ -161,6 +163,21 @@ def test_a_spray_with_no_mesh_flies_and_rests_where_it_lands(comm):
     walls = sim.cloud.x[~fluid]
     gaps = np.linalg.norm(sim.cloud.x[fluid][:, None] - walls[None], axis=2).min(axis=1)
     assert (gaps >= 0.5 * h).all() and (sim.cloud.x[fluid, 1] > 0).all()
+
+
+def test_walls_coarser_than_the_fluid_are_said(comm):
+    # Walls at twice the fluid's h: the column's volume jumped by 8.5 % in one remesh of
+    # 40 steps (a user's mistake the set-up did not name). The fluid's h and finer walls
+    # (as the wall refinement has the fluid finer than the walls) say nothing.
+    h = 0.02
+    water = geometry.box([h, h], [0.2, 0.2], h)
+    with pytest.warns(CoarseWallWarning, match="2 times the fluid's h = 0.02"):
+        _simulation(comm, ParticleCloud.concatenate([water, geometry.tank([0.4, 0.4], 2 * h, layers=2)]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", CoarseWallWarning)
+        for wall_h in (h, h / 2):
+            _simulation(comm, ParticleCloud.concatenate([water, geometry.tank([0.4, 0.4], wall_h,
+                                                                              layers=2)]))
 
 
 def test_two_droplets_that_meet_in_the_air_keep_their_water(comm):
