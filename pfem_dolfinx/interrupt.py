@@ -130,7 +130,8 @@ def closing_output(comm, log=print):
     a run); at its end the ranks agree on it, and every rank then raises what the
     signal would have (:func:`raise_for`), so that the script stops as a stopped run
     does, with its output written. Collective: enter and leave it on every rank,
-    also where only rank 0 writes.
+    also where only rank 0 writes. An error in the block goes on as it is, after the
+    ranks agreed (an error on rank 0 only does not leave the others waiting).
 
     Args:
         comm: the communicator whose ranks stop together.
@@ -141,7 +142,12 @@ def closing_output(comm, log=print):
             log(f"{signal.Signals(signum).name}: stopping once the output is written", flush=True)
 
     with StopAtStepEnd(comm, on_signal=say) as stop:
-        yield
-        received = stop.requested()
+        try:
+            yield
+        finally:
+            # Also when the block raised on this rank only (rank 0's plot failed): the
+            # other ranks are in this all-reduce, and without it waited for ever where
+            # the script used to end with the error. The error then goes on.
+            received = stop.requested()
     if received:
         raise_for(received)

@@ -176,6 +176,26 @@ def test_a_signal_during_the_closing_output_waits_for_it(comm, shared_tmp, handl
         pass
 
 
+def test_an_error_in_the_closing_output_on_one_rank_leaves_none_waiting(comm, handlers,
+                                                                        no_hang):
+    """Rank 0's plot fails (a full disk, a missing matplotlib): its error goes on, and
+    the other ranks are not left in the closing all-reduce (they waited for ever,
+    where the script without ``closing_output`` ended with the error)."""
+    with pytest.raises(OSError, match="disk full") if comm.rank == 0 else _nothing():
+        with interrupt.closing_output(comm):
+            if comm.rank == 0:
+                raise OSError("disk full")
+    # Every rank is out of the block, at the same collective.
+    assert comm.allreduce(1) == comm.size
+    assert signal.getsignal(signal.SIGUSR1) == signal.SIG_DFL
+
+
+def _nothing():
+    import contextlib
+
+    return contextlib.nullcontext()
+
+
 def test_the_pid_to_stop_is_that_of_mpirun_or_none(comm):
     """``launcher_pid``, the pid the run's first line names for ``kill -USR1``: the
     parent process when mpirun (or prterun, its name under Open MPI 5) started this
