@@ -1488,7 +1488,7 @@ def _check_nothing_behind_walls(cloud: ParticleCloud, gravity) -> None:
 
 def _walls_turned_away(cloud: ParticleCloud, behind: np.ndarray, gravity) -> list[int]:
     """The wall bodies whose normals, turned round, would leave no fluid particle behind
-    any wall (where the starting fluid is behind them): walls walked the wrong way.
+    them (where the starting fluid is behind them): walls walked the wrong way.
 
     Water truly inside an obstacle is not one: turned round, the obstacle's normals put
     the water around it behind it instead."""
@@ -1499,9 +1499,13 @@ def _walls_turned_away(cloud: ParticleCloud, behind: np.ndarray, gravity) -> lis
         flipped = cloud.copy()
         own = (cloud.kind == Kind.WALL) & (cloud.body == body)
         flipped.normal[own] *= -1.0
-        still = behind_wall(flipped, down=_down(gravity))
-        if not still[cloud.body[np.maximum(surface_depth(flipped)[1], 0)] == body].any() \
-                and still.sum() < behind.sum():
+        depth = surface_depth(flipped)
+        still = behind_wall(flipped, down=_down(gravity), depth=depth)
+        # Judged behind this body's particles; -1 (in front of every wall particle,
+        # below every wall) is no one's: taken as particle 0, it was this body's when
+        # the wall came first in the cloud, and a drop below every wall then hid it.
+        judged_here = (depth[1] >= 0) & (cloud.body[np.maximum(depth[1], 0)] == body)
+        if not still[judged_here].any() and still.sum() < behind.sum():
             turned.append(int(body))
     return turned
 

@@ -209,3 +209,16 @@ def test_a_wall_walked_the_wrong_way_is_named_as_such():
     with pytest.raises(ValueError, match="start inside or behind a wall") as error:
         _start(ParticleCloud.concatenate([water, block, tank]))
     assert "the other way" not in str(error.value)
+
+
+def test_a_wall_walked_the_wrong_way_is_named_wherever_it_is_in_the_cloud():
+    # With a drop below every wall as well (judged behind no wall particle, -1), the
+    # tank was named only when the water came first in the cloud: -1 was read as
+    # particle 0, the tank's own when it came first.
+    h = 0.02
+    water = geometry.box([h, h], [0.2, 0.2], h)
+    backwards = geometry.wall([[0.4, 0.4], [0.4, 0.0], [0.0, 0.0], [0.0, 0.4]], h, layers=2)
+    drop = ParticleCloud([[0.1, -0.3]], h)
+    for parts in ([water, backwards, drop], [backwards, water, drop]):
+        with pytest.raises(ValueError, match="37 fluid particle.*normals of wall body 0 point away"):
+            _start(ParticleCloud.concatenate(parts))
