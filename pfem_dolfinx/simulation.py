@@ -1274,7 +1274,7 @@ def _check_cloud(cloud: ParticleCloud, fluid: FluidSettings, remesh: RemeshSetti
     _check_nothing_beside_every_wall(cloud, fluid.gravity)
     _check_nothing_against_walls(cloud, remesh)
     _check_spacing_is_h(cloud, remesh)
-    _check_walls_as_fine_as_fluid(cloud)
+    _check_walls_as_fine_as_fluid(cloud, remesh)
     if remesh.refines_near_walls() and cloud.gdim == 3:
         # Measured: a 3-D tank at rest with wall_refinement=0.5 had its floor pressure
         # at 0.45 rho g H after 20 steps, moved at 0.39 sqrt(g H) and retried 5 steps.
@@ -1574,13 +1574,16 @@ def _check_spacing_is_h(cloud: ParticleCloud, remesh: RemeshSettings) -> None:
 _COARSE_WALL = 1.5
 
 
-def _check_walls_as_fine_as_fluid(cloud: ParticleCloud) -> None:
+def _check_walls_as_fine_as_fluid(cloud: ParticleCloud, remesh: RemeshSettings) -> None:
     """Warn when the wall particles are much farther apart than the fluid's h.
 
     The fluid meets a wall through cells between fluid and wall particles, which the
     alpha shape judges by the fluid's h: between wall particles 2 h apart they come and
-    go, and the water's volume jumps with them. Finer walls are fine (the wall
-    refinement's fluid is finer than its walls, the other way round).
+    go, and the water's volume jumps with them. Finer walls are fine. With the wall
+    refinement the walls carry the spacing and the fluid by them has
+    ``wall_refinement`` times theirs, by design: the bound is that much wider (fluid
+    started at h / 2 in a tank at h with 0.5 was told to make the walls at h / 2, which
+    would halve the refined spacing; its volume moved by 0.8 % in 40 steps).
     """
     walls = cloud.kind == Kind.WALL
     fluid = cloud.kind == Kind.FLUID
@@ -1588,7 +1591,7 @@ def _check_walls_as_fine_as_fluid(cloud: ParticleCloud) -> None:
         return
     spacing = float(np.median(scipy.spatial.cKDTree(cloud.x[walls]).query(cloud.x[walls], k=2)[0][:, 1]))
     h = float(np.median(cloud.h[fluid]))
-    if spacing > _COARSE_WALL * h:
+    if spacing > _COARSE_WALL * h / remesh.wall_refinement:
         warnings.warn(
             f"the wall particles are {spacing:.4g} apart (median nearest distance), "
             f"{spacing / h:.3g} times the fluid's h = {h:.4g}: the cells between water "

@@ -168,7 +168,7 @@ def test_a_spray_with_no_mesh_flies_and_rests_where_it_lands(comm):
 def test_walls_coarser_than_the_fluid_are_said(comm):
     # Walls at twice the fluid's h: the column's volume jumped by 8.5 % in one remesh of
     # 40 steps (a user's mistake the set-up did not name). The fluid's h and finer walls
-    # (as the wall refinement has the fluid finer than the walls) say nothing.
+    # say nothing.
     h = 0.02
     water = geometry.box([h, h], [0.2, 0.2], h)
     with pytest.warns(CoarseWallWarning, match="2 times the fluid's h = 0.02"):
@@ -178,6 +178,24 @@ def test_walls_coarser_than_the_fluid_are_said(comm):
         for wall_h in (h, h / 2):
             _simulation(comm, ParticleCloud.concatenate([water, geometry.tank([0.4, 0.4], wall_h,
                                                                               layers=2)]))
+
+
+def test_fluid_started_at_the_wall_refinement_spacing_is_not_coarse_walls(comm):
+    # The wall refinement has the fluid by the walls at wall_refinement times their
+    # spacing, by design: water started at h / 2 in a tank at h with 0.5 was told to
+    # make the walls at h / 2 (which would halve the refined spacing). Twice the
+    # refined spacing still says it.
+    h = 0.02
+    water = geometry.box([h, h], [0.2, 0.2], h / 2)
+    refined = RemeshSettings(wall_refinement=0.5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", CoarseWallWarning)
+        _simulation(comm, ParticleCloud.concatenate([water, geometry.tank([0.4, 0.4], h, layers=2)]),
+                    remesh=refined)
+    with pytest.warns(CoarseWallWarning, match="4 times the fluid's h = 0.01"):
+        _simulation(comm, ParticleCloud.concatenate([water, geometry.tank([0.4, 0.4], 2 * h,
+                                                                          layers=2)]),
+                    remesh=refined)
 
 
 def test_two_droplets_that_meet_in_the_air_keep_their_water(comm):
