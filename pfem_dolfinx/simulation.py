@@ -1597,7 +1597,9 @@ def _check_walls_as_fine_as_fluid(cloud: ParticleCloud, remesh: RemeshSettings) 
             f"{spacing / h:.3g} times the fluid's h = {h:.4g}: the cells between water "
             "and wall then come and go and the volume jumps (8.5 % in one step measured "
             "at twice h); make the walls with the fluid's h (geometry.tank(size, h))",
-            CoarseWallWarning, stacklevel=4)
+            # The caller of Simulation(...): past _check_cloud, the lambda, _attempt,
+            # _check_set_up and __init__ (4 named _attempt's line in simulation.py).
+            CoarseWallWarning, stacklevel=7)
 
 
 def _refuse_fluid(cloud: ParticleCloud, mask: np.ndarray, where: str, remedy: str) -> None:

@@ -171,8 +171,10 @@ def test_walls_coarser_than_the_fluid_are_said(comm):
     # say nothing.
     h = 0.02
     water = geometry.box([h, h], [0.2, 0.2], h)
-    with pytest.warns(CoarseWallWarning, match="2 times the fluid's h = 0.02"):
+    with pytest.warns(CoarseWallWarning, match="2 times the fluid's h = 0.02") as said:
         _simulation(comm, ParticleCloud.concatenate([water, geometry.tank([0.4, 0.4], 2 * h, layers=2)]))
+    # It names the line that made the Simulation (here _simulation's), not simulation.py's.
+    assert [w.filename for w in said if w.category is CoarseWallWarning] == [__file__]
     with warnings.catch_warnings():
         warnings.simplefilter("error", CoarseWallWarning)
         for wall_h in (h, h / 2):
