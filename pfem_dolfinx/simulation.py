@@ -1568,18 +1568,21 @@ def _check_spacing_is_h(cloud: ParticleCloud, remesh: RemeshSettings) -> None:
                       "flies as spray", SparseFluidWarning, stacklevel=4)
 
 
-# Walls spaced more than this many fluid h apart are said: at twice the fluid's h the
-# volume of a collapsing column (h = 0.02 m, 40 steps) jumped by 8.5 % in one remesh,
-# against at most 1.4 % with walls at its h.
+# Walls spaced more than this many fluid h apart are said. At twice the fluid's h a
+# collapsing column's volume changed by up to 0.56 % in one remesh against 0.19-0.39 %
+# with walls at its h (900 particles, h = 0.01 m, 150-450 steps; largest drift 0.27 %
+# against 0.22 %), and by 8.5 % once in a 91-particle one (1.4 % with walls at h).
 _COARSE_WALL = 1.5
 
 
 def _check_walls_as_fine_as_fluid(cloud: ParticleCloud, remesh: RemeshSettings) -> None:
     """Warn when the wall particles are much farther apart than the fluid's h.
 
-    The fluid meets a wall through cells between fluid and wall particles, which the
-    alpha shape judges by the fluid's h: between wall particles 2 h apart they come and
-    go, and the water's volume jumps with them. Finer walls are fine. With the wall
+    The fluid meets a wall through cells on the wall's facets: on facets 2 h long they
+    are larger, and the water's volume jumps as they come and go (the same with the
+    walls' h attribute at the fluid's h, so it is the spacing; walls made at 2 h also
+    have the alpha shape pass their cells up to 2.3 h, by the nodes' mean h). Finer
+    walls are fine. With the wall
     refinement the walls carry the spacing and the fluid by them has
     ``wall_refinement`` times theirs, by design: the bound is that much wider (fluid
     started at h / 2 in a tank at h with 0.5 was told to make the walls at h / 2, which
@@ -1595,8 +1598,9 @@ def _check_walls_as_fine_as_fluid(cloud: ParticleCloud, remesh: RemeshSettings) 
         warnings.warn(
             f"the wall particles are {spacing:.4g} apart (median nearest distance), "
             f"{spacing / h:.3g} times the fluid's h = {h:.4g}: the cells between water "
-            "and wall then come and go and the volume jumps (8.5 % in one step measured "
-            "at twice h); make the walls with the fluid's h (geometry.tank(size, h))",
+            "and wall are then larger, and the volume jumps as they come and go (at "
+            "twice h by up to 3 times as much a remesh as with walls at h); make the "
+            "walls with the fluid's h (geometry.tank(size, h))",
             # The caller of Simulation(...): past _check_cloud, the lambda, _attempt,
             # _check_set_up and __init__ (4 named _attempt's line in simulation.py).
             CoarseWallWarning, stacklevel=7)

@@ -166,9 +166,9 @@ def test_a_spray_with_no_mesh_flies_and_rests_where_it_lands(comm):
 
 
 def test_walls_coarser_than_the_fluid_are_said(comm):
-    # Walls at twice the fluid's h: the column's volume jumped by 8.5 % in one remesh of
-    # 40 steps (a user's mistake the set-up did not name). The fluid's h and finer walls
-    # say nothing.
+    # Walls at twice the fluid's h (a user's mistake the set-up did not name): the
+    # contact cells pass larger, and a column's volume changed up to 3 times as much a
+    # remesh. The fluid's h and finer walls say nothing.
     h = 0.02
     water = geometry.box([h, h], [0.2, 0.2], h)
     with pytest.warns(CoarseWallWarning, match="2 times the fluid's h = 0.02") as said:
