@@ -1473,7 +1473,11 @@ def _check_nothing_behind_walls(cloud: ParticleCloud, gravity) -> None:
     behind = behind_wall(cloud, down=_down(gravity))
     remedy = "move them to the fluid side of the walls or leave them out"
     turned = _walls_turned_away(cloud, behind, gravity) if behind.any() else []
-    if turned:
+    if turned and cloud.gdim == 3:
+        remedy = (f"the normals of wall body {', '.join(str(b) for b in turned)} point away "
+                  "from this fluid: turn them round (ParticleCloud.normal points into the "
+                  "fluid; geometry.tank makes them so)")
+    elif turned:
         # A polyline walked the wrong way has its normals pointing away from the fluid
         # (and its extra layers laid on the fluid's side): the error said only that the
         # fluid was behind a wall.
@@ -1565,7 +1569,7 @@ def _check_spacing_is_h(cloud: ParticleCloud, remesh: RemeshSettings) -> None:
         raise ValueError(said + "; with this h the first step would merge most of them")
     if ratio > high:
         warnings.warn(said + "; with this h no cell passes the alpha shape and the fluid "
-                      "flies as spray", SparseFluidWarning, stacklevel=4)
+                      "flies as spray", SparseFluidWarning, stacklevel=7)   # as CoarseWallWarning
 
 
 # Walls spaced more than this many fluid h apart are said. At twice the fluid's h a

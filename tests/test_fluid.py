@@ -142,9 +142,11 @@ def test_a_spray_with_no_mesh_flies_and_rests_where_it_lands(comm):
     start = np.array([[0.1 + 4 * h * i, 0.2 + 4 * h * j] for i in range(3) for j in range(2)])
     spray = ParticleCloud(start, h, v=np.tile([0.3, 0.0], (6, 1)))
     # Far sparser than h: said, as h may be wrong, but a spray is a state to start from.
-    with pytest.warns(SparseFluidWarning, match="median nearest distance is 4 times their h"):
+    with pytest.warns(SparseFluidWarning, match="median nearest distance is 4 times their h") as said:
         sim = _simulation(comm, ParticleCloud.concatenate([spray, geometry.tank([0.6, 0.4], h,
                                                                               layers=2)]), dt=dt)
+    # Named at the line that made the Simulation (_simulation, here), not inside it.
+    assert {w.filename for w in said if w.category is SparseFluidWarning} == {__file__}
     sim.run(np.inf, max_steps=20, progress_every=0)
     n = sim.step_count
     assert n == 20 and all(row["iterations"] == 0 for row in sim.history)

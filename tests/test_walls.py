@@ -211,6 +211,24 @@ def test_a_wall_walked_the_wrong_way_is_named_as_such():
     assert "the other way" not in str(error.value)
 
 
+def test_a_3d_wall_with_its_normals_turned_away_is_named_without_polyline_advice():
+    # In 3-D there is no polyline to walk the other way: the normals are to be turned.
+    from mpi4py import MPI
+
+    from pfem_dolfinx.fluid import FluidSettings
+    from pfem_dolfinx.simulation import Simulation
+
+    h = 0.05
+    water = geometry.box([h, h, h], [0.2, 0.2, 0.2], h)
+    tank = geometry.tank([0.3, 0.3, 0.3], h, layers=2)
+    turned = ParticleCloud(tank.x, h, kind=tank.kind, body=tank.body, normal=-tank.normal)
+    with pytest.raises(ValueError, match="normals of wall body 0 point away from this fluid: "
+                                         "turn them round") as error:
+        Simulation(MPI.COMM_WORLD, ParticleCloud.concatenate([water, turned]),
+                   FluidSettings(gravity=(0.0, 0.0, -9.81)))
+    assert "polyline" not in str(error.value)
+
+
 def test_a_wall_walked_the_wrong_way_is_named_wherever_it_is_in_the_cloud():
     # With a drop below every wall as well (judged behind no wall particle, -1), the
     # tank was named only when the water came first in the cloud: -1 was read as
