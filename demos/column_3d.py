@@ -177,6 +177,7 @@ def main(argv=None):
         failure = str(err)
     wall = time.perf_counter() - start
     done = sim.step_count - first_step
+    idle = f"nothing to run: t = {sim.t:.4f} s is already at --t-end {args.t_end:g}"
     # A stop signal from here on waits for the plot (the run itself is over).
     with closing_output(comm):
         if comm.rank == 0 and sim.history:
@@ -188,10 +189,9 @@ def main(argv=None):
                 print(f"{sim.step_count} steps to t = {sim.t:.3f} s in {wall:.1f} s "
                       f"({1e3 * wall / max(done, 1):.0f} ms/step); {numbers}", flush=True)
             else:
-                print(f"nothing to run: t = {sim.t:.4f} s is already at --t-end {args.t_end:g}; "
-                      f"the checkpoint's {sim.step_count} steps: {numbers}", flush=True)
+                print(f"{idle}; the checkpoint's {sim.step_count} steps: {numbers}", flush=True)
         elif comm.rank == 0 and not done and not failure:
-            print(f"nothing to run: t = {sim.t:.4f} s is already at --t-end {args.t_end:g}", flush=True)
+            print(idle, flush=True)
     if failure:
         raise RuntimeError(f"3-D column stopped at t = {sim.t:.3f} s: {failure}")
     return sim

@@ -188,8 +188,9 @@ def report(sim: Simulation, args, wall: float, done: int) -> None:
     checkpoint at or past ``--t-end`` made no step: its plot comes from the
     checkpoint's history, which is the whole run's."""
     history, a = sim.history, args.a
+    idle = f"nothing to run: t = {sim.t:.4f} s is already at --t-end {args.t_end:g}"
     if not history:
-        print(f"nothing to run: t = {sim.t:.4f} s is already at --t-end {args.t_end:g}", flush=True)
+        print(idle, flush=True)
         return
     error = plot_front(args.out / "front.png", history, a, args.reference)
     error_any = (front_error(history, a, args.reference, key="front_any")[0]
@@ -198,8 +199,7 @@ def report(sim: Simulation, args, wall: float, done: int) -> None:
     numbers = (f"front RMS error {100 * error:.1f} % (any mesh particle: {100 * error_any:.1f} %); "
                f"largest volume drift {100 * drift:.2f} %; wrote {args.out}")
     if not done:
-        print(f"nothing to run: t = {sim.t:.4f} s is already at --t-end {args.t_end:g}; "
-              f"the checkpoint's {sim.step_count} steps: {numbers}", flush=True)
+        print(f"{idle}; the checkpoint's {sim.step_count} steps: {numbers}", flush=True)
         return
     since = f" ({done} since the checkpoint)" if done < sim.step_count else ""
     print(f"{sim.step_count} steps{since} in {wall:.1f} s ({1e3 * wall / done:.1f} ms/step); "

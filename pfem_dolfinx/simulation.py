@@ -1473,16 +1473,15 @@ def _check_nothing_behind_walls(cloud: ParticleCloud, gravity) -> None:
     behind = behind_wall(cloud, down=_down(gravity))
     remedy = "move them to the fluid side of the walls or leave them out"
     turned = _walls_turned_away(cloud, behind, gravity) if behind.any() else []
+    away = f"the normals of wall body {', '.join(str(b) for b in turned)} point away from this fluid"
     if turned and cloud.gdim == 3:
-        remedy = (f"the normals of wall body {', '.join(str(b) for b in turned)} point away "
-                  "from this fluid: turn them round (ParticleCloud.normal points into the "
-                  "fluid; geometry.tank makes them so)")
+        remedy = (f"{away}: turn them round (ParticleCloud.normal points into the fluid; "
+                  "geometry.tank makes them so)")
     elif turned:
         # A polyline walked the wrong way has its normals pointing away from the fluid
         # (and its extra layers laid on the fluid's side): the error said only that the
         # fluid was behind a wall.
-        remedy = (f"the normals of wall body {', '.join(str(b) for b in turned)} point away "
-                  "from this fluid (and its extra layers lie on the fluid's side): walk its "
+        remedy = (f"{away} (and its extra layers lie on the fluid's side): walk its "
                   "geometry.wall polyline the other way, with the fluid on the left of travel "
                   "(a tank down its left wall, along the floor, up its right wall; a closed "
                   "obstacle clockwise, a closed container counter-clockwise)")
@@ -1592,11 +1591,11 @@ def _check_walls_as_fine_as_fluid(cloud: ParticleCloud, remesh: RemeshSettings) 
     started at h / 2 in a tank at h with 0.5 was told to make the walls at h / 2, which
     would halve the refined spacing; its volume moved by 0.8 % in 40 steps).
     """
-    walls = cloud.kind == Kind.WALL
+    walls = np.flatnonzero(cloud.kind == Kind.WALL)
     fluid = cloud.kind == Kind.FLUID
-    if walls.sum() < 2 or not fluid.any():
+    if walls.size < 2 or not fluid.any():
         return
-    spacing = float(np.median(scipy.spatial.cKDTree(cloud.x[walls]).query(cloud.x[walls], k=2)[0][:, 1]))
+    spacing = float(np.median(_nearest_distance(cloud, walls)[walls]))
     h = float(np.median(cloud.h[fluid]))
     if spacing > _COARSE_WALL * h / remesh.wall_refinement:
         warnings.warn(
