@@ -728,7 +728,8 @@ class _Step:
         self.lap = create("plain_laplacian") if laplacian else None
         self.implicit = projection == "implicit"
         self.B_scaled = self.A = self.PB = None
-        self.slip = _SlipWalls(fem, P, slip_normals) if slip_normals is not None else None
+        self.slip = (_SlipWalls(fem, P, slip_normals, fixed) if slip_normals is not None
+                     else None)
         self.timings["assembly"] += time.perf_counter() - tic
 
         self.fixed_rows = np.repeat(fixed[fem.dof_particle], bs)
@@ -806,6 +807,8 @@ class _Step:
             self.force, self.q_p = halves[:, 0].ravel(), halves[:, 1].ravel()
             if self.surface_force is not None:
                 self.force = self.force + self.surface_force
+            if self.slip is not None:
+                self.force = self.force + self.slip.wall_reaction(self.p_j)
         else:
             self.force, (_, self.q_p) = None, self._gradients(self.p_j)
         if first:   # pi^1 is the projection of p^n on this mesh (Step 4 at j = 0)
@@ -988,7 +991,8 @@ class _Step:
     def destroy(self) -> None:
         """Free every PETSc object: with a new mesh each step, leaks add up."""
         for obj in (self.B, self.L, self.lap, self.B_scaled, self.PB, self.A, self.ksp,
-                    None if self.slip is None else self.slip.projector):
+                    None if self.slip is None else self.slip.projector,
+                    None if self.slip is None else compat.petsc_vec(self.slip.reaction)):
             if obj is not None:
                 obj.destroy()
         # On 0.5 the PETSc vector of a Function outlives it unless destroyed: about
@@ -1007,16 +1011,94 @@ class _SlipWalls:
     rows) makes that node's block ``(I - n n^T) / m``. Since the projector is symmetric
     and idempotent, ``G^T (I - n n^T) M^-1 G = G^T P W B`` with P applied to the
     velocity rows of the scaled [G; Q^T] only, so S stays one product.
+
+    A frictionless wall pushes on the water along the normals of its facets, with the
+    water's pressure there. The strong condition keeps only the part of that push
+    along the node's normal; where the wall bends at a slip node (its normal the
+    average of its facets'), the facets' pushes also have a part along the wall, which
+    at rest balances the weight of the water above the bend. Without it, water at
+    rest in a slip bowl moved (1e-2 sqrt(g H) after 40 steps): see
+    :meth:`wall_reaction`.
     """
 
-    __slots__ = ("nodes", "normals", "projector")
+    __slots__ = ("nodes", "normals", "projector", "facet_nodes", "facet_dofs",
+                 "opposite", "reaction", "is_slip")
 
-    def __init__(self, fem: FemMesh, P, slip_normals: np.ndarray):
+    def __init__(self, fem: FemMesh, P, slip_normals: np.ndarray, fixed: np.ndarray):
         bs = fem.mesh.geometry.dim
         normals = np.asarray(slip_normals, dtype=float)[fem.dof_particle]
         self.nodes = np.flatnonzero(normals.any(axis=1))      # local dofs, ghosts too
         self.normals = normals[self.nodes]
         self.projector = self._projector(fem, P, bs)
+        self.is_slip = np.zeros(len(fem.dof_particle), dtype=bool)
+        self.is_slip[self.nodes] = True
+        walls = np.asarray(fixed, dtype=bool) | np.asarray(slip_normals).any(axis=1)
+        self._wall_facets(fem, walls)
+        self.reaction = dolfinx.fem.Function(fem.W)
+
+    def _wall_facets(self, fem: FemMesh, walls: np.ndarray) -> None:
+        """The facets of this rank's cells made only of wall nodes, one at least slip:
+        their geometry nodes and dofs (the same local layout for P1) and the node of
+        their cell that is not on them (which side the water is on)."""
+        mesh = fem.mesh
+        tdim = mesh.topology.dim
+        owned = mesh.topology.index_map(tdim).size_local     # no ghost cells, but be sure
+        nodes = compat.geometry_dofmap(mesh)[:owned]
+        dofs = compat.dofmap_list(fem.V)[:owned]
+        on_wall = walls[fem.node_particle][nodes]
+        slipping = self.is_slip[dofs]
+        facet_nodes, facet_dofs, opposite = [], [], []
+        for k in range(tdim + 1):
+            rest = [j for j in range(tdim + 1) if j != k]
+            keep = on_wall[:, rest].all(axis=1) & slipping[:, rest].any(axis=1)
+            facet_nodes.append(nodes[keep][:, rest])
+            facet_dofs.append(dofs[keep][:, rest])
+            opposite.append(nodes[keep, k])
+        self.facet_nodes = np.concatenate(facet_nodes)
+        self.facet_dofs = np.concatenate(facet_dofs)
+        self.opposite = np.concatenate(opposite)
+
+    def wall_reaction(self, p) -> np.ndarray:
+        """``sum_F int_F p N_i n_F`` over the wall facets F of the slip nodes' cells, in
+        the slip nodes' velocity rows (zero elsewhere), n_F the facet's unit normal out
+        of the water: added to the residual K v - f - G p, whose negative drives v.
+
+        ``-int p div w`` leaves at a wall node the water's push on the wall,
+        ``int_Gamma p N_i n`` outwards, for the wall's reaction to balance; the strong
+        condition balances only its part along the node's normal. A frictionless wall
+        pushes back along each of its facets' normals with the water's pressure there,
+        ``-int_F p N_i n_F``: this is that reaction (as a residual, its negative), of
+        which the condition then overwrites the normal part. On straight walls it is
+        along the node's normal and changes nothing; at a bend its part along the wall
+        holds up the water above it. A facet inside the mesh gets opposite normals from
+        its two cells and cancels; a facet in a cell of another rank is summed in by
+        the ghost update.
+        """
+        values = compat.petsc_vec(self.reaction)
+        _zero(values)
+        array = self.reaction.x.array
+        bs = self.normals.shape[1]
+        if len(self.facet_nodes):
+            x = self.reaction.function_space.mesh.geometry.x[:, :bs]
+            corners = x[self.facet_nodes]                              # (f, d, d)
+            edges = corners[:, 1:] - corners[:, :1]
+            if bs == 2:
+                area_normal = np.column_stack([edges[:, 0, 1], -edges[:, 0, 0]])
+            else:
+                area_normal = 0.5 * np.cross(edges[:, 0], edges[:, 1])
+            inward = np.einsum("ij,ij->i", area_normal, x[self.opposite] - corners[:, 0]) > 0
+            area_normal[inward] *= -1.0
+            # int_F p N_i for P1 on a simplex facet of d nodes: |F| (p_i + sum p) / (d (d + 1)).
+            facet_p = p.x.array[self.facet_dofs]
+            share = (facet_p + facet_p.sum(axis=1, keepdims=True)) / (bs * (bs + 1))
+            force = np.zeros((len(array) // bs, bs))
+            np.add.at(force, self.facet_dofs.ravel(),
+                      (share[:, :, None] * area_normal[:, None, :]).reshape(-1, bs))
+            array[:] = force.ravel()
+        _finish(values)
+        force = array.reshape(-1, bs)
+        force[~self.is_slip] = 0.0
+        return array.copy()
 
     def _projector(self, fem: FemMesh, P, bs: int):
         """I on the pair space, with I - n n^T on the velocity rows of owned slip nodes."""

@@ -6,8 +6,10 @@ simplices against. Combine them with :meth:`ParticleCloud.concatenate`.
 
 :func:`wall` and :func:`tank` also set the wall normal of every particle (pointing into
 the fluid side; every layer carries the normal of the surface) and, with ``slip=True``,
-the slip flag. A corner (or a 3-D edge) has no single wall direction: its particles get
-the normalised average of the normals of the faces that meet there and are never slip.
+the slip flag. Where a wall turns, its particles get the normalised average of the
+normals of the faces that meet there; a gentle bend (a curve given as a polyline, up to
+``slip_bend`` degrees) still slips along it, a corner (a sharper turn, a tank's
+corners, a 3-D edge) has no single wall direction and is never slip.
 """
 
 from __future__ import annotations
@@ -20,13 +22,20 @@ import numpy as np
 
 from .checks import is_real
 from .particles import Kind, ParticleCloud
+from .walls import SLIP_BEND_MAX
 
-__all__ = ["box", "polygon", "wall", "tank", "gmsh_nodes", "from_gmsh", "CornerSlipWarning"]
+__all__ = ["box", "polygon", "wall", "tank", "gmsh_nodes", "from_gmsh", "CornerSlipWarning",
+           "SLIP_BEND"]
+
+
+#: The sharpest turn of a slip wall's polyline, in degrees, at which its particle still
+#: slips (:func:`wall`): a curve's bends slip, a tank's corners do not.
+SLIP_BEND = SLIP_BEND_MAX
 
 
 class CornerSlipWarning(UserWarning):
     """``wall(..., slip=True)`` left half or more of its particles no-slip: they are
-    corners, vertices where the polyline turns (a curve given as a polyline)."""
+    corners, vertices where the polyline turns by more than ``slip_bend``."""
 
 # Qhull (scipy's Delaunay) and Triangle number the points of a triangulation with
 # int32: a cloud of more points cannot be meshed at all.
@@ -273,12 +282,14 @@ def polygon(vertices, h, kind=Kind.FLUID, body=-1, material=0) -> ParticleCloud:
     return ParticleCloud(np.vstack([edge, inner]), h, kind=kind, body=body, material=material)
 
 
-def _polyline_normals(vertices: np.ndarray, h: float, closed: bool = False):
+def _polyline_normals(vertices: np.ndarray, h: float, closed: bool = False,
+                      slip_bend: float = 0.0):
     """Unit normals on the left of travel at the points of :func:`_polyline_points`.
 
-    Returns ``(normal, corner)``: an interior vertex where the direction changes is a
-    corner, with the normalised average of its two segments' normals (every vertex of a
-    closed polyline is interior).
+    Returns ``(normal, corner)``: an interior vertex where the direction turns by more
+    than ``slip_bend`` degrees is a corner; every interior vertex gets the normalised
+    average of its two segments' normals (every vertex of a closed polyline is
+    interior).
     """
     ends = np.vstack([vertices, vertices[:1]]) if closed else vertices
     step = np.diff(ends, axis=0)
@@ -303,12 +314,13 @@ def _polyline_normals(vertices: np.ndarray, h: float, closed: bool = False):
         if size < 1e-12:
             raise ValueError(f"wall turns back on itself at point {s}: no fluid side there")
         normal[start] = average / size
-        corner[start] = left[s - 1] @ left[s] < 1.0 - 1e-12
+        turn = np.degrees(np.arccos(np.clip(left[s - 1] @ left[s], -1.0, 1.0)))
+        corner[start] = turn > slip_bend + 1e-9
     return normal, corner
 
 
 def wall(points, h, layers=1, body=0, kind=Kind.WALL, slip=False,
-         closed=False) -> ParticleCloud:
+         closed=False, slip_bend=SLIP_BEND) -> ParticleCloud:
     """Fixed particles along a 2-D polyline, ``layers`` deep, with their wall normals.
 
     The fluid side is the left of the direction of travel: walk a tank's walls with the
@@ -321,9 +333,15 @@ def wall(points, h, layers=1, body=0, kind=Kind.WALL, slip=False,
         layers: number of particle layers.
         body, kind: the wall's id and kind.
         slip: mark the particles slip (only the normal velocity prescribed), except at
-            corners, which have no single slip direction: every vertex where the
-            polyline turns. A :class:`CornerSlipWarning` says when that leaves half the
-            wall or more no-slip (a curve of vertices h apart is all corners).
+            corners, which have no single slip direction: the vertices where the
+            polyline turns by more than ``slip_bend``. A :class:`CornerSlipWarning`
+            says when that leaves half the wall or more no-slip.
+        slip_bend: the sharpest turn, in degrees, at which a vertex of a slip wall
+            still slips, along the average of its two segments' normals (a curve given
+            as a polyline, a bowl, a cylinder). The wall's push there is that of its
+            two segments, with the water's pressure on each, so water at rest in a
+            slip bowl stays at rest (see the fluid solver's slip walls). Sharper
+            vertices, a tank's corners, are held no-slip.
         closed: the polyline goes on from its last point back to its first: an obstacle
             standing in the fluid (walk it clockwise, so that the fluid is outside).
             Give each vertex once. Its layers lie inside, so it must be at least
@@ -342,11 +360,12 @@ def wall(points, h, layers=1, body=0, kind=Kind.WALL, slip=False,
     layers = _layers_check("wall", layers)
     # Every layer is about as long as the first: refused before any is made.
     _count_check("wall", _polyline_count(points, h, closed) * layers, h, 2)
+    slip_bend = _slip_bend_check(slip_bend)
     if closed:
-        cloud = _closed_wall(points, h, layers, body, kind, bool(slip))
+        cloud = _closed_wall(points, h, layers, body, kind, bool(slip), slip_bend)
     else:
         line = _polyline_points(points, h, closed=False)
-        normal, corner = _polyline_normals(points, h)
+        normal, corner = _polyline_normals(points, h, slip_bend=slip_bend)
         # The layers are offset along the central-difference direction (at a corner it
         # weighs the two segments by their spacings): positions as they have always been.
         tangent = np.gradient(line, axis=0)
@@ -356,28 +375,41 @@ def wall(points, h, layers=1, body=0, kind=Kind.WALL, slip=False,
         cloud = ParticleCloud(x, h, kind=kind, body=body, normal=np.tile(normal, (layers, 1)),
                               slip=np.tile(bool(slip) & ~corner, layers))
     if slip and 2 * int(cloud.slip.sum()) <= cloud.n:
-        # A half circle of vertices h apart turns at every vertex: 4 of its 190 particles
-        # slipped (the open ends) and the bowl ran as a no-slip wall without a word.
-        # Slip at such a bend, with the averaged normal, was tried and not kept: the
-        # wall's pressure force there is not along that normal, and water at rest in
-        # the bowl moved at 0.02 sqrt(g H) (h = 0.012 m, R = 0.3 m).
+        # Before bends slipped, a half circle of vertices h apart was all corners: 4 of
+        # its 190 particles slipped (the open ends), and the bowl ran as a no-slip wall
+        # without a word. A polyline that turns sharply at most vertices still does.
         warnings.warn(
             f"wall(..., slip=True): {cloud.n - int(cloud.slip.sum())} of its {cloud.n} "
-            "particles are corners (vertices where the polyline turns), which are never "
-            "slip, so this wall is mostly no-slip; for a slip curve give its vertices a "
-            "few h apart (3 h: two thirds of the particles slip, on the straight pieces "
-            "between them)", CornerSlipWarning, stacklevel=2)
+            f"particles are corners (vertices where the polyline turns by more than "
+            f"slip_bend = {slip_bend:g} degrees), which are never slip, so this wall is "
+            "mostly no-slip; give the sharp vertices a few h apart (3 h: two thirds of "
+            "the particles slip, on the straight pieces between them), or a larger "
+            "slip_bend", CornerSlipWarning, stacklevel=2)
     return cloud
 
 
-def _closed_wall(points, h, layers, body, kind, slip) -> ParticleCloud:
+def _slip_bend_check(slip_bend) -> float:
+    try:
+        value = float(slip_bend)
+    except (TypeError, ValueError):
+        raise ValueError(f"slip_bend must be an angle in degrees, got {slip_bend!r}") from None
+    if not 0.0 <= value <= SLIP_BEND_MAX:
+        # Each step holds a slip node whose wall facet is more than half this far off
+        # its normal (it takes such a facet for a cut across a corner), so a larger
+        # bound would slip nowhere more.
+        raise ValueError(f"slip_bend must be between 0 and {SLIP_BEND_MAX:g} degrees, "
+                         f"got {slip_bend!r}")
+    return value
+
+
+def _closed_wall(points, h, layers, body, kind, slip, slip_bend) -> ParticleCloud:
     """:func:`wall` of a closed polyline: each layer is the polyline moved k h inwards
     (to the right) and laid out again at spacing h, because the inner layers are
     shorter and offsetting the first layer's particles would stack them at the corners."""
     clouds = []
     for k in range(layers):
         vertices = _inset(points, k * h)
-        normal, corner = _polyline_normals(vertices, h, closed=True)
+        normal, corner = _polyline_normals(vertices, h, closed=True, slip_bend=slip_bend)
         clouds.append(ParticleCloud(_polyline_points(vertices, h, closed=True), h, kind=kind,
                                     body=body, normal=normal, slip=slip & ~corner))
     return ParticleCloud.concatenate(clouds)

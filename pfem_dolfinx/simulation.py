@@ -65,7 +65,7 @@ from .fluid import INVERTED, FluidSettings, FractionalStep, StepResult
 from .mesher import RemeshSettings, alpha_shape
 from .particles import Kind, ParticleCloud
 from .volume import facet_normals, recover_volume, signed_measure, time_to_inversion
-from .walls import behind_wall, beside_every_wall, slip_normals, surface_depth
+from .walls import behind_wall, beside_every_wall, on_the_wall, slip_normals, surface_depth
 
 __all__ = ["TimeSettings", "Simulation", "StepInfo", "SparseFluidWarning", "CoarseWallWarning"]
 
@@ -1427,7 +1427,7 @@ def _slip_normals(cloud: ParticleCloud, shape):
         unit /= np.linalg.norm(unit, axis=1)[:, None]
         for k in range(facets.shape[1]):
             nodes = facets[:, k]
-            across = np.abs(np.einsum("ij,ij->i", unit, normals[nodes])) < 0.99
+            across = ~on_the_wall(unit, normals[nodes])
             normals[nodes[across & cloud.slip[nodes]]] = 0.0
     return normals if normals.any() else None
 

@@ -48,8 +48,17 @@ import scipy.spatial
 
 from .particles import Kind, ParticleCloud
 
-__all__ = ["behind_wall", "beside_every_wall", "slip_normals", "surface_depth",
-           "surface_particles"]
+__all__ = ["SLIP_BEND_MAX", "behind_wall", "beside_every_wall", "on_the_wall",
+           "slip_normals", "surface_depth", "surface_particles"]
+
+#: The sharpest bend, in degrees, at which a wall particle may slip (the averaged normal
+#: of :func:`pfem_dolfinx.geometry.wall`); a tank's corners turn by 90.
+SLIP_BEND_MAX = 30.0
+
+# A wall facet of the mesh lies on the wall when its normal is within half the sharpest
+# slip bend (and a degree) of its nodes' normals: the facets beside a bend of 30 degrees
+# are 15 degrees off its averaged normal, a cut across a tank's corner 45.
+_ON_THE_WALL = float(np.cos(np.radians(SLIP_BEND_MAX / 2 + 1.0)))
 
 # A fluid particle "lies over" a wall particle when its offset along the wall is below
 # this fraction of h: half the spacing covers the gap between two wall particles,
@@ -59,6 +68,19 @@ _FOOTPRINT = 0.75
 # Wall particles at most this many h apart are neighbours on one face (segments are cut
 # into pieces of between 2/3 h and 1.5 h).
 _NEIGHBOUR = 1.6
+
+
+def on_the_wall(facet_normals: np.ndarray, node_normals: np.ndarray) -> np.ndarray:
+    """Whether wall facets lie on their wall, rather than cut across it (a corner).
+
+    Args:
+        facet_normals: ``(f, d)`` unit normals of the facets, either sign.
+        node_normals: ``(f, d)`` unit wall normals of one node of each facet.
+
+    Returns:
+        ``(f,)`` bool: the two within ``SLIP_BEND_MAX / 2`` (and a degree) of each other.
+    """
+    return np.abs(np.einsum("ij,ij->i", facet_normals, node_normals)) >= _ON_THE_WALL
 
 
 def slip_normals(cloud: ParticleCloud) -> tuple[np.ndarray, np.ndarray]:

@@ -1,12 +1,15 @@
 """The fractional-step fluid solver and the simulation loop: physics with tolerances."""
 
 import warnings
+from types import SimpleNamespace
 
+import dolfinx
 import numpy as np
 import pytest
 from mpi4py import MPI
 
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry
+from pfem_dolfinx import fluid as fluid_module
 from pfem_dolfinx.fluid import FluidSettings, FractionalStep
 from pfem_dolfinx.simulation import CoarseWallWarning, SparseFluidWarning, Simulation, TimeSettings
 
@@ -1391,6 +1394,46 @@ def test_slip_tank_is_hydrostatic(comm, remesh_projection):
     assert np.linalg.norm(c.v, axis=1).max() < 1e-3 * np.sqrt(G * depth)
 
 
+def _slip_bowl(h=0.03, R=0.3, depth=0.18):
+    """Water at rest in a half-circle slip bowl of radius R, vertices h apart (every
+    wall particle a bend of h / R = 5.7 degrees)."""
+    angle = np.linspace(np.pi, 2 * np.pi, int(round(np.pi * R / h)) + 1)
+    bowl = geometry.wall(R * np.column_stack([np.cos(angle), np.sin(angle)]), h, layers=2,
+                         slip=True)
+    x, y = np.meshgrid(np.arange(-R, R + h / 2, h), np.arange(-R, -R + depth, h) + h / 2)
+    points = np.column_stack([x.ravel(), y.ravel()])
+    points = points[np.hypot(points[:, 0], points[:, 1]) < R - 0.75 * h]
+    return ParticleCloud.concatenate([ParticleCloud(points, h), bowl])
+
+
+@pytest.mark.parametrize("reaction", [True, False], ids=["wall_reaction", "without_it"])
+def test_water_at_rest_in_a_slip_bowl_stays_at_rest(comm, reaction, monkeypatch):
+    # At a bend the wall pushes along both of its facets' normals, with the water's
+    # pressure on each; the strong slip condition keeps only the part along the
+    # node's averaged normal. Without the part along the wall that it drops
+    # (_SlipWalls.wall_reaction), the water above each bend slid down the bowl:
+    # 1.1e-2 sqrt(g H) after 40 steps, growing; with it, 1.5e-7 (1 and 2 ranks).
+    if not reaction:
+        monkeypatch.setattr(fluid_module._SlipWalls, "wall_reaction",
+                            lambda self, p: np.zeros_like(self.reaction.x.array))
+    cloud = _slip_bowl()
+    assert cloud.slip[cloud.kind == Kind.WALL].all()
+    sim = _run(comm, cloud, 40)
+    c = sim.cloud
+    water = c.kind == Kind.FLUID
+    depth = c.x[water, 1].max() + 0.3
+    speed = np.linalg.norm(c.v[water], axis=1).max() / np.sqrt(G * depth)
+    if not reaction:
+        assert speed > 3e-3
+        return
+    assert speed < 1e-3
+    assert all(r["retries"] == 0 for r in sim.history)
+    inner = np.isclose(np.hypot(c.x[:, 0], c.x[:, 1]), 0.3)      # the wetted layer
+    bottom = (c.kind == Kind.WALL) & inner & (np.abs(c.x[:, 0]) < 0.05)
+    surface = c.x[water, 1].max()
+    assert c.p[bottom].mean() == pytest.approx(1000 * G * (surface - c.x[bottom, 1].mean()), rel=0.05)
+
+
 def _block_on_incline(h, angle, slip):
     """A block of water resting on a straight wall inclined at ``angle``."""
     rotation = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
@@ -1677,3 +1720,37 @@ def test_the_viscous_bound_does_not_touch_water():
     assert 0.03 * 1000.0 * (0.146 / 38) ** 2 / 1e-3 > 80 * TimeSettings().dt_max
     with pytest.raises(ValueError, match="viscous_number must be"):
         TimeSettings(viscous_number=-1.0)
+
+
+@pytest.mark.parametrize("gdim", [2, 3])
+def test_the_wall_reaction_is_the_pressure_on_the_wall_facets_out_of_the_water(gdim):
+    # One simplex: its first d nodes a slip wall facet on the plane z = 0 (y = 0 in
+    # 2-D), tilted nodes' normals, the water node above. With p = 1 + x the push on
+    # node i is int_F p N_i n_F, n_F = -e_d out of the water, |F| (p_i + sum p) / (d (d + 1)).
+    from pfem_dolfinx.fem_mesh import create_fem_mesh
+    from pfem_dolfinx import compat
+    facet = np.array([[0.0, 0.0], [0.1, 0.0]]) if gdim == 2 else \
+        np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.1, 0.0]])
+    top = np.full((1, gdim), 0.03)
+    top[0, -1] = 0.08
+    walls = ParticleCloud(facet, 0.1, kind=Kind.WALL, normal=np.eye(gdim)[[-1] * gdim], slip=True)
+    cloud = ParticleCloud.concatenate([walls, ParticleCloud(top, 0.1)])
+    # The one cell by hand: qhull wants d + 2 points for a 3-D Delaunay.
+    fem = create_fem_mesh(MPI.COMM_SELF, cloud, SimpleNamespace(cells=np.arange(gdim + 1)[None]))
+    P = compat.blocked_functionspace(fem.V, (2 * gdim,))
+    normals = np.zeros((cloud.n, gdim))
+    normals[:gdim] = np.eye(gdim)[-1]
+    slip = fluid_module._SlipWalls(fem, P, normals, np.zeros(cloud.n, bool))
+    p = dolfinx.fem.Function(fem.V)
+    p_particle = 1.0 + cloud.x[:, 0]
+    fem.to_function(p_particle, p)
+    push = np.zeros((cloud.n, gdim))
+    push[fem.dof_particle] = slip.wall_reaction(p).reshape(-1, gdim)
+    area = 0.1 if gdim == 2 else 0.005
+    on = p_particle[:gdim]
+    expected = area * (on + on.sum()) / (gdim * (gdim + 1))
+    assert push[:gdim, -1] == pytest.approx(-expected, rel=1e-12)
+    assert np.abs(push[:gdim, :-1]).max() < 1e-15
+    assert np.abs(push[gdim:]).max() == 0.0            # the water node is not slip
+    compat.petsc_vec(slip.reaction).destroy()
+    slip.projector.destroy()

@@ -307,24 +307,57 @@ def test_a_shape_larger_than_the_memory_is_refused(monkeypatch):
     assert geometry.box([0, 0], [1, 1], 0.1).n == 121
 
 
+def _arc(h, closed, step=1):
+    """A circle of radius 0.3 m walked with the water outside (closed, clockwise), or
+    the lower half of it walked with the water inside (a bowl), vertices step h apart."""
+    R = 0.3
+    if closed:
+        count = int(round(2 * np.pi * R / (step * h)))
+        angle = np.linspace(0.0, -2 * np.pi, count, endpoint=False)
+    else:
+        angle = np.linspace(np.pi, 2 * np.pi, int(round(np.pi * R / (step * h))) + 1)
+    return R * np.column_stack([np.cos(angle), np.sin(angle)])
+
+
 @pytest.mark.parametrize("closed", [False, True])
-def test_a_slip_curve_that_is_all_corners_says_so(closed):
-    # A bowl of vertices h apart turns at every vertex: every vertex is a corner, and
-    # wall(arc, slip=True) was a no-slip wall but for its two open ends, without a word.
-    h, R = 0.012, 0.3
-    def arc(step):
-        if closed:      # a disc obstacle, walked clockwise
-            count = int(round(2 * np.pi * R / (step * h)))
-            angle = np.linspace(0.0, -2 * np.pi, count, endpoint=False)
-        else:           # a half-circle bowl, walked with the water on the left
-            angle = np.linspace(np.pi, 2 * np.pi, int(round(np.pi * R / (step * h))) + 1)
-        return R * np.column_stack([np.cos(angle), np.sin(angle)])
-    with pytest.warns(geometry.CornerSlipWarning, match=r"\d+ of its \d+ particles are corners"):
-        bowl = geometry.wall(arc(1), h, layers=2, slip=True, closed=closed)
-    assert bowl.slip.sum() == (0 if closed else 4)
+def test_a_slip_curve_slips_at_its_bends_and_a_sawtooth_says_it_does_not(closed):
+    # A bowl of vertices h apart turns by 2.3 degrees at every vertex. Before bends
+    # slipped, wall(arc, slip=True) was a no-slip wall but for its two open ends,
+    # without a word; now every particle slips, along the averaged normal.
+    h = 0.012
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        coarse = geometry.wall(arc(3), h, layers=2, slip=True, closed=closed)
-        geometry.wall(arc(1), h, layers=2, closed=closed)              # no slip asked
+        bowl = geometry.wall(_arc(h, closed), h, layers=2, slip=True, closed=closed)
+        geometry.wall(_arc(h, closed), h, layers=2, closed=closed)     # no slip asked
         geometry.tank([1.0, 0.5], 0.1, layers=2, slip=True)
-    assert coarse.slip.mean() > 0.6
+    assert bowl.slip.all()
+    # With slip_bend = 0 every turn is a corner: the old wall, and its warning.
+    with pytest.warns(geometry.CornerSlipWarning, match=r"\d+ of its \d+ particles are corners"):
+        strict = geometry.wall(_arc(h, closed), h, layers=2, slip=True, closed=closed, slip_bend=0)
+    assert strict.slip.sum() == (0 if closed else 4)
+    # A sawtooth turns by 90 degrees at every vertex: corners, whatever slip_bend.
+    teeth = np.array([[k * h, h * (k % 2)] for k in range(12)], dtype=float)
+    with pytest.warns(geometry.CornerSlipWarning, match="slip_bend = 30 degrees"):
+        saw = geometry.wall(teeth, h, slip=True)
+    assert saw.slip.sum() == 2
+
+
+def test_a_tank_corner_never_slips_and_a_bend_up_to_slip_bend_does():
+    h = 0.1
+    for turn, slips in ((10.0, True), (30.0, True), (31.0, False), (89.0, False)):
+        a = np.radians(turn)
+        line = np.array([[-1.0, 0.0], [0.0, 0.0], [np.cos(a), np.sin(a)]])
+        cloud = geometry.wall(line, h, slip=True)
+        vertex = np.flatnonzero(np.all(np.isclose(cloud.x, 0.0), axis=1))
+        assert cloud.slip[vertex].all() == slips, turn
+        # The averaged normal either way.
+        assert cloud.normal[vertex][0] == pytest.approx([-np.sin(a / 2), np.cos(a / 2)])
+    assert geometry.SLIP_BEND == 30.0
+    corners = geometry.tank([1.0, 0.5], h, slip=True)
+    assert (~corners.slip).sum() == 2
+
+
+@pytest.mark.parametrize("slip_bend", [-1.0, 31.0, float("nan"), "steep"])
+def test_a_slip_bend_out_of_range_is_refused(slip_bend):
+    with pytest.raises(ValueError, match="slip_bend must be"):
+        geometry.wall([[0.0, 0.0], [1.0, 0.0]], 0.1, slip=True, slip_bend=slip_bend)
