@@ -31,6 +31,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import sys
 import threading
 from pathlib import Path
 
@@ -135,11 +136,14 @@ def closing_output(comm, log=print):
 
     Args:
         comm: the communicator whose ranks stop together.
-        log: where rank 0 says that a signal waits for the output.
+        log: where rank 0 says that a signal waits for the output: any callable of
+            one string (``print``, ``logging.getLogger(...).warning``).
     """
     def say(signum):
         if comm.rank == 0:
-            log(f"{signal.Signals(signum).name}: stopping once the output is written", flush=True)
+            # One argument, then a flush of our own: a logger's method takes no flush=.
+            log(f"{signal.Signals(signum).name}: stopping once the output is written")
+            sys.stdout.flush()
 
     with StopAtStepEnd(comm, on_signal=say) as stop:
         try:

@@ -160,7 +160,8 @@ def test_a_signal_during_the_closing_output_waits_for_it(comm, shared_tmp, handl
     path = shared_tmp / f"closing_{signal.Signals(signum).name}.txt"
     lines = []
     with pytest.raises(raised) as stop:
-        with interrupt.closing_output(comm, log=lambda text, **_: lines.append(text)):
+        # One positional argument, as a logger's method takes (flush= was passed before).
+        with interrupt.closing_output(comm, log=lines.append):
             if comm.rank == 0:
                 os.kill(os.getpid(), signum)
                 path.write_text("the whole plot")
