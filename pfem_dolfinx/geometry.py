@@ -389,10 +389,10 @@ def wall(points, h, layers=1, body=0, kind=Kind.WALL, slip=False,
 
 
 def _slip_bend_check(slip_bend) -> float:
-    try:
-        value = float(slip_bend)
-    except (TypeError, ValueError):
-        raise ValueError(f"slip_bend must be an angle in degrees, got {slip_bend!r}") from None
+    if not is_real(slip_bend):
+        # float() took "20" and True (a string and slip=True's flag in the wrong place).
+        raise ValueError(f"slip_bend must be an angle in degrees, got {slip_bend!r}")
+    value = float(slip_bend)
     if not 0.0 <= value <= SLIP_BEND_MAX:
         # Each step holds a slip node whose wall facet is more than half this far off
         # its normal (it takes such a facet for a cut across a corner), so a larger

@@ -485,6 +485,10 @@ class Simulation:
             dt = 0.5 * left
 
         fixed = self.cloud.kind != Kind.FLUID
+        # A slip particle held this step is a no-slip node: its prescribed velocity
+        # must be the wall's, not the slip it had last step.
+        _keep_wall_velocity(self.cloud, self.cloud.slip & (
+            True if slip_normals is None else ~slip_normals.any(axis=1)))
         surface = np.zeros(self.cloud.n, dtype=bool)
         surface[atmospheric] = True
         retries, projection, tau_inertia, cut = 0, None, None, False
@@ -530,6 +534,12 @@ class Simulation:
                                            self.dt_limit * self.time_settings.growth)
         x_start = self.cloud.x
         self.cloud.x, self.cloud.v, self.cloud.p = x, v, p
+        # A slip particle out of the mesh (dry) keeps no slip velocity: kept, it came
+        # back as the node's v^n when the water did, and a sloshing slip tank gained
+        # energy every period (KE peaks 3.3 to 30 in 5 s, h = 0.012 m).
+        dry = self.cloud.slip.copy()
+        dry[nodes] = False
+        _keep_wall_velocity(self.cloud, dry)
         self._fly(isolated, dt)
         self.t += dt
         self.step_count += 1
@@ -1407,6 +1417,16 @@ def _nearest_distance(cloud: ParticleCloud, nodes: np.ndarray) -> np.ndarray:
         distance, _ = scipy.spatial.cKDTree(cloud.x[nodes]).query(cloud.x[nodes], k=2)
         h_min[nodes] = distance[:, 1]
     return h_min
+
+
+def _keep_wall_velocity(cloud: ParticleCloud, which: np.ndarray) -> None:
+    """Cut the velocity of the wall particles ``which`` to its part along their wall
+    normal, the part a slip wall prescribes: the tangential part is the slip the solve
+    gave them, which only holds while they are slipping nodes of the mesh."""
+    which = np.flatnonzero(which)
+    if which.size:
+        normal = cloud.normal[which]
+        cloud.v[which] = normal * np.einsum("ij,ij->i", cloud.v[which], normal)[:, None]
 
 
 def _slip_normals(cloud: ParticleCloud, shape):

@@ -1434,6 +1434,24 @@ def test_water_at_rest_in_a_slip_bowl_stays_at_rest(comm, reaction, monkeypatch)
     assert c.p[bottom].mean() == pytest.approx(1000 * G * (surface - c.x[bottom, 1].mean()), rel=0.05)
 
 
+def test_a_dry_slip_wall_particle_keeps_no_slip_velocity(comm):
+    # A slip wall particle carries the slip the solve gave it while it is a node of
+    # the mesh. Dry (out of the mesh), it kept that velocity and brought it back as
+    # its v^n when the water returned: a sloshing slip tank or bowl gained energy
+    # every period (KE peaks 3.3 to 30 in 5 s, h = 0.012 m). Its velocity is cut to
+    # the part the wall prescribes, along its normal (zero for a wall at rest).
+    h, depth = 0.04, 0.32
+    fluid = geometry.box([h, h], [0.4, depth], h)
+    walls = geometry.tank([0.4 + h, depth + 4 * h], h, layers=2, slip=True)
+    cloud = ParticleCloud.concatenate([fluid, walls])
+    dry = np.flatnonzero(cloud.slip & np.isclose(cloud.x[:, 0], 0.0)
+                         & (cloud.x[:, 1] > depth + 2.5 * h))
+    assert dry.size
+    cloud.v[dry] = (0.0, 1.0)                   # along the wall: a stale slip
+    sim = _run(comm, cloud, 1)
+    assert np.abs(sim.cloud.v[dry]).max() == 0.0
+
+
 def _block_on_incline(h, angle, slip):
     """A block of water resting on a straight wall inclined at ``angle``."""
     rotation = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])

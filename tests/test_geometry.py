@@ -357,7 +357,7 @@ def test_a_tank_corner_never_slips_and_a_bend_up_to_slip_bend_does():
     assert (~corners.slip).sum() == 2
 
 
-@pytest.mark.parametrize("slip_bend", [-1.0, 31.0, float("nan"), "steep"])
+@pytest.mark.parametrize("slip_bend", [-1.0, 31.0, float("nan"), "steep", "20", True, None])
 def test_a_slip_bend_out_of_range_is_refused(slip_bend):
     with pytest.raises(ValueError, match="slip_bend must be"):
         geometry.wall([[0.0, 0.0], [1.0, 0.0]], 0.1, slip=True, slip_bend=slip_bend)
