@@ -462,9 +462,10 @@ class Simulation:
             _pressure_references(self.cloud, shape, self._up()),
             shape.isolated,
             _slip_normals(self.cloud, shape) if self.cloud.slip.any() else None,
+            _dry_slip_velocity(self.cloud, shape) if self.cloud.slip.any() else None,
             self._inversion_time(shape, horizon),
             self._waterline(shape)))
-        atmospheric, isolated, slip_normals, inversion, (held, traction) = prepared
+        atmospheric, isolated, slip_normals, dry_slip, inversion, (held, traction) = prepared
         h_min = _publish(self.comm, helper, h_min)
         dt = min(self._time_step(h_min), horizon)
         # A step whose cells turn inside out is redone at half the dt: a whole solve
@@ -489,6 +490,8 @@ class Simulation:
         # must be the wall's, not the slip it had last step.
         _keep_wall_velocity(self.cloud, self.cloud.slip & (
             True if slip_normals is None else ~slip_normals.any(axis=1)))
+        if dry_slip is not None:
+            self.cloud.v[dry_slip[0]] = dry_slip[1]
         surface = np.zeros(self.cloud.n, dtype=bool)
         surface[atmospheric] = True
         retries, projection, tau_inertia, cut = 0, None, None, False
@@ -1429,6 +1432,45 @@ def _keep_wall_velocity(cloud: ParticleCloud, which: np.ndarray) -> None:
         cloud.v[which] = normal * np.einsum("ij,ij->i", cloud.v[which], normal)[:, None]
 
 
+def _dry_slip_velocity(cloud: ParticleCloud, shape):
+    """The dry slip particles of this step's mesh and the velocity they are held at.
+
+    A slip wall node wetted only by the free surface (``shape.atmospheric``, above the
+    waterline or under a film one particle thick) holds an extrapolated pressure, not
+    a solved one. Left to slip, its velocity along the wall was driven by that
+    pressure alone, and it pumped the contact line: a sloshing slip tank (0.6 x 0.4 m,
+    0.18 m deep, h = 0.012 m) gained energy every period, 93.5 to 99.1 J in 4.6 s.
+    Held at rest it was a no-slip point at the ends of water sliding on a slip wall
+    (3.5 % of the momentum of a block on a slip incline lost in 20 steps). It moves
+    with the water that wets it: the mean velocity of its fluid neighbours, along the
+    wall (the wall's own normal velocity, zero, across it).
+
+    Returns:
+        ``(indices, velocities)``, or None when there is no dry slip particle.
+    """
+    cells = shape.cells
+    dry = np.asarray(shape.atmospheric, dtype=np.int64)
+    dry = dry[cloud.slip[dry] & (cloud.kind[dry] != Kind.FLUID)]
+    if dry.size == 0 or cells.size == 0:
+        return None
+    is_dry = np.zeros(cloud.n, dtype=bool)
+    is_dry[dry] = True
+    near = cells[is_dry[cells].any(axis=1)]
+    k = near.shape[1]
+    a, b = np.nonzero(~np.eye(k, dtype=bool))
+    pairs = np.stack([near[:, a].ravel(), near[:, b].ravel()], axis=1)
+    pairs = np.unique(pairs[is_dry[pairs[:, 0]] & (cloud.kind[pairs[:, 1]] == Kind.FLUID)], axis=0)
+    d = cloud.gdim
+    total = np.zeros((cloud.n, d))
+    np.add.at(total, pairs[:, 0], cloud.v[pairs[:, 1]])
+    count = np.bincount(pairs[:, 0], minlength=cloud.n)[dry]
+    mean = total[dry] / np.maximum(count, 1)[:, None]
+    normal = cloud.normal[dry]
+    along = mean - normal * np.einsum("ij,ij->i", mean, normal)[:, None]
+    across = normal * np.einsum("ij,ij->i", cloud.v[dry], normal)[:, None]
+    return dry, along + across
+
+
 def _slip_normals(cloud: ParticleCloud, shape):
     """Normals of the slip particles free to slip this step, zero rows elsewhere.
 
@@ -1436,6 +1478,11 @@ def _slip_normals(cloud: ParticleCloud, shape):
     instead (a boundary facet of wall nodes that does not lie on the wall, as at a
     corner, whose all-wall cell is dropped), the pressure on that cut would push the
     node along the wall: such nodes are held (no slip) for the step.
+
+    So are the dry ones, wetted only by the free surface (above the waterline, in the
+    contact cells of :mod:`~pfem_dolfinx.waterline`): their pressure is held, not
+    solved, and a slip velocity solved there has no water to belong to. They move
+    with the water that wets them instead (:func:`_dry_slip_velocity`).
     """
     normals = np.zeros_like(cloud.normal)
     slipping, slip_normal = slip_normals(cloud)
@@ -1449,6 +1496,8 @@ def _slip_normals(cloud: ParticleCloud, shape):
             nodes = facets[:, k]
             across = ~on_the_wall(unit, normals[nodes])
             normals[nodes[across & cloud.slip[nodes]]] = 0.0
+    dry = np.asarray(shape.atmospheric, dtype=np.int64)
+    normals[dry[cloud.kind[dry] != Kind.FLUID]] = 0.0
     return normals if normals.any() else None
 
 

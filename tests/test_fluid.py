@@ -1772,3 +1772,30 @@ def test_the_wall_reaction_is_the_pressure_on_the_wall_facets_out_of_the_water(g
     assert np.abs(push[gdim:]).max() == 0.0            # the water node is not slip
     compat.petsc_vec(slip.reaction).destroy()
     slip.projector.destroy()
+
+
+def test_a_dry_slip_wall_particle_moves_with_the_water_that_wets_it():
+    # Wetted only by the free surface, a slip wall node holds an extrapolated
+    # pressure: solved along the wall with it, its velocity pumped the contact line
+    # and a sloshing slip tank gained energy (93.5 to 99.1 J in 4.6 s, h = 0.012 m);
+    # held at rest, it braked water sliding on a slip wall (3.5 % of a block's
+    # momentum on a slip incline in 20 steps). It takes its fluid neighbours' mean
+    # velocity along the wall, and the wall's own across it.
+    from pfem_dolfinx.simulation import _dry_slip_velocity
+    wall = ParticleCloud(np.array([[0.0, 0.0], [0.1, 0.0], [0.2, 0.0]]), 0.1, kind=Kind.WALL,
+                         normal=np.tile([0.0, 1.0], (3, 1)), slip=np.array([True, True, False]))
+    water = ParticleCloud(np.array([[0.05, 0.08], [0.15, 0.08]]), 0.1)
+    cloud = ParticleCloud.concatenate([wall, water])
+    cloud.v[:] = [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [1.0, -0.5], [3.0, 0.5]]
+    cells = np.array([[0, 1, 3], [1, 4, 3], [1, 2, 4]])
+    # The shape calls nodes 0 and 2 dry (atmospheric) and 1 wet: 1 slips and is
+    # solved for, 2 is no-slip, 0 moves with node 3, the one fluid node it shares a cell with.
+    shape = SimpleNamespace(cells=cells, atmospheric=np.array([0, 2, 3, 4]))
+    nodes, velocity = _dry_slip_velocity(cloud, shape)
+    assert nodes.tolist() == [0]
+    assert velocity.tolist() == [[1.0, 0.0]]           # node 3's, along the wall
+    cloud.slip[2] = True
+    nodes, velocity = _dry_slip_velocity(cloud, shape)
+    assert nodes.tolist() == [0, 2]
+    assert velocity[1].tolist() == [3.0, 0.0]           # node 4's
+    assert _dry_slip_velocity(cloud, SimpleNamespace(cells=cells, atmospheric=np.array([3, 4]))) is None
