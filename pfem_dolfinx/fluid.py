@@ -60,7 +60,7 @@ from petsc4py import PETSc
 from . import checks, compat
 from .fem_mesh import FemMesh
 from .particles import Kind
-from .volume import signed_measure
+from .volume import pressure_on_facets, signed_measure
 
 __all__ = ["Fluid", "FluidSettings", "FractionalStep", "StepResult", "INVERTED", "PRESSURE_KSP_OPTIONS"]
 
@@ -1080,20 +1080,10 @@ class _SlipWalls:
         bs = self.normals.shape[1]
         if len(self.facet_nodes):
             x = self.reaction.function_space.mesh.geometry.x[:, :bs]
-            corners = x[self.facet_nodes]                              # (f, d, d)
-            edges = corners[:, 1:] - corners[:, :1]
-            if bs == 2:
-                area_normal = np.column_stack([edges[:, 0, 1], -edges[:, 0, 0]])
-            else:
-                area_normal = 0.5 * np.cross(edges[:, 0], edges[:, 1])
-            inward = np.einsum("ij,ij->i", area_normal, x[self.opposite] - corners[:, 0]) > 0
-            area_normal[inward] *= -1.0
-            # int_F p N_i for P1 on a simplex facet of d nodes: |F| (p_i + sum p) / (d (d + 1)).
-            facet_p = p.x.array[self.facet_dofs]
-            share = (facet_p + facet_p.sum(axis=1, keepdims=True)) / (bs * (bs + 1))
+            push = pressure_on_facets(x, self.facet_nodes, self.opposite,
+                                      p.x.array[self.facet_dofs])
             force = np.zeros((len(array) // bs, bs))
-            np.add.at(force, self.facet_dofs.ravel(),
-                      (share[:, :, None] * area_normal[:, None, :]).reshape(-1, bs))
+            np.add.at(force, self.facet_dofs.ravel(), push.reshape(-1, bs))
             array[:] = force.ravel()
         _finish(values)
         force = array.reshape(-1, bs)

@@ -1455,15 +1455,10 @@ def _dry_slip_velocity(cloud: ParticleCloud, shape):
         return None
     is_dry = np.zeros(cloud.n, dtype=bool)
     is_dry[dry] = True
-    near = cells[is_dry[cells].any(axis=1)]
-    k = near.shape[1]
-    a, b = np.nonzero(~np.eye(k, dtype=bool))
-    pairs = np.stack([near[:, a].ravel(), near[:, b].ravel()], axis=1)
-    pairs = np.unique(pairs[is_dry[pairs[:, 0]] & (cloud.kind[pairs[:, 1]] == Kind.FLUID)], axis=0)
-    d = cloud.gdim
-    total = np.zeros((cloud.n, d))
-    np.add.at(total, pairs[:, 0], cloud.v[pairs[:, 1]])
-    count = np.bincount(pairs[:, 0], minlength=cloud.n)[dry]
+    wall, water = waterline.wetting_pairs(cells, is_dry, cloud.kind == Kind.FLUID)
+    total = np.zeros((cloud.n, cloud.gdim))
+    np.add.at(total, wall, cloud.v[water])
+    count = np.bincount(wall, minlength=cloud.n)[dry]
     mean = total[dry] / np.maximum(count, 1)[:, None]
     normal = cloud.normal[dry]
     along = mean - normal * np.einsum("ij,ij->i", mean, normal)[:, None]

@@ -30,7 +30,7 @@ import numpy as np
 from .mesher import _mask
 from .particles import Kind, ParticleCloud
 
-__all__ = ["free_surface_normals", "facet_normals", "signed_measure", "time_to_inversion",
+__all__ = ["free_surface_normals", "facet_normals", "pressure_on_facets", "signed_measure", "time_to_inversion",
            "recover_volume", "Recovery"]
 
 
@@ -114,6 +114,29 @@ def facet_normals(x: np.ndarray, facets: np.ndarray) -> np.ndarray:
     a = x[facets[:, 1]] - x[facets[:, 0]]
     b = x[facets[:, 2]] - x[facets[:, 0]]
     return 0.5 * np.cross(a, b)
+
+
+def pressure_on_facets(x: np.ndarray, facets: np.ndarray, opposite: np.ndarray,
+                       p: np.ndarray) -> np.ndarray:
+    """``int_F p N_i n_F`` at each node i of each facet, n_F the unit normal out of the
+    facet's cell, for p linear on the facet.
+
+    Args:
+        x: node positions.
+        facets: ``(f, d)`` node indices into ``x``.
+        opposite: ``(f,)`` the node of each facet's cell that is not on it.
+        p: ``(f, d)`` the pressure at the facets' nodes.
+
+    Returns:
+        ``(f, d, d)``: the vector at each facet node, to be summed into the nodes.
+    """
+    d = x.shape[1]
+    normal = facet_normals(x, facets)
+    inward = np.einsum("ij,ij->i", normal, x[opposite] - x[facets[:, 0]]) > 0
+    normal[inward] *= -1.0
+    # int_F p N_i for P1 on a simplex facet of d nodes: |F| (p_i + sum p) / (d (d + 1)).
+    share = (p + p.sum(axis=1, keepdims=True)) / (d * (d + 1))
+    return share[:, :, None] * normal[:, None, :]
 
 
 def _row_keys(rows: np.ndarray, n: int | None = None) -> np.ndarray:

@@ -36,9 +36,9 @@ import numpy as np
 
 from .mesher import AlphaShape, _mask
 from .particles import Kind, ParticleCloud
-from .volume import _opposite_vertices, facet_normals
+from .volume import _opposite_vertices, pressure_on_facets
 
-__all__ = ["dry_wall_pressure", "surface_force"]
+__all__ = ["dry_wall_pressure", "surface_force", "wetting_pairs"]
 
 
 def dry_wall_pressure(cloud: ParticleCloud, shape: AlphaShape, rho: np.ndarray,
@@ -68,12 +68,7 @@ def dry_wall_pressure(cloud: ParticleCloud, shape: AlphaShape, rho: np.ndarray,
     dry = _mask(cloud.n, shape.atmospheric) & ~fluid
     if cells.size == 0 or not dry.any():
         return held
-    near = cells[dry[cells].any(axis=1)]
-    k = near.shape[1]
-    a, b = np.nonzero(~np.eye(k, dtype=bool))
-    pairs = np.stack([near[:, a].ravel(), near[:, b].ravel()], axis=1)
-    pairs = np.unique(pairs[dry[pairs[:, 0]] & fluid[pairs[:, 1]]], axis=0)
-    wall, water = pairs[:, 0], pairs[:, 1]
+    wall, water = wetting_pairs(cells, dry, fluid)
     if pressure is None:
         gradient = rho[water, None] * np.asarray(gravity, dtype=float)
     else:
@@ -94,6 +89,24 @@ def dry_wall_pressure(cloud: ParticleCloud, shape: AlphaShape, rho: np.ndarray,
     some = count > 0
     held[some] = total[some] / count[some]
     return held
+
+
+def wetting_pairs(cells: np.ndarray, dry: np.ndarray, fluid: np.ndarray):
+    """Every (dry node, fluid node) pair that shares a cell, each once.
+
+    Args:
+        cells: ``(c, d + 1)`` the mesh's cells.
+        dry, fluid: per-particle masks.
+
+    Returns:
+        ``(dry_nodes, fluid_nodes)``, two arrays of equal length, sorted by dry node.
+    """
+    near = cells[dry[cells].any(axis=1)]
+    k = near.shape[1]
+    a, b = np.nonzero(~np.eye(k, dtype=bool))
+    pairs = np.stack([near[:, a].ravel(), near[:, b].ravel()], axis=1)
+    pairs = np.unique(pairs[dry[pairs[:, 0]] & fluid[pairs[:, 1]]], axis=0)
+    return pairs[:, 0], pairs[:, 1]
 
 
 def _nodal_gradient(x: np.ndarray, cells: np.ndarray, p: np.ndarray, nodes: np.ndarray) -> np.ndarray:
@@ -138,13 +151,7 @@ def surface_force(cloud: ParticleCloud, shape: AlphaShape, pressure: np.ndarray)
     facets = facets[held[facets].all(axis=1) & nonzero[facets].any(axis=1)]
     if facets.size == 0:
         return force
-    # Outwards: away from the node of the facet's cell that is not on it.
-    normal = facet_normals(cloud.x, facets)
     opposite = _opposite_vertices(facets, np.asarray(cells, dtype=np.int64))
-    inward = np.einsum("ij,ij->i", normal, cloud.x[opposite] - cloud.x[facets[:, 0]]) > 0
-    normal[inward] *= -1.0
-    # int_F p N_i for P1 on a simplex facet of d nodes: |F| (p_i + sum p) / (d (d + 1)).
-    p = pressure[facets]
-    share = (p + p.sum(axis=1, keepdims=True)) / (d * (d + 1))
-    np.add.at(force, facets.ravel(), (share[:, :, None] * normal[:, None, :]).reshape(-1, d))
+    push = pressure_on_facets(cloud.x, facets, opposite, pressure[facets])
+    np.add.at(force, facets.ravel(), push.reshape(-1, d))
     return force
