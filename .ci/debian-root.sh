@@ -101,6 +101,12 @@ fi
 
 # 2. Kernel file systems; tmpfs on /dev/shm because Open MPI's shared-memory
 #    transport needs it. Binds are made private so nothing propagates to the host.
+#    A run killed by SIGKILL (a session or CI time limit) leaves its mounts behind,
+#    and sysfs then refuses a second mount ("already mounted"); the lock above says
+#    no run uses them now, so they go first.
+STALE=$(mounts_under "$ROOT" | tr '\n' ' ')
+if [ -n "$STALE" ]; then log "unmounting what a killed run left: $STALE"; umount_all "$ROOT"; fi
+[ -z "$(mounts_under "$ROOT")" ] || die "could not unmount $(mounts_under "$ROOT" | tr '\n' ' ')"
 MOUNTED+=("$ROOT")
 mount -t proc proc "$ROOT/proc"
 mount -t sysfs sysfs "$ROOT/sys"
