@@ -408,7 +408,8 @@ class _Forms:
 
     __slots__ = ("v_j", "inertia", "rho", "mu", "excess", "g", "p_c", "pair_c", "momentum",
                  "gradients", "masses", "stabilised_laplacian", "plain_laplacian",
-                 "projected_weight", "stabilised_weight", "gradients_of", "continuity_of")
+                 "projected_weight", "stabilised_weight", "gradients_of", "continuity_of",
+                 "orient", "thick")
 
     def __init__(self, comm, settings: FluidSettings, jit_options=None):
         gdim = settings.gdim
@@ -424,6 +425,13 @@ class _Forms:
         self.mu = compat.coefficient(cellwise, 2)
         # rho minus the densest fluid's, where the mesh holds fluids of different rho.
         self.excess = compat.coefficient(cellwise, 3)
+        # +1, or -1 on a flat cell (kept to close a crack in the water) that turned
+        # over while the nodes moved: p div w is then integrated with the cell's signed
+        # measure, continuous through the turn, not |det J|, which flips its sign.
+        self.orient = compat.coefficient(cellwise, 6)
+        # 0 on such a flat cell, 1 elsewhere: its viscous and stabilisation terms grow
+        # without bound as its measure goes to 0 (its G, mass and weight do not).
+        self.thick = compat.coefficient(cellwise, 7)
         self.g = ufl.Constant(domain, shape=(gdim,))
         # A pressure, and a pair [v; pi], whose products with [G; Q^T] and L are wanted.
         self.p_c = compat.coefficient(Vs, 4)
@@ -451,10 +459,10 @@ class _Forms:
             """The integrands of G and Q^T acting on p: the rows [G; Q^T] p with the
             test function (v, pi) of the pair space, or with p = q and a pair
             coefficient (v, pi), the rows of [G; Q^T]^T [v; pi]."""
-            return p * ufl.div(v), tau * ufl.inner(pi, ufl.grad(p))
+            return self.orient * p * ufl.div(v), self.thick * tau * ufl.inner(pi, ufl.grad(p))
 
         def stabilised_laplacian(p):
-            return tau * ufl.inner(ufl.grad(p), ufl.grad(q))
+            return self.thick * tau * ufl.inner(ufl.grad(p), ufl.grad(q))
 
         deviatoric = 2 * self.mu * (eps(self.v_j) - ufl.div(self.v_j) * ufl.Identity(gdim) / 3)
         ones = ufl.as_vector([1.0] * gdim)
@@ -463,19 +471,19 @@ class _Forms:
         # K v^j - f - G p^j, the explicit part of Eq. (27), in the velocity rows and
         # Q^T p^j in the projection rows: Step 1 and Step 4 from one assembly. Its
         # integrand is of degree 1 too (P1 v, cell-wise rho and mu).
-        self.momentum = compile_((ufl.inner(deviatoric, eps(w_v))
+        self.momentum = compile_((self.thick * ufl.inner(deviatoric, eps(w_v))
                                   - self.rho * ufl.inner(self.g, w_v) - g_p + qt_p) * dx_tau)
-        self.masses = compile_((self.rho * ufl.inner(ones, w_v)                 # M_d
-                                + tau * ufl.inner(ones, w_pi)) * dx_tau)        # M^ lumped
+        self.masses = compile_((self.rho * ufl.inner(ones, w_v)                  # M_d
+                                + self.thick * tau * ufl.inner(ones, w_pi)) * dx_tau)  # M^ lumped
         self.gradients = compile_(sum(pair_rows(dp)) * dx_tau)                  # [G; Q^T]
         self.stabilised_laplacian = compile_(stabilised_laplacian(dp) * dx_tau)  # L
         # With fluids of different rho, pi projects grad p - rho g and L carries it too
         # (see _Step.project): these are the rho g parts, beyond the densest fluid's.
         weight = self.excess * self.g
-        self.projected_weight = compile_(tau * ufl.inner(weight, w_pi) * dx_tau)
-        self.stabilised_weight = compile_(tau * ufl.inner(weight, ufl.grad(q)) * dx_tau)
+        self.projected_weight = compile_(self.thick * tau * ufl.inner(weight, w_pi) * dx_tau)
+        self.stabilised_weight = compile_(self.thick * tau * ufl.inner(weight, ufl.grad(q)) * dx_tau)
         # 1/rho per cell: the Laplacian that approximates G^T M_d^-1 G where rho varies.
-        self.plain_laplacian = compile_(ufl.inner(ufl.grad(dp), ufl.grad(q)) / self.rho * dx)
+        self.plain_laplacian = compile_(self.thick * ufl.inner(ufl.grad(dp), ufl.grad(q)) / self.rho * dx)
         # The products of the iterations as vectors: [G; Q^T] p and [G; Q^T]^T [v; pi] + L p,
         # the same integrals as the matrices' rows (one quadrature point is exact for both).
         # Assembling a vector costs a fraction of a matrix, so an iteration that keeps the
@@ -547,7 +555,7 @@ class FractionalStep:
               slip_normals: np.ndarray | None = None, material: np.ndarray | None = None,
               balanced: bool = True, tau_inertia: float | None = None,
               prescribed_pressure: np.ndarray | None = None,
-              surface_force: np.ndarray | None = None):
+              surface_force: np.ndarray | None = None, flat_measure=None):
         """One time step of Steps 1-6 on the mesh ``fem``.
 
         Args:
@@ -583,6 +591,12 @@ class FractionalStep:
             surface_force: ``(n, d)`` per particle, a force added to the momentum
                 equation's residual (the traction of free-surface facets where the
                 prescribed p is not zero, :func:`~pfem_dolfinx.waterline.surface_force`).
+            flat_measure: ``(fraction, h)``, h per particle: the cells whose measure is
+                below ``fraction`` times the mean h of their nodes to the power d are
+                flat cells that close cracks in the water
+                (``RemeshSettings.close_cracks``). They carry G (with their signed
+                measure: they may turn over, which fails no step) and the mass, no
+                viscous or stabilisation terms. None: no cell is flat.
 
         Returns:
             ``(x, v, p, result)``: per-particle arrays at t_n + dt for the mesh particles
@@ -593,18 +607,18 @@ class FractionalStep:
         with self._options():
             return self._solve_step(fem, x_n, v_n, p_n, fixed, free_surface, dt, projection,
                                     slip_normals, material, balanced, tau_inertia,
-                                    prescribed_pressure, surface_force)
+                                    prescribed_pressure, surface_force, flat_measure)
 
     def _solve_step(self, fem, x_n, v_n, p_n, fixed, free_surface, dt, projection,
                     slip_normals, material, balanced, tau_inertia, prescribed_pressure,
-                    surface_force):
+                    surface_force, flat_measure=None):
         s = self.settings
         start = time.perf_counter()
         slipping = (np.zeros(len(fixed), bool) if slip_normals is None
                     else np.asarray(slip_normals).any(axis=1))
         step = _Step(self, fem, x_n, v_n, p_n, fixed & ~slipping, free_surface, dt,
                      projection or s.projection, slip_normals if slipping.any() else None,
-                     material, tau_inertia, prescribed_pressure, surface_force)
+                     material, tau_inertia, prescribed_pressure, surface_force, flat_measure)
         static = fixed | slipping
         x_start = x_n[fem.node_particle].copy()
         node_fixed = static[fem.node_particle][:, None]
@@ -615,6 +629,7 @@ class FractionalStep:
         remesh_pressure = step.remesh_projection() if s.remesh_projection and balanced else 0.0
         v_start = step.v_old.x.array.reshape(-1, step.bs)[step.node_of_dof]
         fem.mesh.geometry.x[:, :step.bs] = x_start + dt * np.where(node_fixed, 0.0, v_start)
+        step.turn(fem.mesh)
         converged, dv_rel, dp_rel, it, failure, history = False, np.inf, np.inf, 0, "", []
         try:
             for it in range(1, s.max_iterations + 1):
@@ -640,10 +655,11 @@ class FractionalStep:
                 # Step 5: x^{j+1} = x^n + v^{j+1} dt, fluid nodes only.
                 v_nodes = v_new.reshape(-1, step.bs)[step.node_of_dof]
                 fem.mesh.geometry.x[:, :step.bs] = x_start + dt * np.where(node_fixed, 0.0, v_nodes)
+                step.turn(fem.mesh)
                 if dv_rel < s.tolerance and dp_rel < s.pressure_stop():
                     converged = True
                     break
-            if _has_inverted_cells(fem.mesh, step.orientation):
+            if _has_inverted_cells(fem.mesh, step.orientation, step.flat):
                 converged, failure = False, INVERTED
             elif not converged:
                 failure = f"not converged in {it} iterations"
@@ -673,7 +689,7 @@ class _Step:
     def __init__(self, solver: FractionalStep, fem: FemMesh, x_n, v_n, p_n, fixed, free_surface,
                  dt: float, projection: str, slip_normals=None, material=None,
                  tau_inertia: float | None = None, prescribed_pressure=None,
-                 surface_force=None):
+                 surface_force=None, flat_measure=None):
         s, F = solver.settings, solver.forms
         c = s.tau_inertia_factor() if tau_inertia is None else tau_inertia
         self.settings, self.dt, self.comm = s, dt, solver.comm
@@ -688,7 +704,8 @@ class _Step:
                   F.g: dolfinx.fem.Constant(mesh, np.asarray(s.gravity, dtype=float))}
         fn = dolfinx.fem.Function
         Q = compat.cellwise_functionspace(mesh)
-        self.rho, self.mu = fn(Q), fn(Q)
+        self.rho, self.mu, self.orient, self.thick = fn(Q), fn(Q), fn(Q), fn(Q)
+        self.orient.x.array[:] = 1.0
         rho_present = _cell_properties(fem, s, x_n, material, self.rho, self.mu)
         self.rho_max = float(rho_present.max())
         # Decided from the whole mesh, so alike on every rank (the assembly is collective).
@@ -706,7 +723,7 @@ class _Step:
         self.mass = self.mhat = None
         self.excess = self.weight_pi = self.weight_q = None
         coeffs = {F.v_j: self.v_j, F.rho: self.rho, F.mu: self.mu, F.p_c: self.p_c,
-                  F.pair_c: self.pair}
+                  F.pair_c: self.pair, F.orient: self.orient, F.thick: self.thick}
         bound = [("momentum", [P]), ("masses", [P]), ("gradients", [P, V]),
                  ("stabilised_laplacian", [V, V]), ("plain_laplacian", [V, V]),
                  ("gradients_of", [P]), ("continuity_of", [V])]
@@ -751,6 +768,10 @@ class _Step:
         self.any_zero_rows = self.comm.allreduce(self.zero_rows.size) > 0
         self.node_of_dof = _node_of_dof(fem)
         self.orientation = _orientation(mesh)
+        self.cell_dofs = compat.cellwise_dofs(Q)
+        self.flat = (np.zeros(len(self.orientation), bool) if flat_measure is None
+                     else _flat_cells(fem, self.orientation, *flat_measure))
+        self.thick.x.array[self.cell_dofs] = np.where(self.flat, 0.0, 1.0)
         # Changes are measured against the field or, when it is near zero (water at
         # rest), against what gravity makes in one step: |g| dt and rho |g| h.
         g_norm = float(np.linalg.norm(s.gravity)) or 1.0
@@ -762,6 +783,12 @@ class _Step:
         # its coarse solvers' sizes across KSPReset.
         self.ksp = solver._pressure_ksp()
         self.ksp_iterations = 0
+
+    def turn(self, mesh) -> None:
+        """Set ``orient`` from the flat cells' orientation now against the step's start."""
+        if self.flat.any():
+            turned = self.flat & (_orientation(mesh) * self.orientation < 0)
+            self.orient.x.array[self.cell_dofs] = np.where(turned, -1.0, 1.0)
 
     def _halves(self, function) -> np.ndarray:
         """The pair-space array as ``(nodes, 2, d)``: [:, 0] velocity, [:, 1] projection rows."""
@@ -1277,6 +1304,12 @@ def _cell_properties(fem: FemMesh, settings: FluidSettings, x, material, rho, mu
     return rho_k[present]
 
 
+def _flat_cells(fem: FemMesh, orientation: np.ndarray, fraction: float, h: np.ndarray) -> np.ndarray:
+    """Cells whose measure is below ``fraction`` h^d (h the mean of their particles')."""
+    d = fem.mesh.geometry.dim
+    return np.abs(orientation) < fraction * h[fem.cell_particles()].mean(axis=1) ** d
+
+
 def _node_of_dof(fem: FemMesh) -> np.ndarray:
     """For each geometry node, the P1 dof at it (same cell-wise layout)."""
     dofs = compat.dofmap_list(fem.V).ravel()
@@ -1307,8 +1340,12 @@ def _orientation(mesh) -> np.ndarray:
     return signed_measure(mesh.geometry.x[:, :mesh.geometry.dim], compat.geometry_dofmap(mesh))
 
 
-def _has_inverted_cells(mesh, before: np.ndarray) -> bool:
-    """True when a cell turned inside out or collapsed while the nodes moved."""
+def _has_inverted_cells(mesh, before: np.ndarray, flat=None) -> bool:
+    """True when a cell turned inside out or collapsed while the nodes moved (flat
+    cells, which close cracks and hold no volume, may turn over)."""
     after = _orientation(mesh)
-    bad = bool(np.any(after * before <= 0))
+    turned = after * before <= 0
+    if flat is not None:
+        turned &= ~flat
+    bad = bool(np.any(turned))
     return mesh.comm.allreduce(bad, op=MPI.LOR)

@@ -42,6 +42,11 @@ class FlatSimplexWarning(UserWarning):
 # mesher warns (an exact cubic lattice column gives 14-17 %, a jittered one none).
 FLAT_WARNING_FRACTION = 0.05
 _flat_warning_given = False
+# Enclosed flat simplices flatter than this (measure / h^d) stay cracks: at a measure of
+# 0 the Jacobian of the cell has no inverse, and near it rounding decides the sign of
+# its determinant (about 1e-16 h^d), and with it the sign of the cell's G. Such flat
+# ones are made by ties that motions of 1e-7 h broke (a slip wall at rest: 1e-10 h^3).
+CRACK_FLOOR = 1e-12
 
 try:
     from scipy.spatial import QhullError
@@ -107,6 +112,15 @@ class RemeshSettings:
             cells between the first fluid row and the wall row, one spacing apart) or
             falls towards one (the last gap is bridged in one step): +4 % in the dam
             break at a/38 without it. A no-op when the volume is right.
+        close_cracks: keep the flat simplices that the water encloses (a crack, not a
+            free surface: every neighbour a fluid cell, the inside of a wall or another
+            such simplex) as cells of the mesh. Dropped, they leave the nodes around
+            them pushed by the pressure itself (the divergence form of G): 3-D water at
+            rest with one particle 0.006 h off the lattice moved at 7e-2 sqrt(g H) in
+            one step. The fluid solver integrates G and the mass on them, with their
+            signed measure so that they may turn over, and leaves out their viscous
+            and stabilisation terms, which grow without bound as the measure goes to
+            0. Those below ``CRACK_FLOOR * h**gdim`` are dropped all the same.
         volume_recovery_offset: the largest move of a particle per step in the
             recovery, as a fraction of its h, in (0, 1]. None: 1 in 2-D, 0.1 in 3-D
             (:meth:`recovery_offset`).
@@ -137,6 +151,7 @@ class RemeshSettings:
     insert_factor: float | None = None
     insert_at_walls: bool | None = None
     volume_recovery: bool = True
+    close_cracks: bool = True
     volume_recovery_offset: float | None = None
     wall_refinement: float = 1.0
     wall_refinement_band: float = 3.0
@@ -304,6 +319,7 @@ class RemeshSettings:
                            ("volume_recovery_offset", "a number in (0, 1]")):
             checks.real_field(self, name, what, optional=True)
         checks.flag_field(self, "volume_recovery")
+        checks.flag_field(self, "close_cracks")
         for name in ("keep_dry_wall_cells", "insert_at_walls"):
             checks.flag_field(self, name, optional=True)
 
@@ -652,8 +668,8 @@ def _warn_if_degenerate(n_flat: int, n_fluid: int) -> None:
         f"{n_flat} of the {n_fluid} Delaunay simplices with a fluid node "
         f"({100 * n_flat / n_fluid:.0f} %) are flat: the particle cloud is degenerate "
         "(collinear, coplanar or cospherical points, e.g. an exact cubic lattice). Flat "
-        "simplices are dropped; those enclosed by fluid cells leave cracks in the mesh "
-        "but no free surface (this warning is given once)",
+        "simplices are dropped, but those the fluid encloses are kept, to close the "
+        "cracks they would leave (RemeshSettings.close_cracks; this warning is given once)",
         FlatSimplexWarning, stacklevel=4)
 
 
@@ -689,6 +705,16 @@ def filter_simplices(cloud: ParticleCloud, simplices: np.ndarray, neighbors: np.
     owner = cloud.body[simplices].astype(np.int64) * 8 + kind
     one_solid = (owner == owner[:, :1]).all(axis=1) & ~has_fluid
     fluid_cell = keep & has_fluid
+    if flat is not None and settings.close_cracks:
+        # A flat simplex enclosed by the water is a crack, and leaving it out of the
+        # mesh is not neutral: G p (the divergence form) then pushes the nodes around
+        # it with the pressure itself. Kept, it closes the crack; the fluid solver
+        # gives it G and mass but no viscous or stabilisation terms (fluid._flat_cells).
+        # Its circumradius says nothing here (a flat triangle's is unbounded).
+        crack = (_enclosed_flat(neighbors, fluid_cell, flat, solid)
+                 & (measure > CRACK_FLOOR * h_mean**gdim))
+        fluid_cell |= crack
+        flat = flat & ~crack
     solid_cells = simplices[keep & ~has_fluid & ~one_solid]
 
     open_facet = _open_facets(neighbors, fluid_cell, flat, solid)

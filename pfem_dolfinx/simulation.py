@@ -504,7 +504,8 @@ class Simulation:
                                                 fixed, surface, dt, projection, slip_normals,
                                                 self._materials(), balanced=self.step_count > 0,
                                                 tau_inertia=tau_inertia,
-                                                prescribed_pressure=held, surface_force=traction)
+                                                prescribed_pressure=held, surface_force=traction,
+                                                flat_measure=self._flat_measure())
             for key in solver_time:
                 solver_time[key] += result.timings[key]
             if result.converged:
@@ -613,8 +614,23 @@ class Simulation:
         if not self.time_settings.inversion_margin:
             return np.inf
         fluid = (self.cloud.kind == Kind.FLUID)[:, None]
+        cells = shape.cells
+        flat_measure = self._flat_measure()
+        if flat_measure is not None and cells.size:
+            # The flat cells that close cracks may turn over (fluid._flat_cells).
+            fraction, h = flat_measure
+            d = self.cloud.gdim
+            thick = np.abs(signed_measure(self.cloud.x, cells)) >= fraction * h[cells].mean(axis=1) ** d
+            cells = cells[thick]
         return time_to_inversion(self.cloud.x, np.where(fluid, self.cloud.v, 0.0),
-                                 shape.cells, horizon)
+                                 cells, horizon)
+
+    def _flat_measure(self):
+        """What tells the fluid solver the flat cells that close cracks (the measure
+        below which the mesher calls a cell flat, and h), or None when none are kept."""
+        if not self.remesh.close_cracks:
+            return None
+        return self.remesh.flat_measure(self.cloud.gdim), self.cloud.h
 
     def _time_step(self, h_min: np.ndarray) -> float:
         """Eq. (33): the smallest h_i^min / |v_i| over fluid nodes, times the Courant

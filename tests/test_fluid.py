@@ -11,6 +11,7 @@ from mpi4py import MPI
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry
 from pfem_dolfinx import fluid as fluid_module
 from pfem_dolfinx.fluid import FluidSettings, FractionalStep
+from pfem_dolfinx.mesher import FlatSimplexWarning
 from pfem_dolfinx.simulation import CoarseWallWarning, SparseFluidWarning, Simulation, TimeSettings
 
 from conftest import lattice_tank_3d
@@ -1799,3 +1800,122 @@ def test_a_dry_slip_wall_particle_moves_with_the_water_that_wets_it():
     assert nodes.tolist() == [0, 2]
     assert velocity[1].tolist() == [3.0, 0.0]           # node 4's
     assert _dry_slip_velocity(cloud, SimpleNamespace(cells=cells, atmospheric=np.array([3, 4]))) is None
+
+
+def test_a_flat_cell_that_turns_over_keeps_its_part_of_g():
+    # The flat triangle A B C of test_mesher (B 1e-7 above AC) kept in the mesh to close
+    # a crack, between A B D, B C D above and A C E below. B is inside: int div w_B
+    # sums to 0 over its cells for any mesh, with every cell's signed measure. B then
+    # moves 2e-7 down and the flat cell turns over: with |det J| (the plain
+    # integral) its part would flip sign, 2 |A B C's part| of spurious push on B.
+    from pfem_dolfinx.fem_mesh import create_fem_mesh
+    x = np.array([[0.0, 0.0], [1.0, 1e-7], [2.0, 0.0], [1.0, 1.0], [1.0, -1.0]])
+    cells = np.array([[0, 1, 2], [0, 1, 3], [1, 2, 3], [0, 2, 4]])
+    cloud = ParticleCloud(x, 1.0)
+    fem = create_fem_mesh(MPI.COMM_SELF, cloud, SimpleNamespace(cells=cells))
+    solver = FractionalStep(MPI.COMM_SELF, FluidSettings(gravity=(0.0, -G)))
+    none = np.zeros(cloud.n, bool)
+    step = fluid_module._Step(solver, fem, x, cloud.v, np.zeros(cloud.n), none, none, 1e-3,
+                              "implicit", flat_measure=(1e-6, cloud.h))
+    assert step.flat.sum() == 1
+    p = dolfinx.fem.Function(fem.V)
+    fem.to_function(np.ones(cloud.n), p)
+
+    def push_on_b():
+        g_p = np.zeros((cloud.n, 2))
+        g_p[fem.dof_particle] = step._gradients(p)[0].reshape(-1, 2)
+        return g_p[1]
+
+    assert np.abs(push_on_b()).max() < 1e-12
+    geometry_x = fem.mesh.geometry.x
+    b = np.flatnonzero(fem.node_particle == 1)
+    geometry_x[b, 1] = -1e-7
+    step.orient.x.array[:] = 1.0               # |det J|, as without the turn
+    assert np.abs(push_on_b()).max() > 0.5
+    step.turn(fem.mesh)
+    assert np.abs(push_on_b()).max() < 1e-12
+    assert not fluid_module._has_inverted_cells(fem.mesh, step.orientation, step.flat)
+    assert fluid_module._has_inverted_cells(fem.mesh, step.orientation)
+    step.destroy()
+
+
+@pytest.mark.parametrize("case", ["0.0057 h off", "0.001 h off", "jittered, flat top", "control"])
+@pytest.mark.parametrize("close_cracks", [True, False])
+def test_water_at_rest_in_3d_stays_at_rest_off_the_lattice(comm, case, close_cracks):
+    # One particle a few thousandths of h off the lattice at the tank's edge (h from the
+    # floor and two walls), or the inside jittered by 0.02 h: the near-ties of the
+    # lattice make flat tetrahedra (measure 1e-4 to 1e-3 h^3) inside the water. Dropped,
+    # they left cracks, and G p pushed the nodes around them with the pressure itself:
+    # 5-7e-2 sqrt(g H) in one step, p 7.7 % below rho g depth. The control (0.03 h off)
+    # makes no flat tetrahedron.
+    h = 0.04
+    fluid = geometry.box([h, h, h], [0.2, 0.12, 0.2], h)
+    if case == "jittered, flat top":
+        top = np.isclose(fluid.x[:, 2], 0.2)
+        jittered = geometry.box([h, h, h], [0.2, 0.12, 0.2], h, jitter=0.02, seed=1)
+        fluid.x[~top] = jittered.x[~top]
+    else:
+        offset = {"0.0057 h off": -0.00572, "0.001 h off": -0.001, "control": 0.03}[case]
+        corner = np.flatnonzero(np.all(np.isclose(fluid.x, [0.2, h, h]), axis=1))
+        fluid.x[corner, 1] += offset * h
+    walls = geometry.tank([0.2 + h, 0.12 + h, 0.2 + 4 * h], h, layers=2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FlatSimplexWarning)
+        sim = _run(comm, ParticleCloud.concatenate([fluid, walls]), 3,
+                   FluidSettings(gravity=(0.0, 0.0, -G)), remesh=RemeshSettings(close_cracks=close_cracks))
+    c = sim.cloud
+    speed = np.linalg.norm(c.v[c.kind == Kind.FLUID], axis=1).max() / np.sqrt(G * 0.2)
+    if close_cracks or case == "control":
+        assert speed < 1e-3
+        deepest = 0.2 - fluid.x[:, 2].min()
+        assert max(r["p_max"] for r in sim.history) == pytest.approx(1000 * G * deepest, rel=0.02)
+        assert all(r["retries"] == 0 for r in sim.history)
+    else:                                      # the defect the cracks made, still there
+        assert speed > 1e-2
+
+
+def _slip_trough_3d(h, radius=0.2, length=0.18, level=0.14):
+    """Water at rest in a half-cylinder trough along y (slip, 150 degrees of arc, the
+    2-D wall extruded), closed at both ends by flat no-slip plates."""
+    angle = np.radians(np.linspace(-75, 75, 61))
+    arc = np.stack([radius * np.sin(angle), radius - radius * np.cos(angle)], axis=1)
+    section = geometry.wall(arc, h, layers=2, slip=True)
+    ys = np.arange(int(round(length / h)) + 1) * h
+    # The arc's rows at the two ends meet the plates at a right angle: no slip there.
+    arc_walls = ParticleCloud(
+        np.concatenate([np.insert(section.x, 1, y, axis=1) for y in ys]), h, kind=Kind.WALL,
+        normal=np.concatenate([np.insert(section.normal, 1, 0.0, axis=1) for _ in ys]),
+        slip=np.concatenate([section.slip & (0 < j < len(ys) - 1) for j in range(len(ys))]))
+    X, Z = (a.ravel() for a in np.meshgrid(np.arange(-radius, radius + 1e-9, h),
+                                           np.arange(0.5 * h, 1.2 * radius, h), indexing="ij"))
+    inside = (np.hypot(X, Z - radius) < radius - 0.4 * h) & (Z < arc[0, 1] + h)
+    plates = [ParticleCloud(np.stack([X[inside], np.full(inside.sum(), y), Z[inside]], axis=1), h,
+                            kind=Kind.WALL, normal=np.tile([0.0, side, 0.0], (int(inside.sum()), 1)))
+              for y, side in ((0.0, 1.0), (-h, 1.0), (ys[-1], -1.0), (ys[-1] + h, -1.0))]
+    grid = np.stack([a.ravel() for a in np.meshgrid(np.arange(-radius, radius + 1e-9, h), ys[1:-1],
+                                                    np.arange(h, level + 1e-9, h), indexing="ij")], axis=1)
+    water = ParticleCloud(grid[np.hypot(grid[:, 0], grid[:, 2] - radius) < radius - 0.75 * h], h)
+    return ParticleCloud.concatenate([water, arc_walls] + plates)
+
+
+@pytest.mark.parametrize("close_cracks", [True, False])
+def test_water_at_rest_in_a_3d_slip_trough_stays_at_rest(comm, close_cracks):
+    # The slip nodes' tangential velocities of the first step (1e-7 sqrt(g H), the
+    # iterations' tolerance) break the lattice's near-ties by about 1e-7 h: flat
+    # tetrahedra down to 1e-10 h^3 inside the water, which the mesh dropped as cracks
+    # (7.5e-2 sqrt(g H) by the fifth step).
+    cloud = _slip_trough_3d(0.03)
+    water = cloud.kind == Kind.FLUID
+    depth = cloud.x[water, 2].max() - cloud.x[water, 2].min()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FlatSimplexWarning)
+        sim = _run(comm, cloud, 5, FluidSettings(gravity=(0.0, 0.0, -G)),
+                   remesh=RemeshSettings(close_cracks=close_cracks))
+    c = sim.cloud
+    speed = np.linalg.norm(c.v[c.kind == Kind.FLUID], axis=1).max() / np.sqrt(G * depth)
+    if close_cracks:
+        assert speed < 1e-5
+        assert sim.history[-1]["p_max"] == pytest.approx(1000 * G * depth, rel=0.02)
+        assert all(r["retries"] == 0 for r in sim.history)
+    else:
+        assert speed > 1e-2

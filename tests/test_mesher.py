@@ -381,3 +381,30 @@ def test_flat_triangle_touching_the_outside_opens_the_boundary(below):
     assert shape.free_surface.tolist() == [0, 1, 2, 3]
     edges = set(map(tuple, np.sort(shape.boundary_facets, axis=1).tolist()))
     assert edges == {(0, 1), (1, 2), (0, 3), (2, 3)}
+
+
+@pytest.mark.filterwarnings("ignore::pfem_dolfinx.mesher.FlatSimplexWarning")
+@pytest.mark.parametrize("close_cracks", [True, False])
+def test_an_enclosed_flat_triangle_closes_its_crack_as_a_cell(close_cracks):
+    # B 1e-7 above the line AC: the triangle A B C is flat (area 1e-7, below
+    # min_measure h^2 = 1e-6) but not degenerate; enclosed by the water it is kept as a
+    # cell, so the pressure acts across it (RemeshSettings.close_cracks).
+    cloud, simplices, neighbors = _flat_triangle([1.0, -1.0])
+    cloud.x[1, 1] = 1e-7
+    shape = filter_simplices(cloud, simplices, neighbors, RemeshSettings(close_cracks=close_cracks))
+    assert len(shape.cells) == (4 if close_cracks else 3)
+    assert shape.free_surface.tolist() == [0, 2, 3, 4]      # B is inside either way
+    assert len(shape.boundary_facets) == 4
+
+
+@pytest.mark.filterwarnings("ignore::pfem_dolfinx.mesher.FlatSimplexWarning")
+def test_a_flat_triangle_at_the_free_surface_is_no_cell():
+    cloud, simplices, neighbors = _flat_triangle(None)
+    cloud.x[1, 1] = 1e-7
+    shape = filter_simplices(cloud, simplices, neighbors, RemeshSettings())
+    assert len(shape.cells) == 2                            # it is the boundary, not a crack
+
+
+def test_close_cracks_must_be_true_or_false():
+    with pytest.raises(ValueError, match="close_cracks must be"):
+        RemeshSettings(close_cracks="no")
