@@ -44,7 +44,7 @@ from mpi4py import MPI
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry, io
 from pfem_dolfinx.cli import file_path, folder, positive
 from pfem_dolfinx.fluid import FluidSettings
-from pfem_dolfinx.interrupt import closing_output
+from pfem_dolfinx.interrupt import abort_on_uncaught_exception, closing_output
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
 G = 9.81
@@ -198,5 +198,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    abort_on_uncaught_exception()   # an error on one rank ends them all, not a hang
     main()
 # -

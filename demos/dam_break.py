@@ -53,7 +53,7 @@ from mpi4py import MPI
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry, io
 from pfem_dolfinx.cli import file_path, folder, fraction, positive, random_seed, refinement
 from pfem_dolfinx.fluid import FluidSettings
-from pfem_dolfinx.interrupt import closing_output
+from pfem_dolfinx.interrupt import abort_on_uncaught_exception, closing_output
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
 REFERENCE = Path(__file__).resolve().parents[1].parent / "shared" / "validation" / \
@@ -273,5 +273,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    abort_on_uncaught_exception()   # an error on one rank ends them all, not a hang
     main()
 # -

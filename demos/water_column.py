@@ -43,6 +43,7 @@ from mpi4py import MPI
 
 from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, alpha_shape, compat
 from pfem_dolfinx import create_fem_mesh, geometry
+from pfem_dolfinx.interrupt import abort_on_uncaught_exception
 from pfem_dolfinx.cli import alpha, folder, positive, positive_int
 from pfem_dolfinx.io import ParaViewSeries, plot_alpha_shape
 
@@ -144,5 +145,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    abort_on_uncaught_exception()   # an error on one rank ends them all, not a hang
     main()
 # -

@@ -37,7 +37,8 @@ from pathlib import Path
 
 from mpi4py import MPI
 
-__all__ = ["StopAtStepEnd", "closing_output", "launcher_pid", "raise_for"]
+__all__ = ["StopAtStepEnd", "abort_on_uncaught_exception", "closing_output", "launcher_pid",
+           "raise_for"]
 
 # The names mpirun's process has: Open MPI 5's mpirun runs prterun in its place, so
 # ``pgrep mpirun`` finds nothing there; Debian's alternatives add ".openmpi".
@@ -155,3 +156,29 @@ def closing_output(comm, log=print):
             received = stop.requested()
     if received:
         raise_for(received)
+
+
+def abort_on_uncaught_exception(comm=MPI.COMM_WORLD) -> None:
+    """Make an error that ends a script on one rank end the whole job.
+
+    Python ends a rank on an uncaught exception by finalising MPI, and under ``mpirun``
+    that waits for the other ranks, which wait in their next collective call for the
+    rank that has gone: the job hangs with the traceback on the screen (measured with
+    Open MPI 4.1: an error on rank 1 of 2 before an all-reduce, still waiting after
+    60 s). With this, the traceback is printed and then ``comm.Abort(1)`` ends every
+    rank (mpirun exits with 1), as ``python -m mpi4py script.py`` does. The demos and
+    validation scripts call it first; a script of one's own can too. ``SystemExit``
+    (a stop signal, argparse's errors) is not an uncaught exception and ends as before.
+    Nothing is done on one rank.
+    """
+    if comm.size == 1:
+        return
+    previous = sys.excepthook
+
+    def hook(kind, value, traceback):
+        previous(kind, value, traceback)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        comm.Abort(1)
+
+    sys.excepthook = hook

@@ -103,3 +103,31 @@ def test_a_signal_to_mpirun_leaves_the_checkpoint_of_a_whole_step(comm, tmp_path
     with np.load(path) as data:          # a checkpoint, of the whole step it names
         assert int(data["step"]) == step
     assert not list(tmp_path.glob(".run.npz.tmp*")), text
+
+
+ONE_RANK_FAILS = textwrap.dedent("""
+    import sys
+    from mpi4py import MPI
+    from pfem_dolfinx.interrupt import abort_on_uncaught_exception
+
+    if sys.argv[1] == "abort":
+        abort_on_uncaught_exception()
+    comm = MPI.COMM_WORLD
+    if comm.rank == 1:
+        raise ValueError("only on rank 1")
+    comm.allreduce(1)        # rank 0 waits here for the rank that has gone
+""")
+
+
+@pytest.mark.skipif(shutil.which("mpirun") is None, reason="no mpirun on PATH")
+def test_an_error_on_one_rank_ends_the_job_instead_of_hanging(comm, tmp_path):
+    # Without the hook the job hung (measured: still waiting after 60 s, Open MPI 4.1);
+    # that case is not run here, it would only show the timeout.
+    if comm.size > 1:
+        pytest.skip("starts mpirun itself: run from the 1-rank pytest")
+    script = tmp_path / "one_rank_fails.py"
+    script.write_text(ONE_RANK_FAILS)
+    done = subprocess.run([*cli.mpirun_prefix(2), sys.executable, str(script), "abort"],
+                          capture_output=True, text=True, timeout=120, env=dict(os.environ))
+    assert done.returncode != 0
+    assert "ValueError: only on rank 1" in done.stderr + done.stdout

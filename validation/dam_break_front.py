@@ -32,7 +32,7 @@ from mpi4py import MPI
 
 from pfem_dolfinx import io
 from pfem_dolfinx.cli import add_draw_options, draw_seeds, folder, positive, refinement
-from pfem_dolfinx.interrupt import closing_output
+from pfem_dolfinx.interrupt import abort_on_uncaught_exception, closing_output
 
 DEMO = Path(__file__).resolve().parents[1] / "demos" / "dam_break.py"
 A = 0.146   # the demo's column width [m]
@@ -215,4 +215,5 @@ def report(demo, draws: dict, resolutions, reference, jitter: float) -> None:
 
 
 if __name__ == "__main__":
+    abort_on_uncaught_exception()   # an error on one rank ends them all, not a hang
     main()

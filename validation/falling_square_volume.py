@@ -28,7 +28,7 @@ from mpi4py import MPI
 
 from pfem_dolfinx import Kind, io
 from pfem_dolfinx.cli import add_draw_options, draw_seeds, folder, positive
-from pfem_dolfinx.interrupt import closing_output
+from pfem_dolfinx.interrupt import abort_on_uncaught_exception, closing_output
 
 DEMO = Path(__file__).resolve().parents[1] / "demos" / "falling_square.py"
 
@@ -170,4 +170,5 @@ def spread(draws: dict, jitter: float, demo) -> str:
 
 
 if __name__ == "__main__":
+    abort_on_uncaught_exception()   # an error on one rank ends them all, not a hang
     main()
