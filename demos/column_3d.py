@@ -66,7 +66,11 @@ G = 9.81
 # * tetrahedra smaller than $10^{-3} h^3$ are dropped as flat (`min_measure`, whose
 #   default is $10^{-3}$ in 3-D and $10^{-6}$ for triangles). Slivers, tetrahedra with
 #   four nearly coplanar nodes, are the rule in 3-D Delaunay meshes; they carry no
-#   volume, and the smallest motion turns them inside out, which fails the step.
+#   volume, and the smallest motion turns a thick-looking one inside out, which fails
+#   the step. A flat one that the water encloses is kept all the same
+#   (`RemeshSettings.close_cracks`): left out, it would be a crack inside the water
+#   across which the pressure pushes. The solver gives it only G and the mass, and
+#   lets it turn over.
 
 
 # +
