@@ -59,6 +59,7 @@ from petsc4py import PETSc
 
 from . import checks, compat
 from .fem_mesh import FemMesh
+from .mesher import is_flat
 from .particles import Kind
 from .volume import pressure_on_facets, signed_measure
 
@@ -1305,9 +1306,9 @@ def _cell_properties(fem: FemMesh, settings: FluidSettings, x, material, rho, mu
 
 
 def _flat_cells(fem: FemMesh, orientation: np.ndarray, fraction: float, h: np.ndarray) -> np.ndarray:
-    """Cells whose measure is below ``fraction`` h^d (h the mean of their particles')."""
-    d = fem.mesh.geometry.dim
-    return np.abs(orientation) < fraction * h[fem.cell_particles()].mean(axis=1) ** d
+    """The local cells the mesher calls flat (:func:`~pfem_dolfinx.mesher.is_flat`),
+    from their signed measures and their particles' h."""
+    return is_flat(orientation, h[fem.cell_particles()].mean(axis=1), fraction, fem.mesh.geometry.dim)
 
 
 def _node_of_dof(fem: FemMesh) -> np.ndarray:

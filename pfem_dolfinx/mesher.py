@@ -654,6 +654,14 @@ def _possible_nodes(cloud: ParticleCloud, settings: RemeshSettings) -> np.ndarra
     return np.flatnonzero(near)
 
 
+def is_flat(measure: np.ndarray, h_mean: np.ndarray, fraction: float, gdim: int) -> np.ndarray:
+    """The rule that calls a simplex flat: its measure (of either sign) at most
+    ``fraction * h_mean**gdim`` (``RemeshSettings.flat_measure``). The alpha shape drops
+    such simplices unless they close a crack; the fluid solver and the time step's
+    inversion bound tell those it kept by the same rule."""
+    return np.abs(measure) <= fraction * h_mean**gdim
+
+
 def _warn_if_degenerate(n_flat: int, n_fluid: int) -> None:
     """Warn once per process when many simplices with a fluid node are flat.
 
@@ -686,7 +694,7 @@ def filter_simplices(cloud: ParticleCloud, simplices: np.ndarray, neighbors: np.
     # 6.1); with alpha = 1.4 it forms while the particle is still 2.7 h from the wall,
     # which is why its alpha is a setting of its own.
     alpha = np.where(solid_nodes >= gdim, settings.contact_alpha, settings.alpha)
-    thick = measure > settings.flat_measure(gdim) * h_mean**gdim
+    thick = ~is_flat(measure, h_mean, settings.flat_measure(gdim), gdim)
     keep = (radius < alpha * h_mean) & thick
 
     has_fluid = fluid_node.any(axis=1)

@@ -62,7 +62,7 @@ from . import checks, cli, cloud_health, io, waterline
 from .interrupt import StopAtStepEnd, launcher_pid, raise_for
 from .fem_mesh import create_fem_mesh
 from .fluid import INVERTED, FluidSettings, FractionalStep, StepResult
-from .mesher import RemeshSettings, alpha_shape
+from .mesher import RemeshSettings, alpha_shape, is_flat
 from .particles import Kind, ParticleCloud
 from .volume import facet_normals, recover_volume, signed_measure, time_to_inversion
 from .walls import behind_wall, beside_every_wall, on_the_wall, slip_normals, surface_depth
@@ -619,9 +619,8 @@ class Simulation:
         if flat_measure is not None and cells.size:
             # The flat cells that close cracks may turn over (fluid._flat_cells).
             fraction, h = flat_measure
-            d = self.cloud.gdim
-            thick = np.abs(signed_measure(self.cloud.x, cells)) >= fraction * h[cells].mean(axis=1) ** d
-            cells = cells[thick]
+            cells = cells[~is_flat(signed_measure(self.cloud.x, cells), h[cells].mean(axis=1),
+                                   fraction, self.cloud.gdim)]
         return time_to_inversion(self.cloud.x, np.where(fluid, self.cloud.v, 0.0),
                                  cells, horizon)
 
