@@ -60,15 +60,30 @@ def dry_wall_pressure(cloud: ParticleCloud, shape: AlphaShape, rho: np.ndarray,
 
     Returns:
         ``(n,)``: for a dry wall node w, the mean over the fluid nodes f sharing a cell
-        with it of ``grad p(f) . (x_w - x_f)`` (p = 0 at f, a free-surface node).
+        with it of ``grad p(f) . (x_w - x_f)`` (p = 0 at f, a free-surface node), the
+        gradient taken over f's cells without a dry node. Only an f that shares such
+        a cell with a node whose pressure is solved for counts: the surface of a body
+        of water. A droplet or a film that only the free surface makes wets the wall
+        at p = 0 and falls as it would in the air.
     """
     held = np.zeros(cloud.n)
     cells = shape.cells
     fluid = cloud.kind == Kind.FLUID
-    dry = _mask(cloud.n, shape.atmospheric) & ~fluid
+    atmospheric = _mask(cloud.n, shape.atmospheric)
+    dry = atmospheric & ~fluid
     if cells.size == 0 or not dry.any():
         return held
     wall, water = wetting_pairs(cells, dry, fluid)
+    # The gradient at a free-surface node comes from its cells without a dry node:
+    # the dry nodes' own values are what is being found. A node with no such cell
+    # that holds a pressure unknown is not the surface of a body of water but a
+    # droplet or a film wetting the wall alone; held up by this pressure it never fell
+    # (a lone particle 0.5-2.5 h from a wall stayed where it was, in 2-D and 3-D).
+    wet = cells[~dry[cells].any(axis=1)]
+    keep = _beside_unknowns(wet, atmospheric, cloud.n)[water]
+    wall, water = wall[keep], water[keep]
+    if water.size == 0:
+        return held
     if pressure is None:
         gradient = rho[water, None] * np.asarray(gravity, dtype=float)
     else:
@@ -77,7 +92,7 @@ def dry_wall_pressure(cloud: ParticleCloud, shape: AlphaShape, rho: np.ndarray,
         # a few cells, and carried over up to the contact distance (2.7 h) it put tens
         # of kPa on dry wall nodes; the falling square's steps then failed to converge
         # and were retried (5 steps in three draws at h = 0.025 m, 1 with the bound).
-        gradient = _nodal_gradient(cloud.x, cells, pressure, water)
+        gradient = _nodal_gradient(cloud.x, wet, pressure, water)
         bound = rho[water] * np.linalg.norm(np.asarray(gravity, dtype=float))
         size = np.linalg.norm(gradient, axis=1)
         # Scaled only where it is too large: bound / size overflowed for a zero gradient.
@@ -89,6 +104,13 @@ def dry_wall_pressure(cloud: ParticleCloud, shape: AlphaShape, rho: np.ndarray,
     some = count > 0
     held[some] = total[some] / count[some]
     return held
+
+
+def _beside_unknowns(cells: np.ndarray, atmospheric: np.ndarray, n: int) -> np.ndarray:
+    """Per particle: whether one of ``cells`` holds it and a node whose pressure is
+    solved for (not atmospheric)."""
+    holds = cells[(~atmospheric[cells]).any(axis=1)]
+    return np.bincount(holds.ravel(), minlength=n) > 0
 
 
 def wetting_pairs(cells: np.ndarray, dry: np.ndarray, fluid: np.ndarray):

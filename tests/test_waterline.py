@@ -117,3 +117,42 @@ def test_the_dry_wall_settings():
     assert FluidSettings(tau="paper", dry_wall_pressure="hydrostatic").dry_walls() == "hydrostatic"
     with pytest.raises(ValueError, match="dry_wall_pressure must be one of"):
         FluidSettings(dry_wall_pressure="none")
+
+
+@pytest.mark.parametrize("gdim", [2, 3])
+@pytest.mark.parametrize("gap", [0.5, 1.5, 2.5])
+def test_a_droplet_beside_a_wall_falls_as_it_would_in_the_air(comm, gdim, gap):
+    # A lone fluid particle within the contact distance of a side wall makes cells with
+    # the wall's particles, which only it wets. Their dry-wall pressure extrapolated
+    # from it was the hydrostatic pressure of water that is not there, and held it up:
+    # thrown upwards at 0.5 m/s it stopped and stayed in the air (x = 0.5-2.5 h from
+    # the wall, 2-D and 3-D). Its cells are all at p = 0 now, and it flies.
+    h, dt, steps, v0 = 0.04, 5e-3, 20, 0.5
+    start = [gap * h] + [0.3] * (gdim - 2) + [0.4]
+    drop = ParticleCloud([start], h, v=[[0.0] * (gdim - 1) + [v0]])
+    tank = (geometry.tank([0.6, 0.8], h, layers=2) if gdim == 2
+            else geometry.tank([0.6, 0.6, 0.8], h, layers=2))
+    gravity = (0.0,) * (gdim - 1) + (-G,)
+    sim = Simulation(comm, ParticleCloud.concatenate([drop, tank]), FluidSettings(gravity=gravity),
+                     RemeshSettings(), TimeSettings(dt_max=dt))
+    sim.run(np.inf, max_steps=steps, progress_every=0)
+    assert any(row["isolated"] == 0 for row in sim.history)   # it was in the mesh
+    rise = v0 * steps * dt - G * dt**2 * steps * (steps + 1) / 2   # the loop's symplectic Euler
+    assert sim.cloud.x[0, -1] - start[-1] == pytest.approx(rise, abs=1e-5)
+    assert sim.cloud.v[0, -1] == pytest.approx(v0 - G * steps * dt, abs=1e-4)
+    assert sim.cloud.x[0, :-1] == pytest.approx(start[:-1], abs=1e-6)
+
+
+def test_a_film_on_a_wall_that_only_the_free_surface_makes_runs_down_it(comm):
+    # A column of particles one spacing from a side wall: every one of them is on the
+    # free surface, so the wall beside them is wetted by no pressure unknown, and the
+    # film falls freely instead of standing on the hydrostatic pressure of a pool.
+    h, dt, steps = 0.04, 5e-3, 10
+    film = ParticleCloud([[h, y] for y in np.arange(0.4, 0.6 + h / 2, h)], h)
+    tank = geometry.tank([0.6, 0.8], h, layers=2)
+    sim = Simulation(comm, ParticleCloud.concatenate([film, tank]), FluidSettings(gravity=(0.0, -G)),
+                     RemeshSettings(), TimeSettings(dt_max=dt))
+    y0 = film.x[:, 1].copy()
+    sim.run(np.inf, max_steps=steps, progress_every=0)
+    fall = -G * dt**2 * steps * (steps + 1) / 2
+    assert sim.cloud.x[: film.n, 1] - y0 == pytest.approx(np.full(film.n, fall), abs=1e-4)
