@@ -19,7 +19,8 @@ import numpy as np
 
 from .particles import ParticleCloud
 
-__all__ = ["write_vtu", "ParaViewSeries", "plot_alpha_shape", "plot_flow", "atomic_write"]
+__all__ = ["write_vtu", "ParaViewSeries", "plot_alpha_shape", "plot_flow", "atomic_write",
+           "remove_temporaries"]
 
 _VTK_CELL = {2: 5, 3: 10}  # triangle, tetrahedron
 _VTK_VERTEX = 1
@@ -46,6 +47,19 @@ def atomic_write(path, data: bytes) -> None:
         # file is left beside it.
         tmp.unlink(missing_ok=True)
         raise
+
+
+def remove_temporaries(folder, stem: str) -> None:
+    """Remove the temporary files :func:`atomic_write` left in ``folder`` for files whose
+    name starts with ``stem``: a run killed (SIGKILL) while writing leaves one, which
+    nothing reads but which stays. Call it where no write to those files can be under
+    way (a signal handler may write a checkpoint while the code it interrupted does)."""
+    import re
+
+    pattern = re.compile(rf"\.{re.escape(stem)}.*\.tmp[0-9a-f]{{12}}")
+    for path in Path(folder).glob(f".{glob.escape(stem)}*.tmp*"):
+        if pattern.fullmatch(path.name):
+            path.unlink(missing_ok=True)
 
 
 def _data_array(name: str, array: np.ndarray) -> str:
@@ -128,16 +142,26 @@ class ParaViewSeries:
             return
         if resume is not None:
             # Steps written after the checkpoint, by the run that was stopped, are redone.
+            # The .pvd's times are rounded: until the times were written in full, to 12
+            # digits, which could put the checkpoint's own step 5e-12 after it and drop
+            # it (a helper's audit: 26 of 111 steps of a coarse dam break).
             entries, end_of_run = _read_pvd(self.pvd_path)
-            self._entries = [e for e in entries if e[0] <= resume * (1 + 1e-12)]
+            self._entries = [e for e in entries if e[0] <= resume * (1 + 1e-9)]
             if self._entries and self._entries[-1][2] == end_of_run:
                 # The end of the run that wrote the checkpoint: the continued run goes on
                 # after it, and a run never stopped has no step there.
                 del self._entries[-2:]
+        # The .pvd first, then the files it no longer lists: a run killed in between
+        # leaves a collection of files that exist (it listed deleted ones for a step).
+        if self._entries:
+            self._write_pvd()
+        else:
+            self.pvd_path.unlink(missing_ok=True)
         kept = {entry[2] for entry in self._entries}
-        for old in self.folder.glob(f"{name}_*_[0-9]*.vtu"):
+        for old in self.folder.glob(f"{glob.escape(name)}_*_[0-9]*.vtu"):
             if old.name not in kept:
                 old.unlink()
+        remove_temporaries(self.folder, name)
 
     @property
     def pvd_path(self) -> Path:
@@ -181,7 +205,8 @@ class ParaViewSeries:
         self._write_pvd()
 
     def _write_pvd(self) -> None:
-        rows = "".join(f'<DataSet timestep="{t:.12g}" part="{part}" file="{name}"/>\n'
+        # Times in full (17 digits): a resumed series compares them with the checkpoint's.
+        rows = "".join(f'<DataSet timestep="{float(t):.17g}" part="{part}" file="{name}"/>\n'
                        for t, part, name in self._entries)
         # A comment, which ParaView skips, so that a series resumed from a checkpoint
         # knows which step only ended a run.

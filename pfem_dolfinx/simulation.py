@@ -369,8 +369,9 @@ class Simulation:
         _check_run_agrees(self.comm, t_end, max_steps, progress_every, checkpoint_every,
                           checkpoint_path)
         if checkpoint_path is not None:
-            # Rank 0 writes it: a folder in the way is its error, and every rank's.
-            _run_on(self.comm, 0, lambda: _check_checkpoint_file(checkpoint_path))
+            # Rank 0 writes it: a folder in the way is its error, and every rank's. What a
+            # run killed while writing it left goes (no write of it is under way yet).
+            _run_on(self.comm, 0, lambda: _prepare_checkpoint_file(checkpoint_path))
         if (progress_every and checkpoint_path is not None and self.comm.size > 1
                 and self.comm.rank == 0 and self.t < t_end - 1e-12):
             # mpirun gives its ranks 0.5-2 s after Ctrl-C (see interrupt.py); say what waits.
@@ -1357,7 +1358,16 @@ def _keep_rows_up_to(path: Path, step: int) -> None:
     if not rows:
         return
     column = rows[0].index("step") if "step" in rows[0] else 0
-    kept = [rows[0]] + [r for r in rows[1:] if r and int(float(r[column])) <= step]
+
+    def before(row) -> bool:
+        # A row cut short by a kill while it was appended (the last one) is dropped,
+        # also where what is left of its step number would pass for an earlier step.
+        try:
+            return len(row) == len(rows[0]) and int(float(row[column])) <= step
+        except ValueError:
+            return False
+
+    kept = [rows[0]] + [r for r in rows[1:] if before(r)]
     if len(kept) < len(rows):
         buffer = _io.StringIO()
         csv.writer(buffer, lineterminator="\r\n").writerows(kept)
@@ -1411,6 +1421,13 @@ def _check_run_arguments(t_end, max_steps, progress_every, checkpoint_every,
     if checkpoint_path is not None and not os.fspath(checkpoint_path):
         raise ValueError("Simulation.run: checkpoint_path is empty; give the file to write, "
                          "e.g. 'run.npz'")
+
+
+def _prepare_checkpoint_file(path) -> None:
+    """:func:`_check_checkpoint_file`, then remove the temporary files of ``path`` that
+    a run killed while writing it left (each as large as a checkpoint)."""
+    _check_checkpoint_file(path)
+    io.remove_temporaries(Path(path).parent, Path(path).name)
 
 
 def _check_checkpoint_file(path) -> None:

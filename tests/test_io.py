@@ -106,3 +106,51 @@ def test_a_3d_run_writes_png_snapshots_too(comm, shared_tmp):
         from pfem_dolfinx.io import plot_flow
         plot_flow(out / "one.png", ParticleCloud(np.zeros((1, 3)), h), None, "one particle")
         assert _png_size(out / "one.png")[0] > 300
+
+
+def _series_files(folder, name):
+    pvd = ET.parse(folder / f"{name}.pvd").getroot()
+    return [(float(d.get("timestep")), d.get("file")) for d in pvd.iter("DataSet")]
+
+
+def test_a_series_resumed_at_its_last_step_keeps_that_step(tmp_path, column_in_tank):
+    # Times written to 12 digits could round a step's time up by 5e-12 relative; the
+    # series resumed at it (the checkpoint's time) then dropped that step, and the
+    # continued run numbered its files one lower than a run never stopped.
+    t_last = 0.12695766741165126            # "0.126957667412" to 12 digits
+    series = ParaViewSeries(tmp_path, "s")
+    for t in (0.125, t_last):
+        series.write(t, column_in_tank, None)
+    resumed = ParaViewSeries(tmp_path, "s", resume=t_last)
+    assert [t for t, _ in _series_files(tmp_path, "s")] == [0.125, 0.125, t_last, t_last]
+    resumed.write(0.13, column_in_tank, None)
+    assert len(_series_files(tmp_path, "s")) == 6
+    # A .pvd of the earlier format, its times to 12 digits, resumes at the same step.
+    text = (tmp_path / "s.pvd").read_text().replace(repr(t_last), f"{t_last:.12g}")
+    (tmp_path / "s.pvd").write_text(text)
+    ParaViewSeries(tmp_path, "s", resume=t_last)
+    assert len(_series_files(tmp_path, "s")) == 4
+
+
+def test_a_new_or_resumed_series_lists_only_files_that_exist(tmp_path, column_in_tank):
+    # Until the first write of the new series the .pvd was the old one, naming files
+    # that were just removed: a run killed in its first step left it so.
+    series = ParaViewSeries(tmp_path, "s")
+    for t in (0.1, 0.2, 0.3):
+        series.write(t, column_in_tank, None)
+    ParaViewSeries(tmp_path, "s", resume=0.2)
+    files = _series_files(tmp_path, "s")
+    assert len(files) == 4 and all((tmp_path / name).exists() for _, name in files)
+    assert len(list(tmp_path.glob("s_*.vtu"))) == 4
+    ParaViewSeries(tmp_path, "s")
+    assert not (tmp_path / "s.pvd").exists() and not list(tmp_path.glob("s_*.vtu"))
+
+
+def test_a_series_removes_the_temporary_files_a_killed_run_left(tmp_path):
+    # atomic_write's temporary names: a SIGKILL while writing leaves one.
+    left = [".s_mesh_000003.vtu.tmp0123456789ab", ".s.pvd.tmp00aa11bb22cc"]
+    others = [".t.pvd.tmp0123456789ab", "s_notes.tmp0123456789ab", ".s.pvd.tmpx"]
+    for name in left + others:
+        (tmp_path / name).write_text("partial")
+    ParaViewSeries(tmp_path, "s")
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(others)

@@ -267,6 +267,40 @@ def test_output_of_a_continued_run_is_that_of_a_run_never_stopped(comm, shared_t
     _assert_same_series(parted_out, whole_out)    # the last steps' files: the redone steps'
 
 
+def test_a_diagnostics_row_cut_short_by_a_kill_is_dropped_when_the_run_goes_on(comm, shared_tmp):
+    # SIGKILL while a row is appended leaves its start, which may read as an earlier
+    # step ("1" of "10,..."): the continued run must not keep it or write onto it.
+    whole_out, parted_out = shared_tmp / "whole", shared_tmp / "parted"
+    _run_into(comm, whole_out, every=2, steps=8)
+    path = shared_tmp / "at_4.npz"
+    first = _run_into(comm, parted_out, every=2, steps=4, checkpoint_every=4, checkpoint_path=path)
+    first.run(np.inf, max_steps=2, progress_every=0)
+    comm.barrier()
+    if comm.rank == 0:
+        with open(parted_out / "run_diagnostics.csv", "a", newline="") as f:
+            f.write("1")
+    comm.barrier()
+    second = _simulation(comm)
+    second.restore(path)
+    second.output(parted_out, every=2, name="run")
+    second.run(np.inf, max_steps=4, progress_every=0)
+    comm.barrier()
+    assert _rows(parted_out / "run_diagnostics.csv") == _rows(whole_out / "run_diagnostics.csv")
+
+
+def test_a_run_removes_the_partial_checkpoint_a_killed_run_left(comm, shared_tmp):
+    # A SIGKILL while the checkpoint is written leaves its temporary file, as large as
+    # a checkpoint, beside the last whole one; each such kill left one more.
+    path = shared_tmp / "ck.npz"
+    partial = shared_tmp / ".ck.npz.tmp0123456789ab"
+    if comm.rank == 0:
+        partial.write_bytes(b"PK partial")
+    comm.barrier()
+    _simulation(comm).run(np.inf, max_steps=1, progress_every=0, checkpoint_path=path)
+    comm.barrier()
+    assert path.exists() and not partial.exists()
+
+
 @pytest.mark.parametrize("goes_on", ["same_simulation", "restored"])
 def test_the_last_step_of_a_run_is_written_and_dropped_when_the_run_goes_on(comm, shared_tmp,
                                                                             goes_on):
