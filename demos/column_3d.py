@@ -20,14 +20,15 @@
 # its initial value, and the kinetic energy rises as the column falls, peaks when the
 # surge runs along the floor and is dissipated at the far wall. 3-D is expensive: a
 # particle spacing $h = 0.02$ m gives 200 fluid and 1988 wall particles; each
-# step tetrahedralises all of them. So coarse a column moves its volume by up to 3.6 %
+# step tetrahedralises all of them. So coarse a column moves its volume by up to 5 %
 # when cells are remade (its alpha shape gains or drops up to 2 % of the volume in
 # one step, and the volume recovery takes it back over the next ones); at
 # `--h 0.01` (1,800 fluid particles, 580 steps, about 4 minutes on 2 ranks) the
 # largest drift is 0.57 %.
 #
-# Run it: `mpirun -n 2 python3 demos/column_3d.py` (to $t = 0.4$ s, when the surge has
-# hit the far wall and fallen back: about 220 steps, under a minute). It writes to
+# Run it: `mpirun -n 2 .venv/bin/python demos/column_3d.py` (to $t = 0.4$ s, when the
+# surge has hit the far wall and fallen back: about 180 steps, one to two minutes).
+# `--h` is at most 0.025 m (three particles across the tank). It writes to
 # `output/column_3d/`: `column_3d.pvd` for ParaView (part 0 the tetrahedral mesh,
 # part 1 the particles), PNG snapshots of the particles every 40 steps
 # (`column_3d_<step>.png`), `column_3d_diagnostics.csv` and `diagnostics.png`, the
@@ -143,11 +144,15 @@ def main(argv=None):
     parser.add_argument("--remesh-projection", action="store_true",
                         help="correct v^n onto each new mesh before the step (FluidSettings.remesh_projection)")
     args = parser.parse_args(argv)
-    if args.h >= 0.05:
-        # The column starts h from the walls of a tank 0.1 m wide: from 0.05 m on there
-        # is no column, and geometry.box said so with corners no option named.
-        parser.error(f"argument --h: must be below 0.05 m (the column is 0.1 m wide and "
-                     f"starts h from the walls), got {args.h:g}")
+    if args.h > 0.1 / 4:
+        # The column starts h from the walls of a tank 0.1 m wide. From 0.05 m on there
+        # is no column, and geometry.box said so with corners no option named; above
+        # 0.025 m it is fewer than three particles across, which the alpha shape joins
+        # to both side walls: at 0.04 m the water never moved, at 0.0334 m its volume
+        # drifted 19 % in 10 steps (a helper's audit), without a word.
+        parser.error(f"argument --h: must be at most 0.025 m (the tank is 0.1 m wide and the "
+                     f"column starts h from its walls: coarser leaves fewer than three "
+                     f"particles across it), got {args.h:g}")
     steps = None
     if args.ci:
         # A few steps of the default cloud. A coarser one (h = 0.1/3, the coarsest with

@@ -522,6 +522,8 @@ def gmsh_nodes(build, h, dim, comm=None) -> np.ndarray:
             holds the same cloud.
     """
     h = _spacing_check(h)
+    if isinstance(dim, bool) or dim not in (2, 3):
+        raise ValueError(f"gmsh_nodes: dim must be 2 or 3 (the dimension of the cloud), got {dim!r}")
     if comm is not None and comm.size > 1:
         # Rank 0 meshes; an error there is raised on every rank instead of leaving the
         # others waiting in the broadcast.
@@ -555,7 +557,22 @@ def gmsh_nodes(build, h, dim, comm=None) -> np.ndarray:
     finally:
         if started:
             gmsh.finalize()
-    return np.asarray(coords, dtype=float).reshape(-1, 3)[:, :dim].copy()
+    coords = np.asarray(coords, dtype=float).reshape(-1, 3)
+    _check_planar(coords, dim)
+    return coords[:, :dim].copy()
+
+
+def _check_planar(coords: np.ndarray, dim: int) -> None:
+    """A 2-D cloud is the x and y of a geometry in the plane z = 0: refuse to drop the
+    z of anything else (a sphere's surface became a disc of points, some doubled)."""
+    if dim != 2 or coords.size == 0:
+        return
+    z = coords[:, 2]
+    extent = float(np.ptp(coords[:, :2], axis=0).max(initial=0.0))
+    if np.abs(z).max() > 1e-9 * max(extent, 1.0):
+        raise ValueError(f"gmsh_nodes(dim=2) takes a geometry in the plane z = 0, but its "
+                         f"nodes have z from {z.min():.4g} to {z.max():.4g}: for a 3-D "
+                         f"shape use dim=3 (a 2-D mesh of it is its surface, not a 2-D cloud)")
 
 
 def from_gmsh(build, h, dim, kind=Kind.FLUID, body=-1, comm=None, material=0) -> ParticleCloud:

@@ -172,6 +172,19 @@ def test_gmsh_nodes_become_particles():
     assert MPI.COMM_WORLD.allgather(cloud.n) == [cloud.n] * MPI.COMM_WORLD.size
 
 
+def test_a_2d_cloud_from_gmsh_refuses_a_geometry_out_of_the_plane():
+    # A 2-D mesh of a sphere is its surface: with z dropped it was a disc of points,
+    # some of them doubled, without a word (a helper's audit).
+    def sphere(model):
+        model.occ.addSphere(0, 0, 0, 0.2)
+        model.occ.synchronize()
+
+    with pytest.raises(ValueError, match=r"plane z = 0.*use dim=3"):
+        geometry.from_gmsh(sphere, 0.1, dim=2, comm=MPI.COMM_WORLD)
+    with pytest.raises(ValueError, match="dim must be 2 or 3"):
+        geometry.from_gmsh(sphere, 0.1, dim=1)
+
+
 @pytest.mark.parametrize("h", [0.0, -1.0, float("nan")])
 def test_bad_spacing_names_the_problem(h):
     with pytest.raises(ValueError, match="spacing h must be positive"):

@@ -130,4 +130,7 @@ def test_an_error_on_one_rank_ends_the_job_instead_of_hanging(comm, tmp_path):
     done = subprocess.run([*cli.mpirun_prefix(2), sys.executable, str(script), "abort"],
                           capture_output=True, text=True, timeout=120, env=dict(os.environ))
     assert done.returncode != 0
-    assert "ValueError: only on rank 1" in done.stderr + done.stdout
+    # mpirun forwards the rank's stderr in pieces and prints its own abort message
+    # where it likes: once it came between "ValueError: " and the message.
+    said = done.stderr + done.stdout
+    assert "ValueError" in said and "only on rank 1" in said
