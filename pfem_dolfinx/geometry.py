@@ -113,6 +113,10 @@ def _vertices_check(what: str, vertices, closed: bool, least: int) -> np.ndarray
     """An ``(m, 2)`` array of finite vertices, no two consecutive ones the same; a closed
     outline also encloses an area and does not cross itself."""
     vertices = np.asarray(vertices, dtype=float)
+    if vertices.ndim == 2 and vertices.shape[1] == 3:
+        raise ValueError(f"{what} is 2-D only (its vertices are an (n, 2) array), got 3-D "
+                         f"points: in 3-D use geometry.tank, or a ParticleCloud of wall "
+                         f"particles (kind=Kind.WALL) with their normals")
     if vertices.ndim != 2 or vertices.shape[1] != 2 or len(vertices) < least:
         raise ValueError(f"{what} needs at least {least} points as an (n, 2) array")
     if not np.isfinite(vertices).all():
@@ -206,6 +210,11 @@ def _jittered(x, h, jitter, seed):
 def box(lower, upper, h, kind=Kind.FLUID, body=-1, jitter=0.0, seed=0,
         material=0) -> ParticleCloud:
     """Particles on a regular lattice filling the box ``[lower, upper]`` (2-D or 3-D).
+
+    The lattice fits the box exactly: along each axis the spacing is the span over the
+    nearest whole number of h (at least one), so a span that is not a multiple of h
+    gives a spacing off h there (0.02 m at h = 0.04 m: two planes 0.02 m apart), while
+    every particle carries ``h``.
 
     Args:
         lower, upper: opposite corners.

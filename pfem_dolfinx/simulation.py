@@ -1657,9 +1657,12 @@ def _check_spacing_is_h(cloud: ParticleCloud, remesh: RemeshSettings) -> None:
     distance = scipy.spatial.cKDTree(cloud.x).query(cloud.x[fluid], k=2)[0][:, 1]
     ratio = float(np.median(distance / cloud.h[fluid]))
     low, high = 0.5 * remesh.cloud_health(cloud.gdim)[0], 2.0 * remesh.alpha
-    said = (f"the fluid particles' median nearest distance is {ratio:.3g} times their h "
-            f"(h = {np.median(cloud.h[fluid]):.4g}), outside [{low:g}, {high:g}]: h is the "
-            "particle spacing (geometry.box(..., h) makes both)")
+    # "below" / "above" in words: 0.0996 printed to 3 digits read "0.1 ..., outside
+    # [0.1, 2.8]" (a helper's audit).
+    side = f"below {low:g}" if ratio < low else f"above {high:g}"
+    said = (f"the fluid particles' median nearest distance is {ratio:.4g} times their h "
+            f"(h = {np.median(cloud.h[fluid]):.4g}), {side} (the bounds are [{low:g}, {high:g}]): "
+            "h is the particle spacing (geometry.box(..., h) makes both)")
     if ratio < low:
         raise ValueError(said + "; with this h the first step would merge most of them")
     if ratio > high:

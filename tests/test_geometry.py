@@ -374,3 +374,11 @@ def test_a_tank_corner_never_slips_and_a_bend_up_to_slip_bend_does():
 def test_a_slip_bend_out_of_range_is_refused(slip_bend):
     with pytest.raises(ValueError, match="slip_bend must be"):
         geometry.wall([[0.0, 0.0], [1.0, 0.0]], 0.1, slip=True, slip_bend=slip_bend)
+
+
+@pytest.mark.parametrize("make", [lambda v: geometry.wall(v, 0.05), lambda v: geometry.polygon(v, 0.05)],
+                         ids=["wall", "polygon"])
+def test_2d_only_shapes_say_so_for_3d_points(make):
+    square = [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]]
+    with pytest.raises(ValueError, match=r"is 2-D only.*got 3-D points"):
+        make(square)
