@@ -205,8 +205,9 @@ class ParaViewSeries:
         self._write_pvd()
 
     def _write_pvd(self) -> None:
-        # Times in full (17 digits): a resumed series compares them with the checkpoint's.
-        rows = "".join(f'<DataSet timestep="{float(t):.17g}" part="{part}" file="{name}"/>\n'
+        # Times in full (the shortest repr that reads back the same float): a resumed
+        # series compares them with the checkpoint's.
+        rows = "".join(f'<DataSet timestep="{float(t)!r}" part="{part}" file="{name}"/>\n'
                        for t, part, name in self._entries)
         # A comment, which ParaView skips, so that a series resumed from a checkpoint
         # knows which step only ended a run.

@@ -446,6 +446,8 @@ class Simulation:
                                "particle is left (the last ones escaped or were removed at "
                                "a wall): nothing to simulate")
         shape = self._alpha_shape()
+        if self.step_count == 0:
+            self._write_initial_state(shape)
         recovered, volume_start = self._recover_volume(shape)
         fem = self._fluid_mesh(shape)
         remesh_time = time.perf_counter() - start
@@ -784,6 +786,22 @@ class Simulation:
                 writer.writeheader()
             writer.writerow(row)
         self._columns = columns
+
+    def _write_initial_state(self, shape) -> None:
+        """The state a run starts from, as step 0 of the output: the cloud as given, on
+        the first step's mesh (a series that began at step ``every`` had no picture of
+        what was set up)."""
+        if self._out is None:
+            return
+        if self._vtk_every:
+            written = _attempt(lambda: self._series.write(
+                self.t, self.cloud, None if shape is None else shape.cells))
+            _publish(self.comm, 0, written, share_value=False)
+        if self._png_every:
+            path = io.snapshot_path(self._out, self._series.name, 0)
+            _run_on(self.comm, 0, lambda: io.plot_flow(path, self.cloud, shape.cells,
+                                                       f"t = {self.t:.3f} s"),
+                    share_value=False)
 
     def _write_fields(self, info: StepInfo, shape, end: bool) -> None:
         """The output of every N steps, and of the step that ends a run (``end``): its

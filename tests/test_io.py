@@ -96,9 +96,9 @@ def test_a_3d_run_writes_png_snapshots_too(comm, shared_tmp):
     sim.output(out, every=0, png_every=2, name="run")
     sim.run(1.0, max_steps=3, progress_every=0)
     comm.barrier()
-    # Every second step, and the run's last.
+    # The start, every second step, and the run's last.
     assert sorted(p.name for p in out.glob("run_*.png")) == [
-        "run_000002.png", "run_000003.png"]
+        "run_000000.png", "run_000002.png", "run_000003.png"]
     width, height = _png_size(out / "run_000003.png")
     assert width > 300 and height > 200
     # A cloud of no extent (one particle) is a cube, not a NaN aspect.
@@ -154,3 +154,31 @@ def test_a_series_removes_the_temporary_files_a_killed_run_left(tmp_path):
         (tmp_path / name).write_text("partial")
     ParaViewSeries(tmp_path, "s")
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(others)
+
+
+def test_the_series_starts_with_the_state_the_run_starts_from(comm, shared_tmp):
+    # The first frame was step `every`: ParaView showed no picture of what was set up.
+    from pfem_dolfinx import ParticleCloud
+    from pfem_dolfinx.fluid import FluidSettings
+    from pfem_dolfinx.simulation import Simulation, TimeSettings
+
+    h = 0.05
+    cloud = ParticleCloud.concatenate([geometry.box([h, h], [0.2, 0.3], h),
+                                       geometry.tank([0.5, 0.4], h, layers=2)])
+    start = cloud.x.copy()
+    from pfem_dolfinx import RemeshSettings
+    initial_cells = alpha_shape(cloud, RemeshSettings(), np.array([0.0, 1.0])).cells
+    sim = Simulation(comm, cloud, FluidSettings(), time_settings=TimeSettings(dt_max=2e-3))
+    out = shared_tmp / "start"
+    sim.output(out, every=5, png_every=5, name="run")
+    sim.run(1.0, max_steps=5, progress_every=0)
+    comm.barrier()
+    files = _series_files(out, "run")
+    assert [t for t, _ in files] == [0.0, 0.0, sim.t, sim.t]
+    particles = ET.parse(out / files[1][1]).getroot()
+    arrays = {a.get("Name"): a for a in particles.iter("DataArray")}
+    assert np.array_equal(_read_array(arrays["Points"]).reshape(-1, 3)[:, :2], start)
+    mesh = ET.parse(out / files[0][1]).getroot()
+    cells = {a.get("Name"): a for a in mesh.iter("DataArray")}["connectivity"]
+    assert np.array_equal(_read_array(cells).reshape(-1, 3), initial_cells)
+    assert sorted(p.name for p in out.glob("run_*.png")) == ["run_000000.png", "run_000005.png"]

@@ -263,7 +263,7 @@ def test_output_of_a_continued_run_is_that_of_a_run_never_stopped(comm, shared_t
     comm.barrier()
 
     assert _rows(parted_out / "run_diagnostics.csv") == _rows(whole_out / "run_diagnostics.csv")
-    assert len(_series(whole_out, "run")) == 2 * 6
+    assert len(_series(whole_out, "run")) == 2 * (1 + 6)     # the start, then every second step
     _assert_same_series(parted_out, whole_out)    # the last steps' files: the redone steps'
 
 
@@ -310,11 +310,11 @@ def test_the_last_step_of_a_run_is_written_and_dropped_when_the_run_goes_on(comm
     path = shared_tmp / "at_6.npz"
     first = _run_into(comm, parted_out, every=4, steps=6, png_every=4, checkpoint_path=path)
     comm.barrier()
-    assert _snapshots(parted_out) == ["run_000004.png", "run_000006.png"]
-    # Steps 4 and 6: the run's end is not lost, though 6 is not one of every 4.
+    assert _snapshots(parted_out) == ["run_000000.png", "run_000004.png", "run_000006.png"]
+    # The start, steps 4 and 6: the run's end is not lost, though 6 is not one of every 4.
     written = _series(parted_out, "run")
     assert [float(t) for t, part, _ in written if part == "0"] == pytest.approx(
-        [whole.history[3]["t"], first.t], rel=1e-10)
+        [0.0, whole.history[3]["t"], first.t], rel=1e-10)
     assert first.t == pytest.approx(whole.history[5]["t"], rel=1e-12)
     # The mark is an XML comment: the file stays a well-formed collection.
     sets = ET.parse(parted_out / "run.pvd").getroot().iter("DataSet")
@@ -328,9 +328,10 @@ def test_the_last_step_of_a_run_is_written_and_dropped_when_the_run_goes_on(comm
         second.run(np.inf, max_steps=4, progress_every=0)
     comm.barrier()
 
-    # Steps 4, 8 and the end, 10; step 6 and its files are gone.
-    assert len(_series(whole_out, "run")) == 2 * 3
-    assert _snapshots(whole_out) == ["run_000004.png", "run_000008.png", "run_000010.png"]
+    # The start, steps 4, 8 and the end, 10; step 6 and its files are gone.
+    assert len(_series(whole_out, "run")) == 2 * 4
+    assert _snapshots(whole_out) == ["run_000000.png", "run_000004.png", "run_000008.png",
+                                     "run_000010.png"]
     _assert_same_series(parted_out, whole_out)
 
 
@@ -338,7 +339,7 @@ def test_a_run_that_ends_on_every_writes_its_last_step_once(comm, shared_tmp):
     sim = _run_into(comm, shared_tmp / "out", every=3, steps=6)
     comm.barrier()
     times = [float(t) for t, part, _ in _series(shared_tmp / "out", "run") if part == "0"]
-    assert times == pytest.approx([sim.history[2]["t"], sim.t], rel=1e-10)
+    assert times == pytest.approx([0.0, sim.history[2]["t"], sim.t], rel=1e-10)
     assert "end of a run" not in (shared_tmp / "out" / "run.pvd").read_text()
 
 
@@ -346,12 +347,12 @@ def test_a_new_run_replaces_the_snapshots_of_an_earlier_one(comm, shared_tmp):
     out = shared_tmp / "out"
     _run_into(comm, out, every=0, steps=6, png_every=2)
     comm.barrier()
-    assert _snapshots(out) == ["run_000002.png", "run_000004.png", "run_000006.png"]
+    assert _snapshots(out) == ["run_000000.png", "run_000002.png", "run_000004.png", "run_000006.png"]
     if comm.rank == 0:      # not the series' own: kept
         (out / "run_2_000001.png").write_bytes(b"")
         (out / "run_000003_notes.png").write_bytes(b"")
     comm.barrier()
     _run_into(comm, out, every=0, steps=3, png_every=2)
     comm.barrier()
-    assert _snapshots(out) == ["run_000002.png", "run_000003.png", "run_000003_notes.png",
-                               "run_2_000001.png"]
+    assert _snapshots(out) == ["run_000000.png", "run_000002.png", "run_000003.png",
+                               "run_000003_notes.png", "run_2_000001.png"]
