@@ -20,14 +20,14 @@
 # its initial value, and the kinetic energy rises as the column falls, peaks when the
 # surge runs along the floor and is dissipated at the far wall. 3-D is expensive: a
 # particle spacing $h = 0.02$ m gives 200 fluid and 1988 wall particles; each
-# step tetrahedralises all of them. So coarse a column moves its volume by up to 5 %
+# step tetrahedralises all of them. So coarse a column moves its volume by 4-7 %
 # when cells are remade (its alpha shape gains or drops up to 2 % of the volume in
 # one step, and the volume recovery takes it back over the next ones); at
 # `--h 0.01` (1,800 fluid particles, 580 steps, about 4 minutes on 2 ranks) the
 # largest drift is 0.57 %.
 #
 # Run it: `mpirun -n 2 .venv/bin/python demos/column_3d.py` (to $t = 0.4$ s, when the
-# surge has hit the far wall and fallen back: about 180 steps, one to two minutes).
+# surge has hit the far wall and fallen back: about 200 steps, one to three minutes).
 # `--h` is at most 0.025 m (three particles across the tank). It writes to
 # `output/column_3d/`: `column_3d.pvd` for ParaView (part 0 the tetrahedral mesh,
 # part 1 the particles), PNG snapshots of the particles every 40 steps
