@@ -447,7 +447,9 @@ class Simulation:
                                "a wall): nothing to simulate")
         shape = self._alpha_shape()
         if self.step_count == 0:
-            self._write_initial_state(shape)
+            # The state the run starts from, as step 0 of the output, on this step's
+            # mesh: a series that began at step `every` had no picture of the set-up.
+            self._write_fields(0, shape, end=False)
         recovered, volume_start = self._recover_volume(shape)
         fem = self._fluid_mesh(shape)
         remesh_time = time.perf_counter() - start
@@ -574,7 +576,7 @@ class Simulation:
         info.volume_solve = info.volume - volume_start
         info.volume_remesh = volume_start - self._previous_volume
         self._previous_volume = info.volume
-        self._write_fields(info, shape, last or self.t >= t_end - 1e-12)
+        self._write_fields(info.step, shape, last or self.t >= t_end - 1e-12)
         # Health last: the cloud alone is then the state to restart.
         info.pushed = int(pushed[0].size)
         info.removed, info.inserted = self._keep_cloud_healthy(pushed, remove, new, escaped)
@@ -787,38 +789,23 @@ class Simulation:
             writer.writerow(row)
         self._columns = columns
 
-    def _write_initial_state(self, shape) -> None:
-        """The state a run starts from, as step 0 of the output: the cloud as given, on
-        the first step's mesh (a series that began at step ``every`` had no picture of
-        what was set up)."""
+    def _write_fields(self, step: int, shape, end: bool) -> None:
+        """The output of every N steps (step 0 too), and of the step that ends a run
+        (``end``): its last state would be missing otherwise (dropped again if the run
+        goes on)."""
         if self._out is None:
             return
-        if self._vtk_every:
-            written = _attempt(lambda: self._series.write(
-                self.t, self.cloud, None if shape is None else shape.cells))
-            _publish(self.comm, 0, written, share_value=False)
-        if self._png_every:
-            path = io.snapshot_path(self._out, self._series.name, 0)
-            _run_on(self.comm, 0, lambda: io.plot_flow(path, self.cloud, shape.cells,
-                                                       f"t = {self.t:.3f} s"),
-                    share_value=False)
-
-    def _write_fields(self, info: StepInfo, shape, end: bool) -> None:
-        """The output of every N steps, and of the step that ends a run (``end``): its
-        last state would be missing otherwise (dropped again if the run goes on)."""
-        if self._out is None:
-            return
-        if self._vtk_every and (info.step % self._vtk_every == 0 or end):
+        if self._vtk_every and (step % self._vtk_every == 0 or end):
             # Collective (the cells are gathered), then rank 0 writes: its error is
             # everyone's.
             written = _attempt(lambda: self._series.write(
                 self.t, self.cloud, None if shape is None else shape.cells,
-                end_of_run=info.step % self._vtk_every != 0))
+                end_of_run=step % self._vtk_every != 0))
             _publish(self.comm, 0, written, share_value=False)
-        if self._png_every and (info.step % self._png_every == 0 or end):
-            path = io.snapshot_path(self._out, self._series.name, info.step)
+        if self._png_every and (step % self._png_every == 0 or end):
+            path = io.snapshot_path(self._out, self._series.name, step)
             last_end, self._end_png = self._end_png, (
-                None if info.step % self._png_every == 0 else path)
+                None if step % self._png_every == 0 else path)
 
             def plot():
                 if last_end is not None:     # the run went on past that end

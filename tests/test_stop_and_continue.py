@@ -229,6 +229,27 @@ def _run_into(comm, out, every: int, steps: int, png_every: int = 0, **run):
     return sim
 
 
+def _stopped_past_checkpoint(comm, out, path, steps: int, past: int, every: int = 2):
+    """A run writing to ``out`` with its checkpoint at step ``steps``, killed ``past``
+    steps later: those steps are on disk, to be redone by the run that goes on."""
+    first = _run_into(comm, out, every=every, steps=steps, checkpoint_every=steps,
+                      checkpoint_path=path)
+    first.run(np.inf, max_steps=past, progress_every=0)
+    comm.barrier()
+
+
+def _continued(comm, out, path, steps: int, every: int = 2, restore_first: bool = True):
+    """A new simulation restored from ``path`` that goes on writing to ``out``."""
+    second = _simulation(comm)
+    if restore_first:
+        second.restore(path)
+    second.output(out, every=every, name="run")
+    if not restore_first:     # the same: what to keep is decided at the first step
+        second.restore(path)
+    second.run(np.inf, max_steps=steps, progress_every=0)
+    comm.barrier()
+
+
 def _snapshots(folder):
     return sorted(p.name for p in folder.glob("run_*.png"))
 
@@ -249,18 +270,9 @@ def test_output_of_a_continued_run_is_that_of_a_run_never_stopped(comm, shared_t
     _run_into(comm, whole_out, every=2, steps=12)
 
     path = shared_tmp / "at_6.npz"
-    first = _run_into(comm, parted_out, every=2, steps=6, checkpoint_every=6, checkpoint_path=path)
     # Killed some steps after its last checkpoint: steps 7-9 are on disk, and are redone.
-    first.run(np.inf, max_steps=3, progress_every=0)
-    comm.barrier()
-    second = _simulation(comm)
-    if restore_first:
-        second.restore(path)
-    second.output(parted_out, every=2, name="run")
-    if not restore_first:     # the same: what to keep is decided at the first step
-        second.restore(path)
-    second.run(np.inf, max_steps=6, progress_every=0)
-    comm.barrier()
+    _stopped_past_checkpoint(comm, parted_out, path, steps=6, past=3)
+    _continued(comm, parted_out, path, steps=6, restore_first=restore_first)
 
     assert _rows(parted_out / "run_diagnostics.csv") == _rows(whole_out / "run_diagnostics.csv")
     assert len(_series(whole_out, "run")) == 2 * (1 + 6)     # the start, then every second step
@@ -273,18 +285,12 @@ def test_a_diagnostics_row_cut_short_by_a_kill_is_dropped_when_the_run_goes_on(c
     whole_out, parted_out = shared_tmp / "whole", shared_tmp / "parted"
     _run_into(comm, whole_out, every=2, steps=8)
     path = shared_tmp / "at_4.npz"
-    first = _run_into(comm, parted_out, every=2, steps=4, checkpoint_every=4, checkpoint_path=path)
-    first.run(np.inf, max_steps=2, progress_every=0)
-    comm.barrier()
+    _stopped_past_checkpoint(comm, parted_out, path, steps=4, past=2)
     if comm.rank == 0:
         with open(parted_out / "run_diagnostics.csv", "a", newline="") as f:
             f.write("1")
     comm.barrier()
-    second = _simulation(comm)
-    second.restore(path)
-    second.output(parted_out, every=2, name="run")
-    second.run(np.inf, max_steps=4, progress_every=0)
-    comm.barrier()
+    _continued(comm, parted_out, path, steps=4)
     assert _rows(parted_out / "run_diagnostics.csv") == _rows(whole_out / "run_diagnostics.csv")
 
 
