@@ -397,12 +397,17 @@ def _report_duplicates(x: np.ndarray, missing: np.ndarray) -> None:
     )
 
 
-def delaunay(x: np.ndarray, backend: str = "qhull") -> tuple[np.ndarray, np.ndarray]:
+def delaunay(x: np.ndarray, backend: str = "qhull",
+             tie_length: np.ndarray | float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Delaunay simplices of points and their neighbours.
 
     Args:
         x: ``(n, gdim)`` points.
         backend: ``"qhull"``, ``"triangle"`` or ``"auto"`` (see :class:`RemeshSettings`).
+        tie_length: 3-D only: the length (one, or one per point) in whose units a
+            point's position sets the weight that breaks its cospherical ties; a
+            particle's own h keeps the ties of a wall lattice broken the same way
+            whatever the rest of the cloud does. None: the mean spacing of ``x``.
 
     Returns:
         ``(simplices, neighbors)``: int arrays of shape ``(ns, gdim+1)``;
@@ -424,7 +429,7 @@ def delaunay(x: np.ndarray, backend: str = "qhull") -> tuple[np.ndarray, np.ndar
         neighbors = out["neighbors"].astype(np.int64)
         # Triangle orders neighbour k opposite vertex k too.
     elif gdim == 3:
-        simplices, neighbors = _lifted_delaunay(x)
+        simplices, neighbors = _lifted_delaunay(x, tie_length)
     else:
         try:
             tri = scipy.spatial.Delaunay(x - _reference_point(x))
@@ -459,10 +464,10 @@ def _reference_point(x: np.ndarray) -> np.ndarray:
 _TIE_LIFT = 1e-6
 
 
-def _lifted_delaunay(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _lifted_delaunay(x: np.ndarray, tie_length=None) -> tuple[np.ndarray, np.ndarray]:
     """3-D Delaunay with cospherical ties broken consistently: the lower hull of the
     points lifted to ``|y|^2 + eps w``, y the points in units of their mean spacing and
-    w in [0, 1) a fixed function of the position.
+    w in [0, 1) a fixed function of the position in units of ``tie_length``.
 
     The eight corners of a lattice cube are cospherical, and Qhull's Delaunay (option
     Qt) fills such ties with flat tetrahedra wherever two cubes split their shared face
@@ -471,14 +476,26 @@ def _lifted_delaunay(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     own hydrostatic pressure (a median of 1 g at the interior nodes of that tank). A
     generic lift makes the triangulation a regular one, which has no flat cell: every
     cube is split into thick tetrahedra whose faces match (0 flat cells, the smallest
-    h^3 / 6), and away from ties it is the Delaunay triangulation itself. w depends
-    only on the position, so a restart triangulates the same cloud the same way.
+    h^3 / 6), and away from ties it is the Delaunay triangulation itself.
+
+    w is a function of each point's own position only (not of the cloud's centre or
+    mean spacing, which every inserted, merged or dried particle moves): a regular
+    triangulation is local, so a particle added in the water changes no tie at a wall.
+    With w from the centred cloud, 13 particles inserted in the interior of a gmsh box
+    of water at rest re-split the wall squares the contact layer stands on; its alpha
+    test then took and gave back up to 4 % of the volume a step, and the water moved
+    (0.09 sqrt(g H) after 12 steps).
     """
     centre = x.mean(axis=0)
     extent = np.ptp(x, axis=0)
     spacing = float(np.prod(np.maximum(extent, 1e-300)) / len(x)) ** (1.0 / 3.0)
     y = (x - centre) / spacing
-    w = np.modf(np.abs(np.sin(y @ np.array([12.9898, 78.233, 37.719])) * 43758.5453))[0]
+    unit = spacing if tie_length is None else np.asarray(tie_length, dtype=float).reshape(-1, 1)
+    # Positions far from the origin lose the digits sin needs: reduce them first
+    # (exactly, by whole multiples of 4096 lengths, so w stays a function of x alone).
+    u = x / unit
+    u = u - 4096.0 * np.floor(u / 4096.0)
+    w = np.modf(np.abs(np.sin(u @ np.array([12.9898, 78.233, 37.719])) * 43758.5453))[0]
     lifted = np.column_stack([y, (y * y).sum(axis=1) + _TIE_LIFT * w])
     try:
         hull = scipy.spatial.ConvexHull(lifted, qhull_options="Qt")
@@ -611,17 +628,17 @@ def alpha_shape(cloud: ParticleCloud, settings: RemeshSettings | None = None,
                 and _triangle_module() is not None)
     used = None if triangle else _possible_nodes(cloud, settings)
     if used is None:
-        simplices, neighbors = delaunay(cloud.x, settings.backend)
+        simplices, neighbors = delaunay(cloud.x, settings.backend, cloud.h)
     else:
         try:
-            simplices, neighbors = delaunay(cloud.x[used], settings.backend)
+            simplices, neighbors = delaunay(cloud.x[used], settings.backend, cloud.h[used])
             simplices = used[simplices]
         except ValueError:
             # The subset can be degenerate where the cloud is not (three flying
             # particles in a row near a wall); where the cloud is too, its message
             # numbers the particles of the subset. The whole cloud's triangulation
             # serves in the first case and raises with the cloud's numbers in the second.
-            simplices, neighbors = delaunay(cloud.x, settings.backend)
+            simplices, neighbors = delaunay(cloud.x, settings.backend, cloud.h)
     return filter_simplices(cloud, simplices, neighbors, settings, up)
 
 

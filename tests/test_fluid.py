@@ -1874,6 +1874,35 @@ def test_water_at_rest_in_3d_stays_at_rest_off_the_lattice(comm, case, close_cra
         assert speed > 1e-2
 
 
+def test_water_at_rest_in_3d_from_a_gmsh_box_stays_at_rest(comm):
+    # The nodes of a tetrahedral gmsh mesh of the water (0.70-1.24 h apart): the first
+    # step inserts particles in its larger cells. Two defects moved this water:
+    # * the free-surface particles at the walls had cells whose only other pressures
+    #   were the dry wall nodes' own, extrapolated from themselves (Debian 12's gmsh
+    #   4.8 nodes: 1.9e-3 sqrt(g H) at step 2, 2.9e-2 at step 8);
+    # * the insertions re-broke the wall lattice's cospherical ties (Debian 13's gmsh
+    #   4.13 nodes: the contact layer took 3.9 % more volume at step 3, 8.9e-2 sqrt(g H)
+    #   at step 12).
+    h, size = 0.04, (0.32, 0.24, 0.24)
+
+    def build(model):
+        model.occ.addBox(h, h, h, size[0] - h, size[1] - h, size[2] - h)
+        model.occ.synchronize()
+
+    water = geometry.from_gmsh(build, h, 3, comm=comm)
+    walls = geometry.tank([size[0] + h, size[1] + h, 0.4], h, layers=2)
+    sim = _run(comm, ParticleCloud.concatenate([water, walls]), 12, FluidSettings(gravity=(0.0, 0.0, -G)))
+    c = sim.cloud
+    assert sum(r["inserted"] for r in sim.history) > 0
+    assert np.linalg.norm(c.v[c.kind == Kind.FLUID], axis=1).max() < 1e-3 * np.sqrt(G * size[2])
+    volumes = [r["volume"] for r in sim.history]
+    assert max(volumes) - min(volumes) < 1e-9 * volumes[0]
+    floor = (c.kind == Kind.WALL) & np.isclose(c.x[:, 2], 0.0) & \
+        (np.abs(c.x[:, 0] - size[0] / 2) < 0.08) & (np.abs(c.x[:, 1] - size[1] / 2) < 0.06)
+    assert c.p[floor].mean() == pytest.approx(1000 * G * size[2], rel=0.02)
+    assert all(r["retries"] == 0 for r in sim.history)
+
+
 def _slip_trough_3d(h, radius=0.2, length=0.18, level=0.14):
     """Water at rest in a half-cylinder trough along y (slip, 150 degrees of arc, the
     2-D wall extruded), closed at both ends by flat no-slip plates."""

@@ -408,3 +408,23 @@ def test_a_flat_triangle_at_the_free_surface_is_no_cell():
 def test_close_cracks_must_be_true_or_false():
     with pytest.raises(ValueError, match="close_cracks must be"):
         RemeshSettings(close_cracks="no")
+
+
+def test_3d_ties_at_a_wall_do_not_change_with_a_particle_added_far_from_it():
+    # The lift that breaks the wall lattice's cospherical ties was a function of the
+    # position relative to the cloud's centre and mean spacing: a particle inserted in
+    # the water re-split wall squares far from it, the contact cells on them passed or
+    # failed the alpha test the other way, and a gmsh box of water at rest gained 4 %
+    # of its volume in a step and moved. Delaunay is local: so must the tie-break be.
+    h = 0.04
+    water = geometry.box([h, h, h], [0.32, 0.24, 0.2], h, jitter=0.25, seed=5)
+    cloud = ParticleCloud.concatenate([water, geometry.tank([0.36, 0.28, 0.32], h, layers=2)])
+    centre = np.array([0.18, 0.14, 0.11])
+    added = cloud.copy()
+    added.add(ParticleCloud(centre[None, :] + 0.1 * h, h))
+    rows = lambda c, s: {tuple(sorted(map(tuple, np.round(c.x[k], 9).tolist())))
+                         for k in s.cells if np.linalg.norm(c.x[k] - centre, axis=1).min() > 3 * h}
+    settings, up = RemeshSettings(), np.array([0.0, 0.0, 1.0])
+    before, after = rows(cloud, alpha_shape(cloud, settings, up)), rows(added, alpha_shape(added, settings, up))
+    assert len(before) > 1000
+    assert after == before
