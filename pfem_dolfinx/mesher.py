@@ -642,6 +642,28 @@ def alpha_shape(cloud: ParticleCloud, settings: RemeshSettings | None = None,
     return filter_simplices(cloud, simplices, neighbors, settings, up)
 
 
+def _above_the_water(cloud: ParticleCloud, cells: np.ndarray, free_surface: np.ndarray,
+                     up) -> np.ndarray:
+    """Wall and body nodes of the mesh higher than every fluid node they share a cell
+    with, and sharing one with a free-surface node: dry, above the water line.
+
+    Such a node is held at the pressure the free surface extrapolates to it
+    (:mod:`~pfem_dolfinx.waterline`) even where a fluid node of its cells has no open
+    facet: the water's top corner node in a corner of two walls can be enclosed by the
+    cells that join it to the dry walls above it. Solved for instead, the dry nodes
+    there took -210 instead of -392 Pa (-rho g h) and the corner +100 instead of 0, and
+    a gmsh box of water at rest moved (4e-2 to 1.3e-1 sqrt(g H)).
+    """
+    fluid = cloud.kind == Kind.FLUID
+    height = cloud.x @ np.asarray(up, dtype=float)
+    highest = np.where(fluid[cells], height[cells], -np.inf).max(axis=1)   # per cell
+    top = np.full(cloud.n, -np.inf)
+    np.maximum.at(top, cells.ravel(), np.repeat(highest, cells.shape[1]))
+    surface = _mask(cloud.n, free_surface)
+    beside_surface = _mask(cloud.n, cells[surface[cells].any(axis=1)])
+    return np.flatnonzero(~fluid & beside_surface & (height > top))
+
+
 def _possible_nodes(cloud: ParticleCloud, settings: RemeshSettings) -> np.ndarray | None:
     """The particles that can be a node of a cell the alpha shape keeps, or None for all.
 
@@ -779,6 +801,8 @@ def filter_simplices(cloud: ParticleCloud, simplices: np.ndarray, neighbors: np.
     interior_fluid = is_fluid & ~on_boundary
     supported = _mask(cloud.n, cells[interior_fluid[cells].any(axis=1)])
     unsupported = np.flatnonzero(in_mesh & ~is_fluid & ~supported)
+    if up is not None:
+        unsupported = np.union1d(unsupported, _above_the_water(cloud, cells, free_surface, up))
     atmospheric = np.union1d(free_surface, unsupported)
     return AlphaShape(cells, boundary_facets, free_surface_facets, free_surface,
                       isolated, in_mesh, solid_cells, atmospheric)

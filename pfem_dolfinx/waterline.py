@@ -80,7 +80,9 @@ def dry_wall_pressure(cloud: ParticleCloud, shape: AlphaShape, rho: np.ndarray,
     # droplet or a film wetting the wall alone; held up by this pressure it never fell
     # (a lone particle 0.5-2.5 h from a wall stayed where it was, in 2-D and 3-D).
     wet = cells[~dry[cells].any(axis=1)]
-    keep = _beside_unknowns(wet, atmospheric, cloud.n)[water]
+    # Only free-surface nodes, where p = 0: a dry node above the water line can share
+    # a cell with an interior node too (mesher._above_the_water).
+    keep = _beside_unknowns(wet, atmospheric, cloud.n)[water] & atmospheric[water]
     wall, water = wall[keep], water[keep]
     if water.size == 0:
         return held
