@@ -1874,16 +1874,21 @@ def test_water_at_rest_in_3d_stays_at_rest_off_the_lattice(comm, case, close_cra
         assert speed > 1e-2
 
 
-def test_water_at_rest_in_3d_from_a_gmsh_box_stays_at_rest(comm):
+@pytest.mark.parametrize("h, width", [(0.04, 0.24), (0.03, 0.24), (0.04, 0.25)],
+                         ids=["h0.04", "h0.03", "side-off-h"])
+def test_water_at_rest_in_3d_from_a_gmsh_box_stays_at_rest(comm, h, width):
     # The nodes of a tetrahedral gmsh mesh of the water (0.70-1.24 h apart): the first
-    # step inserts particles in its larger cells. Two defects moved this water:
+    # step inserts particles in its larger cells. Three defects moved this water:
     # * the free-surface particles at the walls had cells whose only other pressures
     #   were the dry wall nodes' own, extrapolated from themselves (Debian 12's gmsh
     #   4.8 nodes: 1.9e-3 sqrt(g H) at step 2, 2.9e-2 at step 8);
     # * the insertions re-broke the wall lattice's cospherical ties (Debian 13's gmsh
     #   4.13 nodes: the contact layer took 3.9 % more volume at step 3, 8.9e-2 sqrt(g H)
-    #   at step 12).
-    h, size = 0.04, (0.32, 0.24, 0.24)
+    #   at step 12);
+    # * at h = 0.03 m, or a tank side off a multiple of h, the water's top corner node
+    #   was enclosed by the cells to the dry walls above it, which were then solved for
+    #   instead of held (-210 instead of -392 Pa): 4e-2 and 7e-2 sqrt(g H).
+    size = (0.32, width, 0.24)
 
     def build(model):
         model.occ.addBox(h, h, h, size[0] - h, size[1] - h, size[2] - h)
@@ -1901,6 +1906,31 @@ def test_water_at_rest_in_3d_from_a_gmsh_box_stays_at_rest(comm):
         (np.abs(c.x[:, 0] - size[0] / 2) < 0.08) & (np.abs(c.x[:, 1] - size[1] / 2) < 0.06)
     assert c.p[floor].mean() == pytest.approx(1000 * G * size[2], rel=0.02)
     assert all(r["retries"] == 0 for r in sim.history)
+
+
+@pytest.mark.parametrize("gdim", [2, 3])
+def test_water_at_rest_half_a_spacing_from_the_side_walls_stays_at_rest(comm, gdim):
+    # Closer than h to a side wall, the water's top row at the wall is enclosed by the
+    # cells to the wall particles above the water line: solved for, their pressure
+    # was not the hydrostatic one and the water moved (a helper's audit: 7.2e-2
+    # sqrt(g H) in 2-D, 0.16 in 3-D). Now they are held, as dry wall nodes.
+    h, gap, depth = 0.04, 0.5, 0.24
+    if gdim == 2:
+        water = geometry.box([gap * h, h], [0.4 - gap * h, depth], h)
+        walls = geometry.tank([0.4, depth + 4 * h], h, layers=2)
+        gravity = (0.0, -G)
+    else:
+        water = geometry.box([gap * h, gap * h, h], [0.28 - gap * h, 0.2 - gap * h, depth], h)
+        walls = geometry.tank([0.28, 0.2, depth + 4 * h], h, layers=2)
+        gravity = (0.0, 0.0, -G)
+    sim = _run(comm, ParticleCloud.concatenate([water, walls]), 20, FluidSettings(gravity=gravity))
+    c = sim.cloud
+    assert np.linalg.norm(c.v[c.kind == Kind.FLUID], axis=1).max() < 1e-3 * np.sqrt(G * depth)
+    assert max(abs(r["volume_drift"]) for r in sim.history) < 1e-6
+    middle = np.abs(c.x[:, :-1] - water.x[:, :-1].mean(axis=0)) < 0.06
+    floor = (c.kind == Kind.WALL) & np.isclose(c.x[:, -1], 0.0) & middle.all(axis=1)
+    assert floor.sum() >= 3
+    assert c.p[floor].mean() == pytest.approx(1000 * G * depth, rel=0.02)
 
 
 def _slip_trough_3d(h, radius=0.2, length=0.18, level=0.14):
