@@ -529,6 +529,17 @@ def gmsh_nodes(build, h, dim, comm=None) -> np.ndarray:
         dim: dimension of the mesh to generate (2 or 3).
         comm: if given, rank 0 runs gmsh and the nodes are broadcast, so every rank
             holds the same cloud.
+
+    The mesh is of first order at size h, whatever ``build`` or an open gmsh session
+    set (``Mesh.ElementOrder``, ``Mesh.MeshSizeFactor``; a session's own values are
+    restored after): second-order nodes, or a size factor left at 0.5, gave a cloud
+    at h / 2 spacing that carried the label h, and water at rest moved at
+    0.11 sqrt(g H) without a word.
+
+    Raises:
+        ValueError: ``dim`` is not 2 or 3, or the geometry has nothing of dimension
+            ``dim`` to mesh (a rectangle meshed as a volume gave coplanar nodes that
+            fell as a film).
     """
     h = _spacing_check(h)
     if isinstance(dim, bool) or dim not in (2, 3):
@@ -554,18 +565,31 @@ def gmsh_nodes(build, h, dim, comm=None) -> np.ndarray:
             gmsh.initialize(interruptible=False)  # gmsh >= 4.9: keep Python's SIGINT
         except TypeError:
             gmsh.initialize()
+    options = {"General.Terminal": 0, "Mesh.MeshSizeMin": h, "Mesh.MeshSizeMax": h,
+               "Mesh.MeshSizeFactor": 1.0, "Mesh.ElementOrder": 1}
+    before = {name: gmsh.option.getNumber(name) for name in options}
     try:
         gmsh.option.setNumber("General.Terminal", 0)
         gmsh.model.add("pfem_dolfinx_cloud")
         build(gmsh.model)
-        gmsh.option.setNumber("Mesh.MeshSizeMin", h)
-        gmsh.option.setNumber("Mesh.MeshSizeMax", h)
+        if not gmsh.model.getEntities(dim):
+            raise ValueError(f"gmsh_nodes(dim={dim}): the geometry that build made has no "
+                             f"{'surface' if dim == 2 else 'volume'} to mesh (entities of "
+                             f"dimension {[d for d in range(4) if gmsh.model.getEntities(d)]}); "
+                             f"a {dim}-D cloud is the nodes of a {dim}-D mesh")
+        for name, value in options.items():
+            gmsh.option.setNumber(name, value)
         gmsh.model.mesh.generate(dim)
         _, coords, _ = gmsh.model.mesh.getNodes()
-        gmsh.model.remove()
     finally:
         if started:
             gmsh.finalize()
+        else:   # the caller's session: its model list and options as they were
+            if "pfem_dolfinx_cloud" in gmsh.model.list():
+                gmsh.model.setCurrent("pfem_dolfinx_cloud")
+                gmsh.model.remove()
+            for name, value in before.items():
+                gmsh.option.setNumber(name, value)
     coords = np.asarray(coords, dtype=float).reshape(-1, 3)
     _check_planar(coords, dim)
     return coords[:, :dim].copy()

@@ -67,11 +67,22 @@ from .particles import Kind, ParticleCloud
 from .volume import facet_normals, recover_volume, signed_measure, time_to_inversion
 from .walls import behind_wall, beside_every_wall, on_the_wall, slip_normals, surface_depth
 
-__all__ = ["TimeSettings", "Simulation", "StepInfo", "SparseFluidWarning", "CoarseWallWarning"]
+__all__ = ["TimeSettings", "Simulation", "StepInfo", "SparseFluidWarning", "DenseFluidWarning",
+           "CoarseWallWarning"]
 
 
 class SparseFluidWarning(UserWarning):
     """The starting fluid is much sparser than its h: it starts as spray."""
+
+
+class DenseFluidWarning(UserWarning):
+    """The starting fluid is much denser than its h (a cloud at h / 2 labelled h)."""
+
+
+# A fluid whose median nearest distance is below this many h is said: gmsh's
+# tetrahedral nodes give 0.84, a lattice jittered by 0.3 h 0.75, while second-order gmsh
+# nodes at h / 2 (0.5) moved water at rest at 0.11 sqrt(g H) (a helper's audit).
+DENSE_FLUID_RATIO = 0.6
 
 
 class CoarseWallWarning(UserWarning):
@@ -1280,7 +1291,9 @@ def _check_arguments(cloud, fluid, remesh, time_settings, extractors) -> None:
     _check_types(cloud, fluid, remesh, time_settings)
     gdim = (fluid or FluidSettings()).gdim
     if cloud.gdim != gdim:
-        raise ValueError(f"the cloud is {cloud.gdim}-D but gravity has {gdim} entries")
+        example = "(0.0, -9.81)" if cloud.gdim == 2 else "(0.0, 0.0, -9.81)"
+        raise ValueError(f"the cloud is {cloud.gdim}-D but gravity has {gdim} entries "
+                         f"(FluidSettings' default is 2-D): give FluidSettings(gravity={example})")
     # Arrays changed in place since the cloud was made: a NaN velocity stops the set-up.
     cloud.check()
     _check_extractors(extractors)
@@ -1670,6 +1683,13 @@ def _check_spacing_is_h(cloud: ParticleCloud, remesh: RemeshSettings) -> None:
             "h is the particle spacing (geometry.box(..., h) makes both)")
     if ratio < low:
         raise ValueError(said + "; with this h the first step would merge most of them")
+    if ratio < DENSE_FLUID_RATIO:
+        warnings.warn(f"the fluid particles' median nearest distance is {ratio:.4g} times "
+                      f"their h (h = {np.median(cloud.h[fluid]):.4g}), below "
+                      f"{DENSE_FLUID_RATIO:g}: the cloud is denser than h says (nodes of a "
+                      "second-order mesh, or h of another cloud); the alpha shape, the "
+                      "merging and the insertion all measure in h, and water at rest does "
+                      "not stay at rest", DenseFluidWarning, stacklevel=7)
     if ratio > high:
         warnings.warn(said + "; with this h no cell passes the alpha shape and the fluid "
                       "flies as spray", SparseFluidWarning, stacklevel=7)   # as CoarseWallWarning

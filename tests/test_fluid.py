@@ -12,7 +12,8 @@ from pfem_dolfinx import Kind, ParticleCloud, RemeshSettings, geometry
 from pfem_dolfinx import fluid as fluid_module
 from pfem_dolfinx.fluid import FluidSettings, FractionalStep
 from pfem_dolfinx.mesher import FlatSimplexWarning
-from pfem_dolfinx.simulation import CoarseWallWarning, SparseFluidWarning, Simulation, TimeSettings
+from pfem_dolfinx.simulation import (CoarseWallWarning, DenseFluidWarning, SparseFluidWarning,
+                                     Simulation, TimeSettings)
 
 from conftest import lattice_tank_3d
 
@@ -136,6 +137,21 @@ def test_flying_droplet_follows_a_parabola_and_rejoins(comm):
             break
     assert flying_steps > 10, "the droplet should fly for a while"
     assert index not in _isolated(sim), "the droplet should have rejoined the pool"
+
+
+def test_a_fluid_denser_than_its_h_is_said(comm):
+    # A cloud at h / 2 labelled h (second-order gmsh nodes, or h of another cloud): the
+    # alpha shape, merging and insertion all measure in h, and water at rest moved at
+    # 0.11 sqrt(g H) without a word (a helper's audit). Said at the line that made it.
+    h = 0.04
+    dense = ParticleCloud(geometry.box([h, h], [0.3, 0.3], h / 2).x, h)
+    walls = geometry.tank([0.34, 0.4], h / 2, layers=2)
+    with pytest.warns(DenseFluidWarning, match=r"0.5 times their h .*below 0.6") as said:
+        _simulation(comm, ParticleCloud.concatenate([dense, walls]))
+    assert {w.filename for w in said if w.category is DenseFluidWarning} == {__file__}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DenseFluidWarning)
+        _simulation(comm, _tank(h, jitter=0.3))   # a jittered lattice is not
 
 
 def test_a_spray_with_no_mesh_flies_and_rests_where_it_lands(comm):
@@ -1378,8 +1394,12 @@ def test_arguments_in_the_wrong_place_are_named(comm):
 
 
 def test_gravity_of_the_wrong_dimension_is_a_clear_error(comm):
-    with pytest.raises(ValueError, match="2-D but gravity has 3"):
+    with pytest.raises(ValueError, match=r"2-D but gravity has 3.*gravity=\(0.0, -9.81\)"):
         Simulation(comm, _tank(), FluidSettings(gravity=(0.0, 0.0, -G)))
+    # The default is 2-D: a 3-D cloud with FluidSettings() is told what to give.
+    with pytest.raises(ValueError, match=r"3-D but gravity has 2 entries \(FluidSettings' default is "
+                                         r"2-D\): give FluidSettings\(gravity=\(0.0, 0.0, -9.81\)\)"):
+        Simulation(comm, lattice_tank_3d(0.04), FluidSettings())
 
 
 @pytest.mark.parametrize("remesh_projection", [False, True], ids=["plain", "remesh_projection"])

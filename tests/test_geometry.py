@@ -185,6 +185,47 @@ def test_a_2d_cloud_from_gmsh_refuses_a_geometry_out_of_the_plane():
         geometry.from_gmsh(sphere, 0.1, dim=1)
 
 
+def test_a_3d_cloud_from_gmsh_refuses_a_geometry_without_a_volume():
+    # A rectangle meshed as a volume gave 59 coplanar nodes, taken as water that fell
+    # with a 12 % volume drift (a helper's audit).
+    def rectangle(model):
+        model.occ.addRectangle(0, 0, 0, 0.3, 0.2)
+        model.occ.synchronize()
+
+    with pytest.raises(ValueError, match=r"dim=3.*no volume to mesh"):
+        geometry.from_gmsh(rectangle, 0.04, dim=3, comm=MPI.COMM_WORLD)
+
+
+def test_gmsh_nodes_are_first_order_at_size_h_whatever_the_session_set():
+    # Second-order nodes (set in build) or a size factor left in an open session gave
+    # a cloud at h / 2 labelled h: 1,852 or 1,584 nodes instead of 306, and water at
+    # rest moved at 0.11 sqrt(g H) (a helper's audit). The session keeps its options.
+    import gmsh
+
+    h = 0.05
+
+    def box(model):
+        model.occ.addBox(0, 0, 0, 0.3, 0.2, 0.2)
+        model.occ.synchronize()
+
+    def second_order_box(model):
+        box(model)
+        gmsh.option.setNumber("Mesh.ElementOrder", 2)
+
+    plain = geometry.gmsh_nodes(box, h, 3)
+    assert len(geometry.gmsh_nodes(second_order_box, h, 3)) == len(plain)
+    gmsh.initialize()
+    try:
+        gmsh.model.add("a user's model")
+        gmsh.option.setNumber("Mesh.MeshSizeFactor", 0.5)
+        models = gmsh.model.list()
+        assert len(geometry.gmsh_nodes(box, h, 3)) == len(plain)
+        assert gmsh.option.getNumber("Mesh.MeshSizeFactor") == 0.5
+        assert gmsh.model.list() == models
+    finally:
+        gmsh.finalize()
+
+
 @pytest.mark.parametrize("h", [0.0, -1.0, float("nan")])
 def test_bad_spacing_names_the_problem(h):
     with pytest.raises(ValueError, match="spacing h must be positive"):
