@@ -644,8 +644,9 @@ def alpha_shape(cloud: ParticleCloud, settings: RemeshSettings | None = None,
 
 def _above_the_water(cloud: ParticleCloud, cells: np.ndarray, free_surface: np.ndarray,
                      up) -> np.ndarray:
-    """Wall and body nodes of the mesh higher than every fluid node they share a cell
-    with, and sharing one with a free-surface node: dry, above the water line.
+    """Wall and body nodes of the mesh higher (by a quarter of their h) than every fluid
+    node they share a cell with, and sharing one with a free-surface node: dry, above
+    the water line.
 
     Such a node is held at the pressure the free surface extrapolates to it
     (:mod:`~pfem_dolfinx.waterline`) even where a fluid node of its cells has no open
@@ -661,7 +662,10 @@ def _above_the_water(cloud: ParticleCloud, cells: np.ndarray, free_surface: np.n
     np.maximum.at(top, cells.ravel(), np.repeat(highest, cells.shape[1]))
     surface = _mask(cloud.n, free_surface)
     beside_surface = _mask(cloud.n, cells[surface[cells].any(axis=1)])
-    return np.flatnonzero(~fluid & beside_surface & (height > top))
+    # A quarter of h above, not merely above: a wall node at the water line's height
+    # stays solved for (as it was), and rounding does not decide which it is: with
+    # `>` the demo's 1- and 2-rank runs parted at step 171 and one step was retried.
+    return np.flatnonzero(~fluid & beside_surface & (height > top + 0.25 * cloud.h))
 
 
 def _possible_nodes(cloud: ParticleCloud, settings: RemeshSettings) -> np.ndarray | None:
