@@ -745,7 +745,7 @@ class _Step:
         self.L = create("stabilised_laplacian") if laplacian else None
         self.lap = create("plain_laplacian") if laplacian else None
         self.implicit = projection == "implicit"
-        self.B_scaled = self.A = self.PB = self.B_t = None
+        self.B_scaled = self.A = self.PB = None
         self.slip = (_SlipWalls(fem, P, slip_normals, fixed) if slip_normals is not None
                      else None)
         self.timings["assembly"] += time.perf_counter() - tic
@@ -958,14 +958,12 @@ class _Step:
             halves = self._halves(self.weights)
             halves[:, 0] = dt * minv_free.reshape(-1, self.bs)
             halves[:, 1] = (-1.0 / self.mhat if self.implicit else 0.0 * self.mhat).reshape(-1, self.bs)
-            self.B_t = _transposed(self.B, self.B_t)
             if self.slip is None:
-                self.B_scaled, self.A = _weighted_gram(self.B, self.B_t, self.weights,
-                                                       self.B_scaled, self.A)
+                self.B_scaled, self.A = _weighted_gram(self.B, self.weights, self.B_scaled, self.A)
             else:
                 # At a slip node M_d^-1 is (I - n n^T) / m: project its velocity rows.
                 self.B_scaled, self.PB, self.A = self.slip.weighted_gram(
-                    self.B, self.B_t, self.weights, self.B_scaled, self.PB, self.A)
+                    self.B, self.weights, self.B_scaled, self.PB, self.A)
             self._add_stabilised_laplacian(self.A)
             return self.A
         same = PETSc.Mat.Structure.SAME_NONZERO_PATTERN
@@ -1020,7 +1018,7 @@ class _Step:
 
     def destroy(self) -> None:
         """Free every PETSc object: with a new mesh each step, leaks add up."""
-        for obj in (self.B, self.B_t, self.L, self.lap, self.B_scaled, self.PB, self.A, self.ksp,
+        for obj in (self.B, self.L, self.lap, self.B_scaled, self.PB, self.A, self.ksp,
                     None if self.slip is None else self.slip.projector,
                     None if self.slip is None else compat.petsc_vec(self.slip.reaction)):
             if obj is not None:
@@ -1148,11 +1146,11 @@ class _SlipWalls:
                                      csr=(indptr.astype(PETSc.IntType), indices.astype(PETSc.IntType),
                                           values), comm=fem.mesh.comm)
 
-    def weighted_gram(self, B, B_t, weights, scaled=None, projected=None, result=None):
-        """``B^T P diag(weights) B`` (``B_t`` is B^T), reusing the matrices given."""
+    def weighted_gram(self, B, weights, scaled=None, projected=None, result=None):
+        """``B^T P diag(weights) B``, reusing the matrices given."""
         scaled = _row_scaled(B, weights, scaled)
         projected = self.projector.matMult(scaled, result=projected)
-        return scaled, projected, B_t.matMult(projected, result=result)
+        return scaled, projected, B.transposeMatMult(projected, result=result)
 
     def tangential(self, values: np.ndarray) -> None:
         """Remove the normal component at the slip nodes of a velocity-like array."""
@@ -1203,25 +1201,13 @@ class _Diverged(RuntimeError):
     pass
 
 
-def _weighted_gram(B, B_t, weights, scaled=None, result=None):
-    """``B^T diag(weights) B`` in PETSc (``B_t`` is B^T), reusing ``scaled`` and
-    ``result`` when given.
+def _weighted_gram(B, weights, scaled=None, result=None):
+    """``B^T diag(weights) B`` in PETSc, reusing ``scaled`` and ``result`` when given.
 
     Returns ``(scaled, result)``; ``weights`` is a Function of B's row space.
     """
     scaled = _row_scaled(B, weights, scaled)
-    return scaled, B_t.matMult(scaled, result=result)
-
-
-def _transposed(B, out=None):
-    """B^T, into ``out`` (B^T of a matrix of B's pattern) when given.
-
-    An explicit transpose and a plain product beat PETSc's ``transposeMatMult``, which
-    on several ranks forms the transpose's communication anew in every product: at 3k
-    particles 3.8 against 4.2 ms on 1 rank and 9.9 against 14.5 ms on 2 (the same
-    matrix to rounding). petsc4py transposes in place when given no ``out``.
-    """
-    return B.transpose(PETSc.Mat() if out is None else out)
+    return scaled, B.transposeMatMult(scaled, result=result)
 
 
 def _row_scaled(B, weights, scaled=None):
