@@ -1667,7 +1667,8 @@ def _check_spacing_is_h(cloud: ParticleCloud, remesh: RemeshSettings) -> None:
     no simplex passes the alpha shape and the water falls as loose particles with
     p = 0: a warning, as a spray of droplets is a state a run may start from. The
     bounds are wide, for gross mistakes only: the median nearest distance within
-    [remove_distance / 2, 2 alpha] times h (a lattice at spacing h gives 1).
+    [remove_distance / 2, 2 alpha] times h (a lattice at spacing h gives 1). Below
+    ``DENSE_FLUID_RATIO`` but within them, a warning too.
     """
     fluid = np.flatnonzero(cloud.kind == Kind.FLUID)
     if fluid.size <= cloud.gdim:      # a droplet of a few particles has no spacing to judge
@@ -1678,16 +1679,15 @@ def _check_spacing_is_h(cloud: ParticleCloud, remesh: RemeshSettings) -> None:
     # "below" / "above" in words: 0.0996 printed to 3 digits read "0.1 ..., outside
     # [0.1, 2.8]" (a helper's audit).
     side = f"below {low:g}" if ratio < low else f"above {high:g}"
-    said = (f"the fluid particles' median nearest distance is {ratio:.4g} times their h "
-            f"(h = {np.median(cloud.h[fluid]):.4g}), {side} (the bounds are [{low:g}, {high:g}]): "
+    measured = (f"the fluid particles' median nearest distance is {ratio:.4g} times their h "
+                f"(h = {np.median(cloud.h[fluid]):.4g})")
+    said = (f"{measured}, {side} (the bounds are [{low:g}, {high:g}]): "
             "h is the particle spacing (geometry.box(..., h) makes both)")
     if ratio < low:
         raise ValueError(said + "; with this h the first step would merge most of them")
     if ratio < DENSE_FLUID_RATIO:
-        warnings.warn(f"the fluid particles' median nearest distance is {ratio:.4g} times "
-                      f"their h (h = {np.median(cloud.h[fluid]):.4g}), below "
-                      f"{DENSE_FLUID_RATIO:g}: the cloud is denser than h says (nodes of a "
-                      "second-order mesh, or h of another cloud); the alpha shape, the "
+        warnings.warn(f"{measured}, below {DENSE_FLUID_RATIO:g}: the cloud is denser than h "
+                      "says (nodes of a second-order mesh, or h of another cloud); the alpha shape, the "
                       "merging and the insertion all measure in h, and water at rest does "
                       "not stay at rest", DenseFluidWarning, stacklevel=7)
     if ratio > high:
