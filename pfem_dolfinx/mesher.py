@@ -658,14 +658,19 @@ def _above_the_water(cloud: ParticleCloud, cells: np.ndarray, free_surface: np.n
     fluid = cloud.kind == Kind.FLUID
     height = cloud.x @ np.asarray(up, dtype=float)
     highest = np.where(fluid[cells], height[cells], -np.inf).max(axis=1)   # per cell
-    top = np.full(cloud.n, -np.inf)
-    np.maximum.at(top, cells.ravel(), np.repeat(highest, cells.shape[1]))
-    surface = _mask(cloud.n, free_surface)
-    beside_surface = _mask(cloud.n, cells[surface[cells].any(axis=1)])
     # A quarter of h above, not merely above: a wall node at the water line's height
     # stays solved for (as it was), and rounding does not decide which it is: with
     # `>` the demo's 1- and 2-rank runs parted at step 171 and one step was retried.
-    return np.flatnonzero(~fluid & beside_surface & (height > top + 0.25 * cloud.h))
+    # A node is below (or level with) the water of one of its cells where that cell's
+    # highest fluid node comes within the margin; per cell corner, not through a
+    # per-node maximum (np.maximum.at: 1.2 ms a step at 3k particles), and the same
+    # decision bit for bit, since adding the margin keeps the order of floats.
+    node = cells.ravel()
+    reached = np.repeat(highest, cells.shape[1]) + 0.25 * cloud.h[node] >= height[node]
+    below = _mask(cloud.n, node[reached])
+    surface = _mask(cloud.n, free_surface)
+    beside_surface = _mask(cloud.n, cells[surface[cells].any(axis=1)])
+    return np.flatnonzero(~fluid & beside_surface & ~below)
 
 
 def _possible_nodes(cloud: ParticleCloud, settings: RemeshSettings) -> np.ndarray | None:
