@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from .particles import ParticleCloud
+from .volume import signed_measure
 
-__all__ = ["write_vtu", "ParaViewSeries", "plot_alpha_shape", "plot_flow", "atomic_write",
+__all__ = ["write_vtu", "positively_oriented", "ParaViewSeries", "plot_alpha_shape", "plot_flow", "atomic_write",
            "remove_temporaries"]
 
 _VTK_CELL = {2: 5, 3: 10}  # triangle, tetrahedron
@@ -79,7 +80,8 @@ def _pad3(x: np.ndarray) -> np.ndarray:
     return np.column_stack([x, np.zeros((x.shape[0], 3 - x.shape[1]))]) if x.shape[1] < 3 else x
 
 
-def write_vtu(path, points, cells, cell_type, point_data=None, cell_data=None) -> None:
+def write_vtu(path, points, cells, cell_type, point_data=None, cell_data=None,
+              field_data=None) -> None:
     """An unstructured grid in VTK XML (base64 binary), written atomically.
 
     Args:
@@ -87,17 +89,28 @@ def write_vtu(path, points, cells, cell_type, point_data=None, cell_data=None) -
         cells: ``(nc, k)`` point indices of each cell.
         cell_type: VTK cell type id shared by all cells.
         point_data, cell_data: name -> array (scalars ``(n,)`` or vectors ``(n, c)``).
+        field_data: name -> one number for the whole grid (``TimeValue``, which
+            ParaView reads as the time of a file opened on its own).
     """
     points = _pad3(np.asarray(points, dtype=np.float64))
     cells = np.asarray(cells, dtype=np.int64)
     nc, k = cells.shape
     parts = ['<?xml version="1.0"?>\n<VTKFile type="UnstructuredGrid" version="1.0" '
-             'byte_order="LittleEndian" header_type="UInt64">\n<UnstructuredGrid>\n'
-             f'<Piece NumberOfPoints="{points.shape[0]}" NumberOfCells="{nc}">\n<Points>\n',
-             _data_array("Points", points), "</Points>\n<Cells>\n",
-             _data_array("connectivity", cells.ravel()),
-             _data_array("offsets", np.arange(1, nc + 1, dtype=np.int64) * k),
-             _data_array("types", np.full(nc, cell_type, dtype=np.uint8)), "</Cells>\n"]
+             'byte_order="LittleEndian" header_type="UInt64">\n<UnstructuredGrid>\n']
+    if field_data:
+        parts.append("<FieldData>\n")
+        for name, value in field_data.items():
+            # Plain Python numbers: numpy 2 writes a float64 as "np.float64(0.1)".
+            value = int(value) if isinstance(value, (int, np.integer)) else float(value)
+            kind = "Int64" if isinstance(value, int) else "Float64"
+            parts.append(f'<DataArray type="{kind}" Name="{name}" NumberOfTuples="1" '
+                         f'format="ascii">{value!r}</DataArray>\n')
+        parts.append("</FieldData>\n")
+    parts += [f'<Piece NumberOfPoints="{points.shape[0]}" NumberOfCells="{nc}">\n<Points>\n',
+              _data_array("Points", points), "</Points>\n<Cells>\n",
+              _data_array("connectivity", cells.ravel()),
+              _data_array("offsets", np.arange(1, nc + 1, dtype=np.int64) * k),
+              _data_array("types", np.full(nc, cell_type, dtype=np.uint8)), "</Cells>\n"]
     for tag, data in (("PointData", point_data), ("CellData", cell_data)):
         parts.append(f"<{tag}>\n")
         for name, array in (data or {}).items():
@@ -106,6 +119,25 @@ def write_vtu(path, points, cells, cell_type, point_data=None, cell_data=None) -
         parts.append(f"</{tag}>\n")
     parts.append("</Piece>\n</UnstructuredGrid>\n</VTKFile>\n")
     atomic_write(path, "".join(parts).encode("ascii"))
+
+
+def positively_oriented(x: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """``cells`` with their first two nodes swapped where the simplex is inside out.
+
+    VTK takes a simplex's orientation from its node order: ParaView's Cell Size and
+    Integrate Variables give an inside-out tetrahedron a negative volume. Qhull does
+    not orient its simplices, and about half the cells of a 3-D alpha shape were
+    written so (the column's Integrate Variables gave -2.7e-6 m^3 for 2.1e-3).
+    """
+    cells = np.asarray(cells, dtype=np.int64)
+    if cells.size == 0:
+        return cells
+    flipped = np.flatnonzero(signed_measure(np.asarray(x, dtype=np.float64), cells) < 0)
+    if flipped.size == 0:
+        return cells
+    cells = cells.copy()
+    cells[flipped, :2] = cells[flipped, 1::-1]
+    return cells
 
 
 class ParaViewSeries:
@@ -197,9 +229,12 @@ class ParaViewSeries:
         particles_file = f"{self.name}_particles_{step:06d}.vtu"
         if cells is None:
             cells = np.empty((0, cloud.gdim + 1), np.int64)
-        write_vtu(self.folder / mesh_file, cloud.x, cells, _VTK_CELL[cloud.gdim], data)
+        time_value = {"TimeValue": float(t)}
+        write_vtu(self.folder / mesh_file, cloud.x, positively_oriented(cloud.x, cells),
+                  _VTK_CELL[cloud.gdim], data, field_data=time_value)
         vertices = np.arange(cloud.n, dtype=np.int64)[:, None]
-        write_vtu(self.folder / particles_file, cloud.x, vertices, _VTK_VERTEX, data)
+        write_vtu(self.folder / particles_file, cloud.x, vertices, _VTK_VERTEX, data,
+                  field_data=time_value)
         self._entries += [(t, 0, mesh_file), (t, 1, particles_file)]
         self._end_of_run = bool(end_of_run)
         self._write_pvd()
@@ -282,6 +317,8 @@ def plot_alpha_shape(path, cloud: ParticleCloud, shape, title: str = "") -> None
     iso = shape.isolated
     ax.plot(x[iso, 0], x[iso, 1], "o", ms=4, color="tab:red", label="isolated particles")
     ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
     ax.set_title(title or f"alpha shape: {len(shape.cells)} cells, {len(fs)} free-surface "
                           f"nodes, {len(iso)} isolated")
     ax.legend(loc="upper right", fontsize=7)
@@ -310,6 +347,8 @@ def plot_flow(path, cloud: ParticleCloud, cells, title: str = "") -> None:
     fig.colorbar(points, ax=ax, label="p [Pa]", shrink=0.8)
     ax.plot(x[~fluid, 0], x[~fluid, 1], "s", ms=1.2, color="k")
     ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
     ax.set_title(title)
     _save(fig, path, tight=True)
 

@@ -182,3 +182,78 @@ def test_the_series_starts_with_the_state_the_run_starts_from(comm, shared_tmp):
     cells = {a.get("Name"): a for a in mesh.iter("DataArray")}["connectivity"]
     assert np.array_equal(_read_array(cells).reshape(-1, 3), initial_cells)
     assert sorted(p.name for p in out.glob("run_*.png")) == ["run_000000.png", "run_000005.png"]
+
+
+def _vtu_arrays(path):
+    root = ET.parse(path).getroot()
+    return root, {a.get("Name"): a for a in root.iter("DataArray")}
+
+
+def test_3d_cells_are_written_positively_oriented_with_their_time(tmp_path):
+    # Qhull does not orient its tetrahedra: about half were written inside out, and
+    # ParaView's Integrate Variables gave the column -2.7e-6 m^3 for 2.1e-3.
+    from pfem_dolfinx import ParticleCloud
+    from pfem_dolfinx.volume import signed_measure
+
+    h = 0.05
+    cloud = ParticleCloud.concatenate([
+        geometry.box([h, h, h], [0.2, 0.2, 0.3], h, jitter=0.2, seed=3),
+        geometry.tank([0.3 + h, 0.3 + h, 0.4], h, layers=2)])
+    shape = alpha_shape(cloud)
+    assert (signed_measure(cloud.x, shape.cells) < 0).sum() > 0.2 * len(shape.cells)
+    series = ParaViewSeries(tmp_path, "c")
+    series.write(0.125, cloud, shape.cells)
+    _, files = zip(*_series_files(tmp_path, "c"))
+    root, arrays = _vtu_arrays(tmp_path / files[0])
+    cells = _read_array(arrays["connectivity"]).reshape(-1, 4)
+    volume = signed_measure(cloud.x, cells)
+    assert (volume > 0).all()
+    assert np.isclose(volume.sum(), np.abs(signed_measure(cloud.x, shape.cells)).sum(), rtol=1e-12)
+    assert np.array_equal(np.sort(cells, axis=1), np.sort(shape.cells, axis=1))
+    for name in files:   # each file alone carries its time, as ParaView reads it
+        root, arrays = _vtu_arrays(tmp_path / name)
+        field = root.find("UnstructuredGrid/FieldData/DataArray")
+        assert field.get("Name") == "TimeValue" and float(field.text) == 0.125
+
+
+def test_particles_the_water_left_carry_no_pressure_and_the_output_says_which(comm, shared_tmp):
+    # A dry wall particle showed the last pressure the water gave it for the rest of the
+    # run (a dam-break tank's corner 1.07 kPa from t = 0.06 s on). The cloud keeps it
+    # (the first iterate when the particle is wetted again); the output writes p = 0
+    # there and says which particles are in the mesh.
+    from pfem_dolfinx import ParticleCloud, RemeshSettings
+    from pfem_dolfinx.fluid import FluidSettings
+    from pfem_dolfinx.particles import Kind
+    from pfem_dolfinx.simulation import Simulation, TimeSettings
+
+    a, h = 0.1, 0.1 / 8
+    cloud = ParticleCloud.concatenate([geometry.box([h, h], [a, 2 * a], h),
+                                       geometry.tank([4 * a + h, 3 * a], h, layers=2)])
+    sim = Simulation(comm, cloud, FluidSettings(gravity=(0.0, -9.81)), RemeshSettings(),
+                     TimeSettings(dt_max=5e-3))
+    out = shared_tmp / "dry_pressure"
+    sim.output(out, every=1, png_every=0, name="d")
+    sim.run(0.15, progress_every=0)
+    comm.barrier()
+    entries = _series_files(out, "d")
+    first = _vtu_arrays(out / entries[1][1])[1]
+    last = _vtu_arrays(out / entries[-1][1])[1]
+    kind = _read_array(last["kind"])
+    in_mesh = _read_array(last["in_mesh"]).astype(bool)
+    p = _read_array(last["p"])
+    # Wall particles do not move: found again by their place (merged fluid particles
+    # renumber the cloud).
+    wall = kind == int(Kind.WALL)
+    points = _read_array(last["Points"]).reshape(-1, 3)
+    wet_at_start = {tuple(x) for x, wet, k in zip(_read_array(first["Points"]).reshape(-1, 3),
+                                                   _read_array(first["in_mesh"]), _read_array(first["kind"]))
+                    if wet and k == int(Kind.WALL)}
+    dried = wall & ~in_mesh & np.array([tuple(x) in wet_at_start for x in points])
+    assert dried.sum() >= 3          # the left wall above the falling water line
+    assert (p[~in_mesh] == 0).all()
+    assert (p[in_mesh & (kind == int(Kind.FLUID))] > 0).any()
+    fluid = kind == int(Kind.FLUID)
+    flying = _read_array(last["flying"]).astype(bool)
+    assert np.array_equal(flying, fluid & ~in_mesh)
+    surface = _read_array(last["free_surface"]).astype(bool)
+    assert surface[fluid].any() and not surface[~fluid].any()
