@@ -313,6 +313,11 @@ class Simulation:
             if out.exists() and not out.is_dir():
                 raise ValueError(f"Simulation.output: {str(out)!r} is a file, not a folder; "
                                  "give the folder the files go into")
+            blocker = cli.file_in_the_way(out)
+            if blocker is not None:
+                # mkdir's NotADirectoryError, which the ValueError above is for too.
+                raise ValueError(f"Simulation.output: {str(out)!r} lies inside "
+                                 f"{str(blocker)!r}, which is a file, not a folder")
             try:
                 out.mkdir(parents=True, exist_ok=True)
             except OSError as err:
@@ -811,6 +816,7 @@ class Simulation:
             # everyone's.
             written = _attempt(lambda: self._series.write(
                 self.t, self.cloud, None if shape is None else shape.cells,
+                fields=_shape_fields(self.cloud, shape),
                 end_of_run=step % self._vtk_every != 0))
             _publish(self.comm, 0, written, share_value=False)
         if self._png_every and (step % self._png_every == 0 or end):
@@ -1169,6 +1175,30 @@ def _volumes(cloud: ParticleCloud, shape) -> tuple[float, np.ndarray]:
     share = np.where(holders > 0, fluid / np.maximum(holders, 1), 1.0 / cells.shape[1])
     nodal = np.bincount(cells.ravel(), (share * measure[:, None]).ravel(), minlength=cloud.n)
     return float(measure.sum()), nodal
+
+
+def _shape_fields(cloud: ParticleCloud, shape) -> dict:
+    """Per particle, what this step's alpha shape made of it, for ParaView to threshold
+    on: a node of the mesh (``in_mesh``), a fluid node of its free surface
+    (``free_surface``), a fluid particle of no cell, flying (``flying``); and ``p``,
+    atmospheric (0) on the particles in no cell.
+
+    The cloud keeps a wall particle's last pressure when the water leaves it: it is the
+    first iterate when the particle is a node again (a tank's corner, in and out of the
+    mesh as its cocircular tie goes one way or the other; from 0, the remesh projection
+    took the difference for divergence and the water at rest moved at 0.03 sqrt(g H)).
+    Written as it is, that pressure showed on dry walls for the rest of a run (a
+    dam-break tank's corner 1.07 kPa from t = 0.06 s on; a helper's audit).
+    """
+    n = cloud.n
+    fields = {"in_mesh": np.zeros(n, dtype=bool), "free_surface": np.zeros(n, dtype=bool),
+              "flying": np.zeros(n, dtype=bool)}
+    if shape is not None:
+        fields["in_mesh"][:] = shape.in_mesh
+        fields["free_surface"][shape.free_surface] = True
+        fields["flying"][shape.isolated] = True
+    fields["p"] = np.where(fields["in_mesh"], cloud.p, 0.0)
+    return fields
 
 
 def _peak_over_neighbours(cloud: ParticleCloud, shape) -> float:

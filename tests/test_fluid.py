@@ -1375,6 +1375,10 @@ def test_output_into_a_file_is_a_clear_error_on_every_rank(comm, shared_tmp):
     sim = _simulation(comm, _tank(0.05, width=0.2, depth=0.2))
     with pytest.raises((ValueError, RuntimeError), match="is a file, not a folder"):
         sim.output(in_the_way)
+    # And a folder inside that file: mkdir's NotADirectoryError, which the README's
+    # "catch ValueError" missed.
+    with pytest.raises((ValueError, RuntimeError), match="lies inside .*which is a file"):
+        sim.output(in_the_way / "out")
     assert in_the_way.read_text() == "not a folder"
     # A folder that cannot be made: mkdir's own message named none.
     with pytest.raises((OSError, RuntimeError), match="Simulation.output cannot make the folder ./proc/pfem."):
