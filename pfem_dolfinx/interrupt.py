@@ -6,7 +6,9 @@ ever. So while :meth:`Simulation.run <pfem_dolfinx.simulation.Simulation.run>` r
 the first SIGINT, SIGTERM or SIGUSR1 is only noted; at the end of each step the ranks
 agree on whether any of them got one (one small all-reduce), and if so they stop
 together, the run writes its checkpoint and then raises ``KeyboardInterrupt`` (SIGINT)
-or ``SystemExit`` (the others). A second signal stops at once, as without this.
+or ``SystemExit`` (the others). A second signal stops at once, as without this; the same signal again within
+``REPEAT_WINDOW`` seconds is the first delivered twice (a ``pkill -f`` that matches
+mpirun and the ranks, which mpirun forwards it to), and is ignored.
 
 Under ``mpirun``, Ctrl-C reaches the ranks as SIGTERM and mpirun kills them soon after
 (Open MPI 4.1: SIGTERM after its ``odls_base_sigkill_timeout`` of 1 s and SIGKILL 1 s
@@ -33,12 +35,17 @@ import os
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 
 from mpi4py import MPI
 
 __all__ = ["StopAtStepEnd", "abort_on_uncaught_exception", "closing_output", "launcher_pid",
            "raise_for"]
+
+# A signal repeated within this many seconds is the first one delivered twice, not a
+# second one (mpirun forwards within milliseconds; two Ctrl-C by hand are further apart).
+REPEAT_WINDOW = 0.2
 
 # The names mpirun's process has: Open MPI 5's mpirun runs prterun in its place, so
 # ``pgrep mpirun`` finds nothing there; Debian's alternatives add ".openmpi".
@@ -59,7 +66,7 @@ class StopAtStepEnd:
     and a signal the process ignores, or handles in C, is left as it is.
     """
 
-    __slots__ = ("comm", "signals", "on_signal", "_previous", "_received")
+    __slots__ = ("comm", "signals", "on_signal", "_previous", "_received", "_when")
 
     def __init__(self, comm, signals=(signal.SIGINT, signal.SIGTERM, signal.SIGUSR1),
                  on_signal=None):
@@ -68,6 +75,7 @@ class StopAtStepEnd:
         self.on_signal = on_signal
         self._previous: dict = {}
         self._received = 0
+        self._when = 0.0
 
     def __enter__(self) -> "StopAtStepEnd":
         if threading.current_thread() is threading.main_thread():
@@ -88,6 +96,13 @@ class StopAtStepEnd:
         self._previous = {}
 
     def _note(self, signum, frame) -> None:
+        now = time.monotonic()
+        if self._received == signum and now - self._when < REPEAT_WINDOW:
+            # The same request delivered twice: `pkill -USR1 -f run.py` matches mpirun
+            # too, which forwards it, and a batch system signals every process of the
+            # job, mpirun included. Taken as the second signal, it killed the run
+            # without its checkpoint (2 of 3 trials).
+            return
         if self._received:
             # The second one: the user does not want to wait for the step.
             self._restore()
@@ -95,7 +110,7 @@ class StopAtStepEnd:
                 raise KeyboardInterrupt
             os.kill(os.getpid(), signum)
             return
-        self._received = signum
+        self._received, self._when = signum, now
         if self.on_signal is not None:
             self.on_signal(signum)
 

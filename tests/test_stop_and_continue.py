@@ -6,12 +6,14 @@ import xml.etree.ElementTree as ET
 import os
 import re
 import signal
+import time
 
 import numpy as np
 import pytest
 
 from pfem_dolfinx import ParticleCloud, RemeshSettings, geometry, interrupt
 from pfem_dolfinx.fluid import FluidSettings
+from pfem_dolfinx.interrupt import REPEAT_WINDOW
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
 # Wall-clock columns differ from run to run; everything else must not.
@@ -41,11 +43,14 @@ def handlers():
         signal.signal(signum, handler)
 
 
-def _signal_at(step: int, signum, times: int = 1, ranks=(0,)):
-    """An extractor that sends ``signum`` to this process after ``step`` (on ``ranks``)."""
+def _signal_at(step: int, signum, times: int = 1, ranks=(0,), pause: float = 0.0):
+    """An extractor that sends ``signum`` to this process after ``step`` (on ``ranks``),
+    ``times`` times, ``pause`` seconds apart."""
     def send(sim):
         if sim.step_count == step and sim.comm.rank in ranks:
-            for _ in range(times):
+            for k in range(times):
+                if k:
+                    time.sleep(pause)
                 os.kill(os.getpid(), signum)
         return {}
     return send
@@ -98,7 +103,8 @@ def test_a_signal_stops_every_rank_at_the_end_of_the_step_with_a_checkpoint(
 
 def test_a_second_signal_stops_at_once(comm, shared_tmp, handlers):
     path = shared_tmp / "twice.npz"
-    sim = _simulation(comm, [_signal_at(3, signal.SIGINT, times=2, ranks=range(comm.size))])
+    sim = _simulation(comm, [_signal_at(3, signal.SIGINT, times=2, ranks=range(comm.size),
+                                        pause=2 * REPEAT_WINDOW)])
     with pytest.raises(KeyboardInterrupt):
         sim.run(1.0, progress_every=0, checkpoint_path=path)
     comm.barrier()
@@ -107,6 +113,23 @@ def test_a_second_signal_stops_at_once(comm, shared_tmp, handlers):
     with np.load(path) as data:
         assert int(data["step"]) == 2
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+@pytest.mark.parametrize("signum", [signal.SIGUSR1, signal.SIGTERM])
+def test_one_signal_delivered_twice_still_stops_at_the_end_of_the_step(
+        comm, shared_tmp, handlers, signum):
+    # `pkill -USR1 -f dam_break.py` (the README's) matched mpirun as well as the ranks,
+    # and mpirun forwarded it: each rank got it twice, took the second for "stop at
+    # once" and died without its checkpoint.
+    path = shared_tmp / f"twice_at_once_{signum}.npz"
+    sim = _simulation(comm, [_signal_at(3, signum, times=2, ranks=range(comm.size))])
+    with pytest.raises(SystemExit) as stop:
+        sim.run(1.0, progress_every=0, checkpoint_every=100, checkpoint_path=path)
+    assert stop.value.code == 128 + signum
+    assert sim.step_count == 3
+    comm.barrier()
+    with np.load(path) as data:
+        assert int(data["step"]) == 3
 
 
 def test_a_signal_writes_the_last_whole_step_at_once_in_case_the_step_cannot_end(
