@@ -185,6 +185,12 @@ def test_falling_square_validation_counts_single_node_peaks():
     rows = [{"p_max_over_neighbours": r, "p_max": p}
             for r, p in [(0.9, 100.0), (1.6, 900.0), (1.5, 300.0), (3.0, 2500.0)]]
     assert validation.pressure_peaks(SimpleNamespace(history=rows)) == (2, 2500.0)
+    # In free fall every pressure is rounding, and one of it alone is no peak.
+    rows.append({"p_max_over_neighbours": 40.0, "p_max": 2e-13})
+    assert validation.pressure_peaks(SimpleNamespace(history=rows)) == (3, 2500.0)
+    floor = validation.noise_floor(0.05)
+    assert 1.0 < floor < 10.0
+    assert validation.pressure_peaks(SimpleNamespace(history=rows), floor=floor) == (2, 2500.0)
 
 
 def test_falling_square_validation_draws_jittered_squares(shared_tmp, comm, capsys):

@@ -31,6 +31,7 @@ from pfem_dolfinx.cli import add_draw_options, draw_seeds, folder, positive
 from pfem_dolfinx.interrupt import abort_on_uncaught_exception, closing_output
 
 DEMO = Path(__file__).resolve().parents[1] / "demos" / "falling_square.py"
+RHO, G = 1000.0, 9.81         # the demo's water and gravity
 
 
 def load_demo():
@@ -57,13 +58,26 @@ def volume_shares(sim) -> dict:
             "remesh": share("volume_remesh"), "flying": flying, "escaped": escaped}
 
 
-def pressure_peaks(sim, above: float = 1.5) -> tuple[int, float]:
+def pressure_peaks(sim, above: float = 1.5, floor: float = 0.0) -> tuple[int, float]:
     """Steps whose largest fluid pressure is more than ``above`` times the largest of
-    that node's mesh neighbours (a single-node peak, ``p_max_over_neighbours``), and
-    the largest nodal pressure of the run [Pa]."""
+    that node's mesh neighbours (a single-node peak, ``p_max_over_neighbours``) and
+    more than ``floor`` [Pa], and the largest nodal pressure of the run [Pa].
+
+    The floor is for the free fall, where every pressure is rounding (about 1e-13 Pa)
+    and one rounding error stands over its neighbours' as well as a splash does: 5 of
+    the 7 peak steps at h = 0.05 m were such (a helper's audit).
+    """
     ratios = np.array([r["p_max_over_neighbours"] for r in sim.history])
-    largest = max((r["p_max"] for r in sim.history), default=float("nan"))
-    return int((ratios > above).sum()), float(largest)
+    p_max = np.array([r["p_max"] for r in sim.history])
+    largest = max(p_max, default=float("nan"))
+    return int(((ratios > above) & (p_max > floor)).sum()), float(largest)
+
+
+def noise_floor(h: float) -> float:
+    """The pressure below which a peak is rounding, not flow [Pa]: a hundredth of the
+    hydrostatic pressure of one spacing of water, rho g h / 100 (1 Pa at h = 0.01 m;
+    the splashes' peaks are kPa)."""
+    return 0.01 * RHO * G * h
 
 
 def summary(h: float, sim, failure: str, demo) -> str:
@@ -77,9 +91,9 @@ def summary(h: float, sim, failure: str, demo) -> str:
             f"{100 * demo.largest_drift(sim):6.2f} %, final {100 * demo.final_drift(sim):+6.2f} % "
             f"= solve {last('solve'):+.2f} % + remesh {last('remesh'):+.2f} % "
             f"+ flying {last('flying'):+.2f} % + escaped {last('escaped'):+.2f} %")
-    peaks, p_max = pressure_peaks(sim)
+    peaks, p_max = pressure_peaks(sim, floor=noise_floor(h))
     # How far above: a node at 1.6 times its neighbours and one at 20 times count alike.
-    higher = ", ".join(f"{pressure_peaks(sim, k)[0]} over {k:g}" for k in (2, 3, 5))
+    higher = ", ".join(f"{pressure_peaks(sim, k, noise_floor(h))[0]} over {k:g}" for k in (2, 3, 5))
     line += (f"; {peaks} steps with a single-node pressure peak (over 1.5 times its "
              f"largest neighbour's; {higher}), largest p {p_max / 1e3:.1f} kPa")
     return line + (f"  STOPPED: {failure}" if failure else "")
@@ -98,8 +112,8 @@ def plot(path, runs: dict, demo) -> None:
         left.plot(t, 100 * (v - 1), color=colour, label=f"h = {h} m")
         shares = volume_shares(sim)
         right.plot(shares["t"], 100 * shares["solve"], "-", color=colour, label=f"h = {h} m: solve")
-        right.plot(shares["t"], 100 * shares["remesh"], "--", color=colour, label="remesh")
-        right.plot(shares["t"], 100 * shares["flying"], ":", color=colour, label="flying")
+        right.plot(shares["t"], 100 * shares["remesh"], "--", color=colour, label=f"h = {h} m: remesh")
+        right.plot(shares["t"], 100 * shares["flying"], ":", color=colour, label=f"h = {h} m: flying")
     left.set_ylabel(r"$V/V_0 - 1$ [%]")
     left.set_title("total fluid volume (Fig. 10)")
     right.set_ylabel(r"cumulative change / $V_0$ [%]")
@@ -159,8 +173,8 @@ def spread(draws: dict, jitter: float, demo) -> str:
     sizes = next(iter(draws.values())).keys()
     for h in sizes:
         drifts = [100 * demo.largest_drift(runs[h][0]) for runs in draws.values()]
-        peaks = [pressure_peaks(runs[h][0])[0] for runs in draws.values()]
-        twice = [pressure_peaks(runs[h][0], 2.0)[0] for runs in draws.values()]
+        peaks = [pressure_peaks(runs[h][0], floor=noise_floor(h))[0] for runs in draws.values()]
+        twice = [pressure_peaks(runs[h][0], 2.0, noise_floor(h))[0] for runs in draws.values()]
         lines.append(f"h = {h:<6g} largest |volume drift| {statistics.mean(drifts):.2f} % "
                      f"[{min(drifts):.2f}, {max(drifts):.2f}]; single-node peak steps "
                      f"{statistics.mean(peaks):.1f} [{min(peaks)}, {max(peaks)}], "
