@@ -195,7 +195,8 @@ def main(argv=None):
             drift = max(abs(r["volume_drift"]) for r in sim.history)
             numbers = f"largest volume drift {100 * drift:.2f} %; wrote {args.out}"
             if done or failure:
-                print(f"{sim.step_count} steps to t = {sim.t:.3f} s in {wall:.1f} s "
+                since = f" ({done} since the checkpoint)" if done < sim.step_count else ""
+                print(f"{sim.step_count} steps{since} to t = {sim.t:.3f} s in {wall:.1f} s "
                       f"({1e3 * wall / max(done, 1):.0f} ms/step); {numbers}", flush=True)
             else:
                 print(f"{idle}; the checkpoint's {sim.step_count} steps: {numbers}", flush=True)

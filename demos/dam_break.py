@@ -172,7 +172,8 @@ def plot_front(path, history, a: float, reference=REFERENCE) -> float:
     remesh = np.array([r["p_remesh_max"] for r in history]) / (1000.0 * G * 2 * a)
     if remesh.any():   # with --remesh-projection: the impulses the new cells made
         ax2.plot(T, remesh, lw=0.8, label=r"remesh projection $|\psi|_{max} / \rho g 2a$")
-    io.finish_axes(ax2, r"$T = t\sqrt{2g/a}$", r"column height / a;  $p_{max} / \rho g 2a$")
+    io.finish_axes(ax2, r"$T = t\sqrt{2g/a}$",
+                   r"column height / a;  $p_{max} / \rho g 2a$;  $p_{max}$ / neighbour's")
     io.save_figure(fig, path)
     return error
 

@@ -142,8 +142,10 @@ def simulate(comm, h: float, t_end: float, out: Path, max_steps=None, vtk_every=
                name=f"falling_square_{name}")
     if comm.rank == 0:
         fluid = int((sim.cloud.kind == Kind.FLUID).sum())
-        log(f"falling square h = {h} m: {fluid} fluid + {sim.cloud.n - fluid} wall particles, "
-            f"V0 = {sim.volume0:.5f} m^2, {comm.size} rank(s)", flush=True)
+        now = (f" at t = {sim.t:.3f} s (step {sim.step_count}, from the checkpoint)"
+               if sim.step_count else "")
+        log(f"falling square h = {h} m: {fluid} fluid + {sim.cloud.n - fluid} wall particles"
+            f"{now}, V0 = {sim.volume0:.5f} m^2, {comm.size} rank(s)", flush=True)
     start, first_step = time.perf_counter(), sim.step_count
     failure = ""
     try:
