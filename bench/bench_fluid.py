@@ -3,12 +3,12 @@
 Each case is the collapsing water column of ``demos/dam_break.py`` (a = 0.146 m, the
 column against the left wall of a tank, h = a / resolution), run for a fixed number of
 steps with dt = 5e-4 s. The first ``--warmup`` steps are left out (form compilation,
-first AMG set-up); over the others the benchmark reports:
+first preconditioner set-up); over the others the benchmark reports:
 
 * ms per step and fractional-step iterations per step (``Simulation.history``);
 * the share of each phase of the step, as ``Simulation`` times them (max over ranks):
   ``remesh`` (alpha shape and dolfinx mesh), ``assembly`` (vectors, matrices and the
-  Schur product), ``solve`` (pressure KSP with its AMG set-up) and ``rest`` (the other
+  Schur product), ``solve`` (pressure KSP with its preconditioner's set-up: block Jacobi / ICC(0) by default) and ``rest`` (the other
   fractional-step work, diagnostics, particle removal and insertion; also the sparsity
   patterns and the Step 2 and Step 4 projection vectors, which the solver's assembly
   timer leaves out);
@@ -34,7 +34,7 @@ loop: the number a user compares with another code.
 
 With ``--repeat N`` every case and rank count runs N times, interleaved (all cases
 once, then again), and the table shows the run of median time with the spread of all
-N: one run on a machine whose speed varies by 10-20 % (a virtual one) proves little.
+N: one run on a machine whose speed varies by 10-40 % (a virtual one) proves little.
 
 The JSON (``bench/results/fluid.json``) holds every row of the table and, per case,
 the measured steps one by one.
@@ -281,7 +281,7 @@ def main() -> None:
                              "the median run and the spread (this machine's speed varies)")
     parser.add_argument("--timeout", type=cli.positive, default=1800, help="seconds per case and rank count")
     parser.add_argument("--out", type=cli.file_path, default=None,
-                        help="JSON file (default results/fluid.json, results/fluid_to_t.json with --t-end)")
+                        help="JSON file (default bench/results/fluid.json, bench/results/fluid_to_t.json with --t-end)")
     args = parser.parse_args()
     warmup = args.warmup if args.warmup is not None else (2 if args.quick else 5)
     if args.out is None:

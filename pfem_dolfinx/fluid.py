@@ -145,8 +145,8 @@ class FluidSettings:
             Step 2, updated in Step 4; each iteration then shrinks the pressure error by
             only about L / (L + dt S) = 1 / (1 + c) with the bounded tau: 0.56 in 2-D,
             where c = 0.8, and 1/3 in 3-D).
-        reuse_preconditioner: build the AMG hierarchy on the first iteration of a step
-            and keep it for the others.
+        reuse_preconditioner: build the preconditioner (ICC(0) factors, or an AMG
+            hierarchy) on the first iteration of a step and keep it for the others.
         reuse_operator: keep the pressure operator ``L + dt S`` of an iteration for the
             next one while the iterations contract (each at least halves the change of
             v and p); otherwise it is assembled again where the nodes are. The

@@ -6,6 +6,7 @@ order in one namespace (the later ones use the earlier ones' ``comm``, ``cloud``
 """
 
 import re
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +29,9 @@ def test_the_readme_examples_run_as_written(shared_tmp, monkeypatch):
     examples = _examples()
     assert len(examples) == 4, "a README example was added or removed: test it here"
     monkeypatch.chdir(shared_tmp)   # the examples write output/ and run.npz where they run
+    # Example 1 installs interrupt.abort_on_uncaught_exception's hook: pytest's own
+    # process gets its hook back afterwards.
+    monkeypatch.setattr(sys, "excepthook", sys.excepthook)
     namespace: dict = {}
 
     # 1. A run with an extractor, output and checkpoints: 0.4 s shortened to 0.01 s.
