@@ -65,10 +65,11 @@ from .fluid import INVERTED, FluidSettings, FractionalStep, StepResult
 from .mesher import RemeshSettings, alpha_shape, is_flat
 from .particles import Kind, ParticleCloud
 from .volume import facet_normals, recover_volume, signed_measure, time_to_inversion
-from .walls import behind_wall, beside_every_wall, on_the_wall, slip_normals, surface_depth
+from .walls import (behind_wall, beside_every_wall, on_the_wall, slip_normals, surface_depth,
+                    surface_particles)
 
 __all__ = ["TimeSettings", "Simulation", "StepInfo", "SparseFluidWarning", "DenseFluidWarning",
-           "CoarseWallWarning"]
+           "CoarseWallWarning", "TurnedWallWarning"]
 
 
 class SparseFluidWarning(UserWarning):
@@ -87,6 +88,10 @@ DENSE_FLUID_RATIO = 0.6
 
 class CoarseWallWarning(UserWarning):
     """The walls' particles are much farther apart than the fluid's h."""
+
+
+class TurnedWallWarning(UserWarning):
+    """A wall body's normals point away from all of the fluid (walked the wrong way?)."""
 
 
 @dataclass(frozen=True)
@@ -256,6 +261,7 @@ class Simulation:
         shape = self._alpha_shape()
         volume, nodal = _run_on(self.comm, 0, lambda: _volumes(self.cloud, shape))
         fluid = self.cloud.kind == Kind.FLUID
+        _warn_if_spray(fluid, nodal == 0, self.remesh.alpha, self.cloud.gdim)
         self.cloud.mass[fluid] = self._densities()[fluid] * np.where(
             nodal[fluid] > 0, nodal[fluid], self.cloud.h[fluid] ** self.cloud.gdim)
         self._previous_volume = volume
@@ -410,10 +416,14 @@ class Simulation:
                     last.keep(self)
                 steps += 1
                 if progress_every and self.step_count % progress_every == 0 and self.comm.rank == 0:
+                    # The drift counts escaped water back in (it left the container,
+                    # the run did not lose it): how much there is, said beside it.
+                    escaped = (f" (escaped {100 * info.volume_escaped / self.volume0:.2f} %)"
+                               if info.volume_escaped > 0 else "")
                     log(f"step {info.step:5d}  t={info.t:.4f}  dt={info.dt:.2e}  "
                         f"particles={info.particles} (isolated {info.isolated})  "
                         f"iterations={info.iterations}  volume drift="
-                        f"{100 * info.volume_drift:+.3f} %  "
+                        f"{100 * info.volume_drift:+.3f} %{escaped}  "
                         f"p_max={info.p_max:.0f} Pa  {info.ms:.1f} ms/step", flush=True)
                 written = checkpoint_every and self.step_count % checkpoint_every == 0
                 if written:
@@ -1348,6 +1358,7 @@ def _check_cloud(cloud: ParticleCloud, fluid: FluidSettings, remesh: RemeshSetti
         raise ValueError("the cloud has no fluid particles: nothing to simulate")
     fluid.check_materials(cloud.kind, cloud.material)
     _check_nothing_behind_walls(cloud, fluid.gravity)
+    _check_walls_face_some_fluid(cloud)
     _check_nothing_beside_every_wall(cloud, fluid.gravity)
     _check_nothing_against_walls(cloud, remesh)
     _check_spacing_is_h(cloud, remesh)
@@ -1633,6 +1644,35 @@ def _check_nothing_behind_walls(cloud: ParticleCloud, gravity) -> None:
                   "its normals do not point to)", remedy)
 
 
+def _check_walls_face_some_fluid(cloud: ParticleCloud) -> None:
+    """Warn about a wall body that every fluid particle lies behind.
+
+    The fluid is judged against the nearest particle of that body with a normal, however
+    far: an obstacle walked counter-clockwise, away from the water at the start, passed
+    every check, and when the surge reached it its water was removed as escaped (84 %
+    of it in a helper's run, while the progress line's drift, which counts the escaped
+    water back, said -0.5 %). A warning, not an error: a container the water reaches
+    later (a second tank it pours into) has all of it behind its walls too.
+    """
+    fluid = np.flatnonzero(cloud.kind == Kind.FLUID)
+    surface = surface_particles(cloud)
+    if fluid.size == 0 or surface.size == 0:
+        return
+    for body in np.unique(cloud.body[surface]):
+        own = surface[cloud.body[surface] == body]
+        _, k = scipy.spatial.cKDTree(cloud.x[own]).query(cloud.x[fluid])
+        wall = own[k]
+        side = np.einsum("ij,ij->i", cloud.x[fluid] - cloud.x[wall], cloud.normal[wall])
+        if (side < -0.25 * cloud.h[wall]).all():
+            warnings.warn(
+                f"all {fluid.size} fluid particles lie behind wall body {int(body)}: its "
+                "normals point away from the water. If it is an obstacle, walk its "
+                "geometry.wall polyline clockwise (the fluid on the left of travel; a "
+                "closed container counter-clockwise), or the water that reaches it is "
+                "removed as escaped; if it is a container the water reaches later, this "
+                "is expected", TurnedWallWarning, stacklevel=7)
+
+
 def _walls_turned_away(cloud: ParticleCloud, behind: np.ndarray, gravity) -> list[int]:
     """The wall bodies whose normals, turned round, would leave no fluid particle behind
     them (where the starting fluid is behind them): walls walked the wrong way.
@@ -1687,6 +1727,31 @@ def _check_nothing_against_walls(cloud: ParticleCloud, remesh: RemeshSettings) -
                   "the first step would remove them with their water; start the fluid at "
                   "least that far from the walls (a lattice h from them, as geometry.box "
                   "and geometry.tank make it)")
+
+
+# Above this share of the fluid in no cell of the first alpha shape, the set-up is said.
+SPRAY_FRACTION = 0.5
+
+
+def _warn_if_spray(fluid: np.ndarray, in_no_cell: np.ndarray, alpha: float, gdim: int) -> None:
+    """Warn when most of the fluid starts in no cell of the alpha shape.
+
+    An alpha the settings allow can be too small for the cloud: on a square lattice of
+    spacing h every cell's circumradius is h / sqrt(2), so with alpha 0.5-0.70 the
+    alpha shape kept almost none and the column fell as loose particles with p = 0,
+    without a word (a helper's audit: 89 of 100 isolated, the volume 8.6 % off in 5
+    steps). A spray is a state a run may start from, hence a warning.
+    """
+    total = int(fluid.sum())
+    alone = int((fluid & in_no_cell).sum())
+    if total <= gdim + 1 or alone <= SPRAY_FRACTION * total:
+        return
+    warnings.warn(
+        f"{alone} of the {total} fluid particles are in no cell of the first alpha shape "
+        f"(alpha = {alpha:g}): they start as spray, flying with p = 0. On a square "
+        f"lattice of spacing h a cell's circumradius is h / sqrt(2), so alpha must be "
+        f"above 0.71 there (the paper uses 1.2-1.5; RemeshSettings(alpha=1.4))",
+        SparseFluidWarning, stacklevel=4)
 
 
 def _check_spacing_is_h(cloud: ParticleCloud, remesh: RemeshSettings) -> None:

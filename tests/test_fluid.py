@@ -154,6 +154,19 @@ def test_a_fluid_denser_than_its_h_is_said(comm):
         _simulation(comm, _tank(h, jitter=0.3))   # a jittered lattice is not
 
 
+@pytest.mark.parametrize("alpha", [0.5, 0.7])
+def test_an_alpha_too_small_for_the_cloud_is_said(comm, alpha):
+    # On a square lattice a cell's circumradius is h / sqrt(2): with alpha 0.5-0.70
+    # (allowed) almost no cell passed, and the column fell as spray without a word.
+    h = 0.04
+    with pytest.warns(SparseFluidWarning, match=rf"of the \d+ fluid particles are in no cell .*alpha = {alpha:g}") as said:
+        _simulation(comm, _tank(h), remesh=RemeshSettings(alpha=alpha))
+    assert {w.filename for w in said if w.category is SparseFluidWarning} == {__file__}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", SparseFluidWarning)
+        _simulation(comm, _tank(h), remesh=RemeshSettings(alpha=0.72))
+
+
 def test_a_spray_with_no_mesh_flies_and_rests_where_it_lands(comm):
     # Six droplets 4 h apart: no cell of the alpha shape has a fluid node. Before, the
     # first step stopped with "the fluid mesh is empty"; a spray between leaving the
@@ -291,8 +304,12 @@ def test_water_thrown_out_of_the_tank_is_accounted_for_and_not_made_again(comm, 
     sim = Simulation(comm, ParticleCloud.concatenate([pool, droplets]), FluidSettings(),
                      RemeshSettings(), TimeSettings(dt_max=5e-3, courant=1.0))
     fluid_in_pool = int((pool.kind == Kind.FLUID).sum())
-    sim.run(np.inf, max_steps=100, progress_every=0)
+    lines = []
+    sim.run(np.inf, max_steps=100, progress_every=100, log=lambda line, flush=False: lines.append(line))
     assert sum(r["escaped"] for r in sim.history) == 2
+    # The progress line says how much escaped beside the drift, which counts it back.
+    if comm.rank == 0:
+        assert f"(escaped {100 * 2 * h**2 / sim.volume0:.2f} %)" in lines[0]
     assert int((sim.cloud.kind == Kind.FLUID).sum()) == fluid_in_pool
     assert sim.volume_escaped == pytest.approx(2 * h**2, rel=1e-9)   # their initial h^2 each
     before = next(r for r in sim.history if r["escaped"])   # its volumes still hold them

@@ -240,3 +240,23 @@ def test_a_wall_walked_the_wrong_way_is_named_wherever_it_is_in_the_cloud():
     for parts in ([water, backwards, drop], [backwards, water, drop]):
         with pytest.raises(ValueError, match="37 fluid particle.*normals of wall body 0 point away"):
             _start(ParticleCloud.concatenate(parts))
+
+
+def test_an_obstacle_walked_the_wrong_way_away_from_the_water_is_said():
+    # It passed every check (no water near it at the start), and when the surge came
+    # its water was removed as escaped: 84 % of it, with a drift of -0.5 % said.
+    import warnings
+
+    from pfem_dolfinx.simulation import TurnedWallWarning
+
+    h = 0.02
+    water = geometry.box([h, h], [0.2, 0.3], h)
+    tank = geometry.tank([0.9, 0.5], h, layers=2)
+    wedge = np.array([[0.40, 0.03], [0.50, 0.15], [0.60, 0.03]])     # clockwise
+    with pytest.warns(TurnedWallWarning, match="all 150 fluid particles lie behind wall body 1"):
+        _start(ParticleCloud.concatenate([water, tank, geometry.wall(wedge[::-1], h, layers=2,
+                                                                     closed=True, body=1)]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", TurnedWallWarning)
+        _start(ParticleCloud.concatenate([water, tank, geometry.wall(wedge, h, layers=2,
+                                                                     closed=True, body=1)]))
