@@ -261,7 +261,7 @@ class Simulation:
         shape = self._alpha_shape()
         volume, nodal = _run_on(self.comm, 0, lambda: _volumes(self.cloud, shape))
         fluid = self.cloud.kind == Kind.FLUID
-        _warn_if_spray(fluid, nodal == 0, self.remesh.alpha, self.cloud.gdim)
+        _warn_if_spray(self.cloud, nodal == 0, self.remesh.alpha)
         self.cloud.mass[fluid] = self._densities()[fluid] * np.where(
             nodal[fluid] > 0, nodal[fluid], self.cloud.h[fluid] ** self.cloud.gdim)
         self._previous_volume = volume
@@ -1733,18 +1733,23 @@ def _check_nothing_against_walls(cloud: ParticleCloud, remesh: RemeshSettings) -
 SPRAY_FRACTION = 0.5
 
 
-def _warn_if_spray(fluid: np.ndarray, in_no_cell: np.ndarray, alpha: float, gdim: int) -> None:
-    """Warn when most of the fluid starts in no cell of the alpha shape.
+def _warn_if_spray(cloud: ParticleCloud, in_no_cell: np.ndarray, alpha: float) -> None:
+    """Warn when most of the fluid starts in no cell of the alpha shape, spaced as its h.
 
     An alpha the settings allow can be too small for the cloud: on a square lattice of
     spacing h every cell's circumradius is h / sqrt(2), so with alpha 0.5-0.70 the
     alpha shape kept almost none and the column fell as loose particles with p = 0,
     without a word (a helper's audit: 89 of 100 isolated, the volume 8.6 % off in 5
-    steps). A spray is a state a run may start from, hence a warning.
+    steps). A spray is a state a run may start from, hence a warning; a fluid spaced
+    wider than 2 alpha h is said by the spacing check instead (its own words).
     """
+    fluid = cloud.kind == Kind.FLUID
     total = int(fluid.sum())
     alone = int((fluid & in_no_cell).sum())
-    if total <= gdim + 1 or alone <= SPRAY_FRACTION * total:
+    if total <= cloud.gdim + 1 or alone <= SPRAY_FRACTION * total:
+        return
+    distance = scipy.spatial.cKDTree(cloud.x).query(cloud.x[fluid], k=2)[0][:, 1]
+    if np.median(distance / cloud.h[fluid]) > 2.0 * alpha:
         return
     warnings.warn(
         f"{alone} of the {total} fluid particles are in no cell of the first alpha shape "
