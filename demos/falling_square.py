@@ -65,6 +65,7 @@ from pfem_dolfinx.interrupt import abort_on_uncaught_exception, closing_output
 from pfem_dolfinx.simulation import Simulation, TimeSettings
 
 G = 9.81
+RHO = 1000.0      # water [kg/m^3]
 SIZES = (0.05, 0.025, 0.01)
 # -
 
@@ -114,7 +115,7 @@ def make_simulation(comm, h: float, volume_recovery: bool = True,
                     remesh_projection: bool = False, jitter: float = 0.0,
                     seed: int = 0) -> Simulation:
     return Simulation(comm, make_cloud(h, jitter=jitter, seed=seed),
-                      FluidSettings(rho=1000.0, mu=1e-3, gravity=(0.0, -G),
+                      FluidSettings(rho=RHO, mu=1e-3, gravity=(0.0, -G),
                                     remesh_projection=remesh_projection),
                       RemeshSettings(alpha=1.4, backend="auto", volume_recovery=volume_recovery),
                       TimeSettings(dt_max=5e-3, courant=1.0))

@@ -1748,8 +1748,7 @@ def _warn_if_spray(cloud: ParticleCloud, in_no_cell: np.ndarray, alpha: float) -
     alone = int((fluid & in_no_cell).sum())
     if total <= cloud.gdim + 1 or alone <= SPRAY_FRACTION * total:
         return
-    distance = scipy.spatial.cKDTree(cloud.x).query(cloud.x[fluid], k=2)[0][:, 1]
-    if np.median(distance / cloud.h[fluid]) > 2.0 * alpha:
+    if _spacing_ratio(cloud, np.flatnonzero(fluid)) > 2.0 * alpha:
         return
     warnings.warn(
         f"{alone} of the {total} fluid particles are in no cell of the first alpha shape "
@@ -1757,6 +1756,13 @@ def _warn_if_spray(cloud: ParticleCloud, in_no_cell: np.ndarray, alpha: float) -
         f"lattice of spacing h a cell's circumradius is h / sqrt(2), so alpha must be "
         f"above 0.71 there (the paper uses 1.2-1.5; RemeshSettings(alpha=1.4))",
         SparseFluidWarning, stacklevel=4)
+
+
+def _spacing_ratio(cloud: ParticleCloud, fluid: np.ndarray) -> float:
+    """The median over the ``fluid`` particles of their nearest distance (to any
+    particle) in units of their h: 1 for a lattice at spacing h."""
+    distance = scipy.spatial.cKDTree(cloud.x).query(cloud.x[fluid], k=2)[0][:, 1]
+    return float(np.median(distance / cloud.h[fluid]))
 
 
 def _check_spacing_is_h(cloud: ParticleCloud, remesh: RemeshSettings) -> None:
@@ -1773,8 +1779,7 @@ def _check_spacing_is_h(cloud: ParticleCloud, remesh: RemeshSettings) -> None:
     fluid = np.flatnonzero(cloud.kind == Kind.FLUID)
     if fluid.size <= cloud.gdim:      # a droplet of a few particles has no spacing to judge
         return
-    distance = scipy.spatial.cKDTree(cloud.x).query(cloud.x[fluid], k=2)[0][:, 1]
-    ratio = float(np.median(distance / cloud.h[fluid]))
+    ratio = _spacing_ratio(cloud, fluid)
     low, high = 0.5 * remesh.cloud_health(cloud.gdim)[0], 2.0 * remesh.alpha
     # "below" / "above" in words: 0.0996 printed to 3 digits read "0.1 ..., outside
     # [0.1, 2.8]" (a helper's audit).

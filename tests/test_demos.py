@@ -188,7 +188,7 @@ def test_falling_square_validation_counts_single_node_peaks():
     # In free fall every pressure is rounding, and one of it alone is no peak.
     rows.append({"p_max_over_neighbours": 40.0, "p_max": 2e-13})
     assert validation.pressure_peaks(SimpleNamespace(history=rows)) == (3, 2500.0)
-    floor = validation.noise_floor(0.05)
+    floor = validation.noise_floor(0.05, validation.load_demo())
     assert 1.0 < floor < 10.0
     assert validation.pressure_peaks(SimpleNamespace(history=rows), floor=floor) == (2, 2500.0)
 

@@ -31,7 +31,6 @@ from pfem_dolfinx.cli import add_draw_options, draw_seeds, folder, positive
 from pfem_dolfinx.interrupt import abort_on_uncaught_exception, closing_output
 
 DEMO = Path(__file__).resolve().parents[1] / "demos" / "falling_square.py"
-RHO, G = 1000.0, 9.81         # the demo's water and gravity
 
 
 def load_demo():
@@ -73,11 +72,11 @@ def pressure_peaks(sim, above: float = 1.5, floor: float = 0.0) -> tuple[int, fl
     return int(((ratios > above) & (p_max > floor)).sum()), float(largest)
 
 
-def noise_floor(h: float) -> float:
+def noise_floor(h: float, demo) -> float:
     """The pressure below which a peak is rounding, not flow [Pa]: a hundredth of the
-    hydrostatic pressure of one spacing of water, rho g h / 100 (1 Pa at h = 0.01 m;
-    the splashes' peaks are kPa)."""
-    return 0.01 * RHO * G * h
+    hydrostatic pressure of one spacing of the demo's water, rho g h / 100 (1 Pa at
+    h = 0.01 m; the splashes' peaks are kPa)."""
+    return 0.01 * demo.RHO * demo.G * h
 
 
 def summary(h: float, sim, failure: str, demo) -> str:
@@ -91,9 +90,9 @@ def summary(h: float, sim, failure: str, demo) -> str:
             f"{100 * demo.largest_drift(sim):6.2f} %, final {100 * demo.final_drift(sim):+6.2f} % "
             f"= solve {last('solve'):+.2f} % + remesh {last('remesh'):+.2f} % "
             f"+ flying {last('flying'):+.2f} % + escaped {last('escaped'):+.2f} %")
-    peaks, p_max = pressure_peaks(sim, floor=noise_floor(h))
+    peaks, p_max = pressure_peaks(sim, floor=noise_floor(h, demo))
     # How far above: a node at 1.6 times its neighbours and one at 20 times count alike.
-    higher = ", ".join(f"{pressure_peaks(sim, k, noise_floor(h))[0]} over {k:g}" for k in (2, 3, 5))
+    higher = ", ".join(f"{pressure_peaks(sim, k, noise_floor(h, demo))[0]} over {k:g}" for k in (2, 3, 5))
     line += (f"; {peaks} steps with a single-node pressure peak (over 1.5 times its "
              f"largest neighbour's; {higher}), largest p {p_max / 1e3:.1f} kPa")
     return line + (f"  STOPPED: {failure}" if failure else "")
@@ -173,8 +172,8 @@ def spread(draws: dict, jitter: float, demo) -> str:
     sizes = next(iter(draws.values())).keys()
     for h in sizes:
         drifts = [100 * demo.largest_drift(runs[h][0]) for runs in draws.values()]
-        peaks = [pressure_peaks(runs[h][0], floor=noise_floor(h))[0] for runs in draws.values()]
-        twice = [pressure_peaks(runs[h][0], 2.0, noise_floor(h))[0] for runs in draws.values()]
+        peaks = [pressure_peaks(runs[h][0], floor=noise_floor(h, demo))[0] for runs in draws.values()]
+        twice = [pressure_peaks(runs[h][0], 2.0, noise_floor(h, demo))[0] for runs in draws.values()]
         lines.append(f"h = {h:<6g} largest |volume drift| {statistics.mean(drifts):.2f} % "
                      f"[{min(drifts):.2f}, {max(drifts):.2f}]; single-node peak steps "
                      f"{statistics.mean(peaks):.1f} [{min(peaks)}, {max(peaks)}], "
