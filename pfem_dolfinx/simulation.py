@@ -66,7 +66,7 @@ from .mesher import RemeshSettings, alpha_shape, is_flat
 from .particles import Kind, ParticleCloud
 from .volume import facet_normals, recover_volume, signed_measure, time_to_inversion
 from .walls import (behind_wall, beside_every_wall, on_the_wall, slip_normals, surface_depth,
-                    surface_particles)
+                    surface_particles, upstream_velocity)
 
 __all__ = ["TimeSettings", "Simulation", "StepInfo", "SparseFluidWarning", "DenseFluidWarning",
            "CoarseWallWarning", "TurnedWallWarning"]
@@ -492,11 +492,10 @@ class Simulation:
         prepared = _run_on(self.comm, 0, lambda: (
             _pressure_references(self.cloud, shape, self._up()),
             shape.isolated,
-            _slip_normals(self.cloud, shape) if self.cloud.slip.any() else None,
-            _dry_slip_velocity(self.cloud, shape) if self.cloud.slip.any() else None,
+            *_slip_state(self.cloud, shape),
             self._inversion_time(shape, horizon),
             self._waterline(shape)))
-        atmospheric, isolated, slip_normals, dry_slip, inversion, (held, traction) = prepared
+        atmospheric, isolated, slip_normals, slip_start, inversion, (held, traction) = prepared
         h_min = _publish(self.comm, helper, h_min)
         dt = min(self._time_step(h_min), horizon)
         # A step whose cells turn inside out is redone at half the dt: a whole solve
@@ -521,8 +520,8 @@ class Simulation:
         # must be the wall's, not the slip it had last step.
         _keep_wall_velocity(self.cloud, self.cloud.slip & (
             True if slip_normals is None else ~slip_normals.any(axis=1)))
-        if dry_slip is not None:
-            self.cloud.v[dry_slip[0]] = dry_slip[1]
+        if slip_start is not None:
+            self.cloud.v[slip_start[0]] = slip_start[1]
         surface = np.zeros(self.cloud.n, dtype=bool)
         surface[atmospheric] = True
         retries, projection, tau_inertia, cut = 0, None, None, False
@@ -531,7 +530,8 @@ class Simulation:
             x, v, p = self.cloud.x.copy(), self.cloud.v.copy(), self.cloud.p.copy()
             result = StepResult(True, 0, 0.0, 0.0, 0)
         while fem is not None:
-            x, v, p, result = self.solver.solve(fem, self.cloud.x, self.cloud.v, self.cloud.p,
+            v_n = self._arriving_velocity(shape, slip_normals, dt)
+            x, v, p, result = self.solver.solve(fem, self.cloud.x, v_n, self.cloud.p,
                                                 fixed, surface, dt, projection, slip_normals,
                                                 self._materials(), balanced=self.step_count > 0,
                                                 tau_inertia=tau_inertia,
@@ -733,6 +733,21 @@ class Simulation:
             self.cloud.remove(remove)
             self.flying = np.delete(self.flying, remove)
         return int(remove.size), int(0 if new is None else new.n)
+
+    def _arriving_velocity(self, shape, slip_normals, dt: float) -> np.ndarray:
+        """The cloud's velocities as the step's v^n: at the slip nodes of the mesh, the
+        velocity of the water arriving there within ``dt`` (:func:`walls.upstream_velocity`),
+        found anew for each dt a retry tries."""
+        if slip_normals is None:
+            return self.cloud.v
+        def upstream():
+            nodes = np.flatnonzero(slip_normals.any(axis=1) & shape.in_mesh)
+            return nodes, upstream_velocity(self.cloud.x, self.cloud.v, shape.cells, nodes,
+                                            slip_normals[nodes], dt)
+        nodes, arriving = _run_on(self.comm, 0, upstream)
+        v_n = self.cloud.v.copy()
+        v_n[nodes] = arriving
+        return v_n
 
     # -- diagnostics and output -----------------------------------------------------------
     def _diagnostics(self, shape, isolated, dt, result, retries) -> StepInfo:
@@ -1523,6 +1538,65 @@ def _keep_wall_velocity(cloud: ParticleCloud, which: np.ndarray) -> None:
         cloud.v[which] = normal * np.einsum("ij,ij->i", cloud.v[which], normal)[:, None]
 
 
+def _slip_state(cloud: ParticleCloud, shape):
+    """The slip normals of this step (:func:`_slip_normals`) and the slip particles
+    whose velocity is set from the water before it: ``(indices, velocities)`` of the dry
+    ones (:func:`_dry_slip_velocity`) and of the newly wetted ones
+    (:func:`_newly_wetted_slip_velocity`), or None. (None, None) without slip walls."""
+    if not cloud.slip.any():
+        return None, None
+    normals = _slip_normals(cloud, shape)
+    parts = [part for part in (_dry_slip_velocity(cloud, shape),
+                               _newly_wetted_slip_velocity(cloud, shape, normals))
+             if part is not None]
+    if not parts:
+        return normals, None
+    return normals, (np.concatenate([i for i, _ in parts]), np.concatenate([u for _, u in parts]))
+
+
+def _newly_wetted_slip_velocity(cloud: ParticleCloud, shape, normals):
+    """The slip nodes the water wets anew and the velocity they start from.
+
+    A slip particle out of the mesh keeps only the wall's velocity, along its normal
+    (:func:`_keep_wall_velocity`). Wetted again, that rest was its v^n: the water that
+    reached it met a node at rest along the wall, held back by the inertia of its
+    patch. A block translating at 1 m/s over a slip floor without gravity (p = 0 is
+    exact) had p_max 381 Pa at step 1 and v_x in [0.78, 1.19] U after 100 steps. Such
+    a node, slipping this step and with no velocity along the wall, starts from its
+    fluid neighbours' mean along it, as a dry one does.
+
+    Returns:
+        ``(indices, velocities)``, or None when there is no such node.
+    """
+    if normals is None:
+        return None
+    nodes = np.flatnonzero(shape.in_mesh & normals.any(axis=1))
+    normal = cloud.normal[nodes]
+    v = cloud.v[nodes]
+    along = v - normal * np.einsum("ij,ij->i", v, normal)[:, None]
+    # Cut to the normal, the velocity along the wall is rounding of |v| at most.
+    nodes = nodes[np.linalg.norm(along, axis=1) <= 1e-12 * np.linalg.norm(v, axis=1)]
+    if nodes.size == 0:
+        return None
+    return nodes, _wetting_water_velocity(cloud, shape.cells, nodes)
+
+
+def _wetting_water_velocity(cloud: ParticleCloud, cells: np.ndarray, nodes: np.ndarray):
+    """At the wall particles ``nodes``, the mean velocity along the wall of the fluid
+    particles that share a cell with each (zero for none), and their own across it."""
+    is_node = np.zeros(cloud.n, dtype=bool)
+    is_node[nodes] = True
+    wall, water = waterline.wetting_pairs(cells, is_node, cloud.kind == Kind.FLUID)
+    total = np.zeros((cloud.n, cloud.gdim))
+    np.add.at(total, wall, cloud.v[water])
+    count = np.bincount(wall, minlength=cloud.n)[nodes]
+    mean = total[nodes] / np.maximum(count, 1)[:, None]
+    normal = cloud.normal[nodes]
+    along = mean - normal * np.einsum("ij,ij->i", mean, normal)[:, None]
+    across = normal * np.einsum("ij,ij->i", cloud.v[nodes], normal)[:, None]
+    return along + across
+
+
 def _dry_slip_velocity(cloud: ParticleCloud, shape):
     """The dry slip particles of this step's mesh and the velocity they are held at.
 
@@ -1544,17 +1618,7 @@ def _dry_slip_velocity(cloud: ParticleCloud, shape):
     dry = dry[cloud.slip[dry] & (cloud.kind[dry] != Kind.FLUID)]
     if dry.size == 0 or cells.size == 0:
         return None
-    is_dry = np.zeros(cloud.n, dtype=bool)
-    is_dry[dry] = True
-    wall, water = waterline.wetting_pairs(cells, is_dry, cloud.kind == Kind.FLUID)
-    total = np.zeros((cloud.n, cloud.gdim))
-    np.add.at(total, wall, cloud.v[water])
-    count = np.bincount(wall, minlength=cloud.n)[dry]
-    mean = total[dry] / np.maximum(count, 1)[:, None]
-    normal = cloud.normal[dry]
-    along = mean - normal * np.einsum("ij,ij->i", mean, normal)[:, None]
-    across = normal * np.einsum("ij,ij->i", cloud.v[dry], normal)[:, None]
-    return dry, along + across
+    return dry, _wetting_water_velocity(cloud, cells, dry)
 
 
 def _slip_normals(cloud: ParticleCloud, shape):

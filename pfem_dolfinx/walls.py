@@ -35,6 +35,10 @@ along gravity (``down``), the last axis's minus direction when none is given. A 
 walls carry no normals at all gets the old test instead: outside the box the wall
 particles span, open at the top.
 
+A slip wall particle is a fixed point the water flows past, the one Eulerian node of the
+Lagrangian mesh: :func:`upstream_velocity` gives the velocity of the water that reaches
+it within a step, which the step's inertia needs there as v^n.
+
 Limits: a wall has one fluid side (a thin baffle with fluid on both sides is made as a
 closed obstacle, walked with the fluid on the left); a fluid particle just over the
 open end of a wall (a tank's rim), on its dry side, counts as behind it (it went over
@@ -288,3 +292,59 @@ def _classify(x, normal, h, subjects, tree) -> tuple[np.ndarray, np.ndarray]:
     # second is the weakest of the gdim - 1 in-face directions.
     flat = np.linalg.eigvalsh(spread)[:, 1] > 0.25
     return flat, front
+
+
+def upstream_velocity(x: np.ndarray, v: np.ndarray, cells: np.ndarray, nodes: np.ndarray,
+                      normals: np.ndarray, dt: float) -> np.ndarray:
+    """The velocity of the water that reaches the slip nodes ``nodes`` within ``dt``.
+
+    A slip wall particle does not move: it is a fixed point of the mesh with the water
+    flowing past it, the one Eulerian node of a Lagrangian scheme. Its ``v^n`` in the
+    step's inertia, ``M (v^(n+1) - v^n) / dt``, must be the velocity of the water that
+    arrives there, found where that water was: at ``x_i - dt v_t`` upstream along the
+    wall (``v_t`` the node's velocity along it), in the P1 field of ``v`` on the
+    node's cells (clipped to them when the point lies beyond). Without this the convective
+    term ``v_t . grad v`` is lost at the wall: a layer moving at 1 m/s and spreading on
+    a slip floor gained 18 % of its momentum in 0.3 s, the floor nodes accelerating as
+    if they were the water.
+
+    Args:
+        x, v: ``(n, d)`` the positions and velocities of the mesh's nodes at t_n.
+        cells: ``(c, d + 1)`` the mesh's cells.
+        nodes: ``(k,)`` the slip nodes, each a node of some cell.
+        normals: ``(k, d)`` their unit wall normals.
+        dt: the step.
+
+    Returns:
+        ``(k, d)``: the upstream velocity along the wall, the node's own across it.
+    """
+    nodes = np.asarray(nodes, dtype=np.int64)
+    arriving = v[nodes].copy()
+    if nodes.size == 0:
+        return arriving
+    across = normals * np.einsum("ij,ij->i", v[nodes], normals)[:, None]
+    position = np.full(len(x), -1, dtype=np.int64)
+    position[nodes] = np.arange(nodes.size)
+    cell, corner = np.nonzero(position[cells] >= 0)
+    owner = position[cells[cell, corner]]
+    star = cells[cell]
+    departure = x[nodes[owner]] - dt * (v[nodes] - across)[owner]
+    weights = _barycentric(x[star], departure)
+    # Of a node's cells, the one the departure point lies most inside.
+    order = np.lexsort((-weights.min(axis=1), owner))
+    best = order[np.r_[True, owner[order][1:] != owner[order][:-1]]]
+    weights = np.clip(weights[best], 0.0, None)
+    weights /= weights.sum(axis=1, keepdims=True)
+    upstream = np.einsum("ik,ikd->id", weights, v[star[best]])
+    k = owner[best]
+    n = normals[k]
+    arriving[k] = upstream - n * np.einsum("ij,ij->i", upstream, n)[:, None] + across[k]
+    return arriving
+
+
+def _barycentric(corners: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``(m, d + 1)`` barycentric coordinates of ``points`` (m, d) in the simplices
+    ``corners`` (m, d + 1, d)."""
+    edges = corners[:, 1:] - corners[:, :1]                     # (m, d, d), rows e_k
+    local = np.linalg.solve(np.transpose(edges, (0, 2, 1)), (points - corners[:, 0])[..., None])[..., 0]
+    return np.concatenate([1.0 - local.sum(axis=1, keepdims=True), local], axis=1)

@@ -1494,6 +1494,67 @@ def test_a_dry_slip_wall_particle_keeps_no_slip_velocity(comm):
     assert np.abs(sim.cloud.v[dry]).max() == 0.0
 
 
+@pytest.mark.parametrize("slip", [True, False], ids=["slip", "no_slip"])
+def test_water_translating_over_a_wall_onto_fresh_slip_nodes_stays_a_translation(comm, slip):
+    # Without gravity a block moving at U along a slip floor is an exact solution:
+    # p = 0 and v = U everywhere. The floor nodes ahead of it are dry, at rest; wetted,
+    # a slip node started from that rest (the patch's inertia along the wall held
+    # it back): 381 Pa at step 1 (rho U^2 = 1000 Pa) and v_x in [0.78, 1.19] U after
+    # 100 steps. A no-slip floor only shears the bottom row (mu = 1e-3 Pa s).
+    h, U = 0.02, 1.0
+    block = geometry.box([0.1, h], [0.3, 0.12], h)
+    block.v[:] = (U, 0.0)
+    cloud = ParticleCloud.concatenate([block, geometry.tank([1.2, 0.3], h, layers=2, slip=slip)])
+    sim = _run(comm, cloud, 30, FluidSettings(gravity=(0.0, 0.0)), dt=2e-3)
+    c = sim.cloud
+    water = c.kind == Kind.FLUID
+    assert sim.cloud.x[water, 0].min() > 0.1 + 0.5 * U * sim.t      # it did move on
+    assert max(r["p_max"] for r in sim.history) < 1.0
+    assert np.abs(c.v[water] - (U, 0.0)).max() < (1e-9 if slip else 2e-3) * U
+
+
+def test_water_spreading_while_it_moves_over_a_slip_floor_keeps_its_momentum(comm):
+    # A frictionless floor pushes only across itself: the water's momentum along it is
+    # that of its start, in any frame (Galilean invariance). The floor's particles stay
+    # put while the water flows past them, so a floor node's v^n is that of the water
+    # arriving from upstream; taken as the node's own, the floor nodes under a layer
+    # spreading at 1 m/s gained speed as if they were the water and dragged it along:
+    # +14 % of its momentum in 0.3 s (now -2 %).
+    h, U = 0.02, 1.0
+    block = geometry.box([0.4, h], [0.6, 0.16], h)
+    block.v[:] = (U, 0.0)
+    cloud = ParticleCloud.concatenate([block, geometry.tank([1.6, 0.3], h, layers=2, slip=True)])
+    sim = _simulation(comm, cloud, FluidSettings(gravity=(0.0, -G)), dt=2e-3)
+
+    def momentum():
+        water = sim.cloud.kind == Kind.FLUID
+        return float(sim.cloud.mass[water] @ sim.cloud.v[water, 0])
+
+    sim.run(np.inf, max_steps=1, progress_every=0)     # the particles' masses from a mesh
+    start = momentum()
+    sim.run(np.inf, max_steps=149, progress_every=0)
+    water = sim.cloud.kind == Kind.FLUID
+    assert np.ptp(sim.cloud.x[water, 0]) > 0.9          # it spread, from 0.2 m wide
+    assert momentum() == pytest.approx(start, rel=0.04)
+
+
+def test_a_dam_break_in_a_slip_tank_never_gains_energy(comm):
+    # Frictionless walls take no energy, and nothing gives any: kinetic plus potential
+    # can only fall (viscosity, the surge's impact at the far wall). With the floor
+    # nodes' own velocity as their v^n, the floor sped up under the surge as the water
+    # did and pushed it on: up to +5.7 % by t = 0.4 s at a/10; now at most the first
+    # step's +0.17 % (the masses taken from the first mesh), and -10.6 % at the end.
+    a = 0.146
+    h = a / 10
+    cloud = ParticleCloud.concatenate([geometry.box([h, h], [a, 2 * a], h),
+                                       geometry.tank([5 * a, 3 * a], h, layers=2, slip=True)])
+    sim = _simulation(comm, cloud, FluidSettings(gravity=(0.0, -G)))
+    sim.run(0.4, progress_every=0)
+    energy = [r["kinetic"] + r["potential"] for r in sim.history]
+    assert sim.cloud.x[sim.cloud.kind == Kind.FLUID, 0].max() > 4.5 * a     # it reached the far wall
+    assert max(energy) < energy[0] * 1.005
+
+
 def _block_on_incline(h, angle, slip):
     """A block of water resting on a straight wall inclined at ``angle``."""
     rotation = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
