@@ -516,8 +516,8 @@ class Simulation:
             dt = 0.5 * left
 
         fixed = self.cloud.kind != Kind.FLUID
-        # A slip particle held this step is a no-slip node: its prescribed velocity
-        # must be the wall's, not the slip it had last step.
+        # A slip particle held this step is prescribed, never at the slip it had last
+        # step: the wall's velocity, and in the mesh (next) its water's along the wall.
         _keep_wall_velocity(self.cloud, self.cloud.slip & (
             True if slip_normals is None else ~slip_normals.any(axis=1)))
         if slip_start is not None:
@@ -1540,13 +1540,13 @@ def _keep_wall_velocity(cloud: ParticleCloud, which: np.ndarray) -> None:
 
 def _slip_state(cloud: ParticleCloud, shape):
     """The slip normals of this step (:func:`_slip_normals`) and the slip particles
-    whose velocity is set from the water before it: ``(indices, velocities)`` of the dry
-    ones (:func:`_dry_slip_velocity`) and of the newly wetted ones
+    whose velocity is set from the water before it: ``(indices, velocities)`` of the
+    held ones (:func:`_held_slip_velocity`) and of the newly wetted ones
     (:func:`_newly_wetted_slip_velocity`), or None. (None, None) without slip walls."""
     if not cloud.slip.any():
         return None, None
     normals = _slip_normals(cloud, shape)
-    parts = [part for part in (_dry_slip_velocity(cloud, shape),
+    parts = [part for part in (_held_slip_velocity(cloud, shape, normals),
                                _newly_wetted_slip_velocity(cloud, shape, normals))
              if part is not None]
     if not parts:
@@ -1597,28 +1597,37 @@ def _wetting_water_velocity(cloud: ParticleCloud, cells: np.ndarray, nodes: np.n
     return along + across
 
 
-def _dry_slip_velocity(cloud: ParticleCloud, shape):
-    """The dry slip particles of this step's mesh and the velocity they are held at.
+def _held_slip_velocity(cloud: ParticleCloud, shape, normals):
+    """The slip particles of this step's mesh held for the step and the velocity they
+    are held at.
 
-    A slip wall node wetted only by the free surface (``shape.atmospheric``, above the
-    waterline or under a film one particle thick) holds an extrapolated pressure, not
-    a solved one. Left to slip, its velocity along the wall was driven by that
-    pressure alone, and it pumped the contact line: a sloshing slip tank (0.6 x 0.4 m,
-    0.18 m deep, h = 0.012 m) gained energy every period, 93.5 to 99.1 J in 4.6 s.
-    Held at rest it was a no-slip point at the ends of water sliding on a slip wall
-    (3.5 % of the momentum of a block on a slip incline lost in 20 steps). It moves
-    with the water that wets it: the mean velocity of its fluid neighbours, along the
-    wall (the wall's own normal velocity, zero, across it).
+    A slip node is held (prescribed, not solved) where slipping has no meaning this step
+    (:func:`_slip_normals`): dry, wetted only by the free surface (above the waterline
+    or under a film one particle thick), where it holds an extrapolated pressure, not a
+    solved one; or where the alpha shape cuts across the wall, whose pressure would push
+    it along the wall. Left to slip, a dry node's velocity along the wall was driven by
+    that pressure alone, and it pumped the contact line: a sloshing slip tank (0.6 x
+    0.4 m, 0.18 m deep, h = 0.012 m) gained energy every period, 93.5 to 99.1 J in
+    4.6 s. Held at rest, it is a no-slip point on a frictionless wall: a dry one at
+    the ends of water sliding on a slip incline took 3.5 % of its momentum in 20 steps;
+    cut nodes at a 3-D tank's edge, with a block of water passing them at 1 m/s 2 h from
+    the side walls, made p_max 952 Pa in 20 steps (exact: 0). It moves with
+    the water that wets it: the mean velocity of its fluid neighbours, along the wall
+    (the wall's own normal velocity, zero, across it).
+
+    Args:
+        normals: this step's slip normals, zero rows where not slipping (None: none).
 
     Returns:
-        ``(indices, velocities)``, or None when there is no dry slip particle.
+        ``(indices, velocities)``, or None when there is no held slip particle.
     """
-    cells = shape.cells
-    dry = np.asarray(shape.atmospheric, dtype=np.int64)
-    dry = dry[cloud.slip[dry] & (cloud.kind[dry] != Kind.FLUID)]
-    if dry.size == 0 or cells.size == 0:
+    held = shape.in_mesh & cloud.slip & (cloud.kind != Kind.FLUID)
+    if normals is not None:
+        held &= ~normals.any(axis=1)
+    held = np.flatnonzero(held)
+    if held.size == 0 or shape.cells.size == 0:
         return None
-    return dry, _wetting_water_velocity(cloud, cells, dry)
+    return held, _wetting_water_velocity(cloud, shape.cells, held)
 
 
 def _slip_normals(cloud: ParticleCloud, shape):
@@ -1627,12 +1636,12 @@ def _slip_normals(cloud: ParticleCloud, shape):
     A wall node slips along its wall. Where the alpha shape cuts across the wall
     instead (a boundary facet of wall nodes that does not lie on the wall, as at a
     corner, whose all-wall cell is dropped), the pressure on that cut would push the
-    node along the wall: such nodes are held (no slip) for the step.
+    node along the wall: such nodes are held for the step.
 
     So are the dry ones, wetted only by the free surface (above the waterline, in the
     contact cells of :mod:`~pfem_dolfinx.waterline`): their pressure is held, not
-    solved, and a slip velocity solved there has no water to belong to. They move
-    with the water that wets them instead (:func:`_dry_slip_velocity`).
+    solved, and a slip velocity solved there has no water to belong to. Held nodes
+    move with the water that wets them (:func:`_held_slip_velocity`).
     """
     normals = np.zeros_like(cloud.normal)
     slipping, slip_normal = slip_normals(cloud)

@@ -1513,6 +1513,25 @@ def test_water_translating_over_a_wall_onto_fresh_slip_nodes_stays_a_translation
     assert np.abs(c.v[water] - (U, 0.0)).max() < (1e-9 if slip else 2e-3) * U
 
 
+def test_water_translating_past_the_edges_of_a_3d_slip_tank_stays_a_translation(comm):
+    # 2 h from the side walls the mesh bridges the gap, and its wall facets cut across
+    # the tank's floor edges: those slip nodes are held for the step. Held at rest they
+    # were no-slip points the block slid past: p_max 952 Pa (rho U^2 = 1 kPa), 4 kPa on
+    # a held node at step 1, v_x in [0.79, 1.19] U after 20 steps. Held at their water's
+    # velocity they are not.
+    h, U = 0.03, 1.0
+    block = geometry.box([0.1, 0.06, h], [0.25, 0.18, 0.12], h)
+    block.v[:] = (U, 0.0, 0.0)
+    cloud = ParticleCloud.concatenate([block, geometry.tank([0.9, 0.24, 0.3], h, layers=2, slip=True)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FlatSimplexWarning)    # the exact lattice
+        sim = _run(comm, cloud, 20, FluidSettings(gravity=(0.0, 0.0, 0.0)), dt=2e-3)
+    c = sim.cloud
+    water = c.kind == Kind.FLUID
+    assert max(r["p_max"] for r in sim.history) < 1.0
+    assert np.abs(c.v[water] - (U, 0.0, 0.0)).max() < 1e-9 * U
+
+
 def test_water_spreading_while_it_moves_over_a_slip_floor_keeps_its_momentum(comm):
     # A frictionless floor pushes only across itself: the water's momentum along it is
     # that of its start, in any frame (Galilean invariance). The floor's particles stay
@@ -1877,31 +1896,37 @@ def test_the_wall_reaction_is_the_pressure_on_the_wall_facets_out_of_the_water(g
     slip.projector.destroy()
 
 
-def test_a_dry_slip_wall_particle_moves_with_the_water_that_wets_it():
-    # Wetted only by the free surface, a slip wall node holds an extrapolated
-    # pressure: solved along the wall with it, its velocity pumped the contact line
-    # and a sloshing slip tank gained energy (93.5 to 99.1 J in 4.6 s, h = 0.012 m);
-    # held at rest, it braked water sliding on a slip wall (3.5 % of a block's
-    # momentum on a slip incline in 20 steps). It takes its fluid neighbours' mean
-    # velocity along the wall, and the wall's own across it.
-    from pfem_dolfinx.simulation import _dry_slip_velocity
+def test_a_held_slip_wall_particle_moves_with_the_water_that_wets_it():
+    # A slip node held for the step (dry, wetted only by the free surface, whose
+    # pressure is extrapolated; or where the alpha shape cuts across the wall) is
+    # prescribed. Solved along the wall with that pressure, a dry one pumped the contact
+    # line and a sloshing slip tank gained energy (93.5 to 99.1 J in 4.6 s, h = 0.012
+    # m); held at rest, it braked water sliding on a slip wall (3.5 % of a block's
+    # momentum on a slip incline in 20 steps), and cut nodes at a 3-D tank's edge made
+    # 952 Pa under a translating block. It takes its fluid neighbours' mean velocity
+    # along the wall, and the wall's own across it.
+    from pfem_dolfinx.simulation import _held_slip_velocity
     wall = ParticleCloud(np.array([[0.0, 0.0], [0.1, 0.0], [0.2, 0.0]]), 0.1, kind=Kind.WALL,
                          normal=np.tile([0.0, 1.0], (3, 1)), slip=np.array([True, True, False]))
     water = ParticleCloud(np.array([[0.05, 0.08], [0.15, 0.08]]), 0.1)
     cloud = ParticleCloud.concatenate([wall, water])
     cloud.v[:] = [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [1.0, -0.5], [3.0, 0.5]]
     cells = np.array([[0, 1, 3], [1, 4, 3], [1, 2, 4]])
-    # The shape calls nodes 0 and 2 dry (atmospheric) and 1 wet: 1 slips and is
-    # solved for, 2 is no-slip, 0 moves with node 3, the one fluid node it shares a cell with.
-    shape = SimpleNamespace(cells=cells, atmospheric=np.array([0, 2, 3, 4]))
-    nodes, velocity = _dry_slip_velocity(cloud, shape)
+    # Node 1 slips this step and is solved for; 0 and 2 are held: 2 is no-slip, 0
+    # moves with node 3, the one fluid node it shares a cell with.
+    normals = np.zeros((cloud.n, 2))
+    normals[1] = (0.0, 1.0)
+    shape = SimpleNamespace(cells=cells, in_mesh=np.ones(cloud.n, bool))
+    nodes, velocity = _held_slip_velocity(cloud, shape, normals)
     assert nodes.tolist() == [0]
     assert velocity.tolist() == [[1.0, 0.0]]           # node 3's, along the wall
     cloud.slip[2] = True
-    nodes, velocity = _dry_slip_velocity(cloud, shape)
+    nodes, velocity = _held_slip_velocity(cloud, shape, normals)
     assert nodes.tolist() == [0, 2]
     assert velocity[1].tolist() == [3.0, 0.0]           # node 4's
-    assert _dry_slip_velocity(cloud, SimpleNamespace(cells=cells, atmospheric=np.array([3, 4]))) is None
+    assert _held_slip_velocity(cloud, shape, None)[0].tolist() == [0, 1, 2]   # none slips
+    normals[[0, 2]] = (0.0, 1.0)
+    assert _held_slip_velocity(cloud, shape, normals) is None
 
 
 def test_a_flat_cell_that_turns_over_keeps_its_part_of_g():
