@@ -361,6 +361,7 @@ def wall(points, h, layers=1, body=0, kind=Kind.WALL, slip=False,
     segments' normals.
     """
     h = _spacing_check(h)
+    kind = _wall_kind_check(kind)
     points = np.asarray(points, dtype=float)
     if closed and points.ndim == 2 and len(points) > 1 and np.allclose(points[0], points[-1]):
         raise ValueError("a closed wall gives each vertex once: its last point repeats the first")
@@ -395,6 +396,21 @@ def wall(points, h, layers=1, body=0, kind=Kind.WALL, slip=False,
             "the particles slip, on the straight pieces between them), or a larger "
             "slip_bend", CornerSlipWarning, stacklevel=2)
     return cloud
+
+
+def _wall_kind_check(kind) -> Kind:
+    """A wall's kind: any but fluid. ``wall(..., kind=Kind.FLUID)`` made fluid particles
+    with wall normals, which moved with the water from the first step, without a word."""
+    try:
+        kind = Kind(kind)
+    except (ValueError, TypeError):
+        raise ValueError(f"a wall's kind must be one of Kind.WALL, Kind.RIGID or Kind.BED, "
+                         f"got {kind!r}") from None
+    if kind == Kind.FLUID:
+        raise ValueError("a wall's kind must be one of Kind.WALL, Kind.RIGID or Kind.BED, "
+                         "got Kind.FLUID: fluid particles along a line are "
+                         "geometry.polygon or geometry.box")
+    return kind
 
 
 def _slip_bend_check(slip_bend) -> float:

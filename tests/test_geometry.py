@@ -141,6 +141,15 @@ def test_bad_wall_names_the_problem(points, message):
         geometry.wall(points, 0.1)
 
 
+@pytest.mark.parametrize("kind", [Kind.FLUID, 0, 7, "wall", None])
+def test_a_wall_of_fluid_or_of_no_kind_is_refused(kind):
+    # wall(kind=Kind.FLUID) made fluid particles with wall normals: they moved with the
+    # water from the first step, and nothing said so.
+    with pytest.raises(ValueError, match="a wall's kind must be one of Kind.WALL"):
+        geometry.wall([[0, 0], [1, 0]], 0.1, kind=kind)
+    assert (geometry.wall([[0, 0], [1, 0]], 0.1, kind=Kind.RIGID).kind == Kind.RIGID).all()
+
+
 def test_tank_3d_normals_faces_edges_and_corners():
     h = 0.1
     tank = geometry.tank([0.5, 0.4, 0.3], h, layers=2, slip=True)
