@@ -401,6 +401,10 @@ def wall(points, h, layers=1, body=0, kind=Kind.WALL, slip=False,
 def _wall_kind_check(kind) -> Kind:
     """A wall's kind: any but fluid. ``wall(..., kind=Kind.FLUID)`` made fluid particles
     with wall normals, which moved with the water from the first step, without a word."""
+    if isinstance(kind, (bool, np.bool_)):
+        # Kind(True) is Kind.WALL: a flag in the wrong place (slip=True's) taken as one.
+        raise ValueError(f"a wall's kind must be one of Kind.WALL, Kind.RIGID or Kind.BED, "
+                         f"got {kind!r}")
     try:
         kind = Kind(kind)
     except (ValueError, TypeError):

@@ -1531,7 +1531,8 @@ def _nearest_distance(cloud: ParticleCloud, nodes: np.ndarray) -> np.ndarray:
 def _keep_wall_velocity(cloud: ParticleCloud, which: np.ndarray) -> None:
     """Cut the velocity of the wall particles ``which`` to its part along their wall
     normal, the part a slip wall prescribes: the tangential part is the slip the solve
-    gave them, which only holds while they are slipping nodes of the mesh."""
+    (or :func:`_held_slip_velocity`) gave them, which only holds for the step it was
+    given for."""
     which = np.flatnonzero(which)
     if which.size:
         normal = cloud.normal[which]
@@ -1563,7 +1564,9 @@ def _newly_wetted_slip_velocity(cloud: ParticleCloud, shape, normals):
     patch. A block translating at 1 m/s over a slip floor without gravity (p = 0 is
     exact) had p_max 381 Pa at step 1 and v_x in [0.78, 1.19] U after 100 steps. Such
     a node, slipping this step and with no velocity along the wall, starts from its
-    fluid neighbours' mean along it, as a dry one does.
+    fluid neighbours' mean along it, as a held one does. (Any slipping node at rest
+    along the wall is taken, every node of water at rest at step 1 too: its
+    neighbours' mean is rest as well.)
 
     Returns:
         ``(indices, velocities)``, or None when there is no such node.
@@ -1613,7 +1616,7 @@ def _held_slip_velocity(cloud: ParticleCloud, shape, normals):
     cut nodes at a 3-D tank's edge, with a block of water passing them at 1 m/s 2 h from
     the side walls, made p_max 952 Pa in 20 steps (exact: 0). It moves with
     the water that wets it: the mean velocity of its fluid neighbours, along the wall
-    (the wall's own normal velocity, zero, across it).
+    (the node's own, the wall's normal velocity, across it).
 
     Args:
         normals: this step's slip normals, zero rows where not slipping (None: none).

@@ -330,9 +330,12 @@ def upstream_velocity(x: np.ndarray, v: np.ndarray, cells: np.ndarray, nodes: np
     star = cells[cell]
     departure = x[nodes[owner]] - dt * (v[nodes] - across)[owner]
     weights = _barycentric(x[star], departure)
-    # Of a node's cells, the one the departure point lies most inside.
-    order = np.lexsort((-weights.min(axis=1), owner))
+    # Of a node's cells, the one the departure point lies most inside; a flat cell
+    # (NaN, kept to close a crack) never, and a node with only flat ones keeps its own.
+    inside = np.nan_to_num(weights.min(axis=1), nan=-np.inf)
+    order = np.lexsort((-inside, owner))
     best = order[np.r_[True, owner[order][1:] != owner[order][:-1]]]
+    best = best[np.isfinite(inside[best])]
     weights = np.clip(weights[best], 0.0, None)
     weights /= weights.sum(axis=1, keepdims=True)
     upstream = np.einsum("ik,ikd->id", weights, v[star[best]])
@@ -344,7 +347,12 @@ def upstream_velocity(x: np.ndarray, v: np.ndarray, cells: np.ndarray, nodes: np
 
 def _barycentric(corners: np.ndarray, points: np.ndarray) -> np.ndarray:
     """``(m, d + 1)`` barycentric coordinates of ``points`` (m, d) in the simplices
-    ``corners`` (m, d + 1, d)."""
+    ``corners`` (m, d + 1, d); NaN rows for flat simplices (volume below 1e-10 of the
+    product of their edge lengths), where they are not defined."""
     edges = corners[:, 1:] - corners[:, :1]                     # (m, d, d), rows e_k
-    local = np.linalg.solve(np.transpose(edges, (0, 2, 1)), (points - corners[:, 0])[..., None])[..., 0]
+    scale = np.prod(np.linalg.norm(edges, axis=2), axis=1)
+    solid = np.abs(np.linalg.det(edges)) > 1e-10 * scale
+    local = np.full(points.shape, np.nan)
+    local[solid] = np.linalg.solve(np.transpose(edges[solid], (0, 2, 1)),
+                                   (points[solid] - corners[solid, 0])[..., None])[..., 0]
     return np.concatenate([1.0 - local.sum(axis=1, keepdims=True), local], axis=1)

@@ -141,7 +141,7 @@ def test_bad_wall_names_the_problem(points, message):
         geometry.wall(points, 0.1)
 
 
-@pytest.mark.parametrize("kind", [Kind.FLUID, 0, 7, "wall", None])
+@pytest.mark.parametrize("kind", [Kind.FLUID, 0, 7, "wall", None, True, np.True_])
 def test_a_wall_of_fluid_or_of_no_kind_is_refused(kind):
     # wall(kind=Kind.FLUID) made fluid particles with wall normals: they moved with the
     # water from the first step, and nothing said so.

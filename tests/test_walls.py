@@ -6,7 +6,7 @@ import pytest
 from pfem_dolfinx import Kind, ParticleCloud, geometry
 from pfem_dolfinx import RemeshSettings
 from pfem_dolfinx.cloud_health import cloud_checks
-from pfem_dolfinx.walls import behind_wall, beside_every_wall, slip_normals
+from pfem_dolfinx.walls import behind_wall, beside_every_wall, slip_normals, upstream_velocity
 
 H = 0.1
 
@@ -260,3 +260,23 @@ def test_an_obstacle_walked_the_wrong_way_away_from_the_water_is_said():
         warnings.simplefilter("error", TurnedWallWarning)
         _start(ParticleCloud.concatenate([water, tank, geometry.wall(wedge, h, layers=2,
                                                                      closed=True, body=1)]))
+
+
+def test_a_slip_node_takes_the_velocity_of_the_water_arriving_from_upstream():
+    # Wall nodes 0, 1, 2 along y = 0 (normal +y), fluid nodes 3, 4 above. Node 1 moves
+    # along the wall at 1 m/s: in dt = 0.25 s the water reaching it comes from x = 0.75,
+    # on the wall facet 0-1, where the P1 velocity is 0.25 * 0.5 + 0.75 * 1 = 0.875. Its
+    # own normal velocity (0.2, a wall moving across itself) is kept. The flat cell
+    # 0 1 2 (kept in a mesh to close a crack) has no barycentric coordinates: it is
+    # never the one used, and node 5, in flat cells only, keeps its own velocity.
+    x = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [0.5, 1.0], [1.5, 1.0], [3.0, 0.0]])
+    v = np.array([[0.5, 0.0], [1.0, 0.2], [2.0, 0.0], [7.0, 3.0], [9.0, -4.0], [1.0, 0.0]])
+    cells = np.array([[0, 1, 3], [1, 4, 3], [1, 2, 4], [0, 1, 2], [1, 2, 5]])
+    nodes = np.array([1, 5])
+    normals = np.array([[0.0, 1.0], [0.0, 1.0]])
+    arriving = upstream_velocity(x, v, cells, nodes, normals, 0.25)
+    assert arriving[0] == pytest.approx([0.875, 0.2])
+    assert arriving[1].tolist() == [1.0, 0.0]
+    # At rest along the wall, the departure point is the node itself.
+    v[1] = (0.0, 0.2)
+    assert upstream_velocity(x, v, cells, nodes, normals, 0.25)[0] == pytest.approx([0.0, 0.2])
