@@ -325,9 +325,16 @@ def plot_alpha_shape(path, cloud: ParticleCloud, shape, title: str = "") -> None
     _save(fig, path, tight=True)
 
 
-def plot_flow(path, cloud: ParticleCloud, cells, title: str = "") -> None:
+def plot_flow(path, cloud: ParticleCloud, cells, title: str = "", p_range=None) -> None:
     """A PNG of a flow: in 2-D the fluid mesh and particles coloured by pressure, walls
-    black; in 3-D an oblique view of the particles (:func:`_plot_flow_3d`)."""
+    black; in 3-D an oblique view of the particles (:func:`_plot_flow_3d`).
+
+    Args:
+        p_range: ``(low, high)`` the pressures [Pa] the colour scale spans, the same for
+            every snapshot of a run so that one colour is one pressure throughout
+            (pressures beyond it take the end colours, and the colour bar's ends are
+            arrows); None: each snapshot's own range.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -337,14 +344,16 @@ def plot_flow(path, cloud: ParticleCloud, cells, title: str = "") -> None:
 
     x = cloud.x
     if cloud.gdim == 3:
-        _plot_flow_3d(plt, path, cloud, title)
+        _plot_flow_3d(plt, path, cloud, title, p_range)
         return
     fig, ax = plt.subplots(figsize=_fitted_size(x, extra_width=1.8), dpi=110)
     if cells is not None and len(cells):
         ax.triplot(x[:, 0], x[:, 1], cells, lw=0.2, color="0.7")
     fluid = cloud.kind == Kind.FLUID
-    points = ax.scatter(x[fluid, 0], x[fluid, 1], c=cloud.p[fluid], s=3, cmap="viridis")
-    fig.colorbar(points, ax=ax, label="p [Pa]", shrink=0.8)
+    low, high, extend = pressure_scale(cloud.p[fluid], p_range)
+    points = ax.scatter(x[fluid, 0], x[fluid, 1], c=cloud.p[fluid], s=3, cmap="viridis",
+                        vmin=low, vmax=high)
+    fig.colorbar(points, ax=ax, label="p [Pa]", shrink=0.8, extend=extend)
     ax.plot(x[~fluid, 0], x[~fluid, 1], "s", ms=1.2, color="k")
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
@@ -353,7 +362,20 @@ def plot_flow(path, cloud: ParticleCloud, cells, title: str = "") -> None:
     _save(fig, path, tight=True)
 
 
-def _plot_flow_3d(plt, path, cloud: ParticleCloud, title: str) -> None:
+def pressure_scale(p: np.ndarray, p_range=None):
+    """``(low, high, extend)`` of a snapshot's colour scale: ``p_range`` with the colour
+    bar's ``extend`` for the pressures beyond it ("neither", "min", "max", "both"), or
+    (None, None, "neither") for the pressures' own range."""
+    if p_range is None:
+        return None, None, "neither"
+    low, high = (float(value) for value in p_range)
+    below = bool(p.size) and bool(p.min() < low)
+    above = bool(p.size) and bool(p.max() > high)
+    return low, high, {(False, False): "neither", (True, False): "min",
+                       (False, True): "max", (True, True): "both"}[(below, above)]
+
+
+def _plot_flow_3d(plt, path, cloud: ParticleCloud, title: str, p_range=None) -> None:
     """An oblique view of a 3-D flow: fluid particles coloured by pressure, the walls'
     and bodies' particles faint grey, at equal scale along the three axes.
 
@@ -369,8 +391,10 @@ def _plot_flow_3d(plt, path, cloud: ParticleCloud, title: str) -> None:
     ax = fig.add_subplot(projection="3d")
     fluid = cloud.kind == Kind.FLUID
     ax.scatter(*x[~fluid].T, s=1, color="0.6", alpha=0.15, depthshade=False)
-    points = ax.scatter(*x[fluid].T, c=cloud.p[fluid], s=6, cmap="viridis", depthshade=False)
-    fig.colorbar(points, ax=ax, label="p [Pa]", shrink=0.7, pad=0.08)
+    low, high, extend = pressure_scale(cloud.p[fluid], p_range)
+    points = ax.scatter(*x[fluid].T, c=cloud.p[fluid], s=6, cmap="viridis", depthshade=False,
+                        vmin=low, vmax=high)
+    fig.colorbar(points, ax=ax, label="p [Pa]", shrink=0.7, pad=0.08, extend=extend)
     extent = np.ptp(x, axis=0) if len(x) else np.zeros(3)
     # Each axis at least a thousandth of the longest; a cloud at one point, a cube.
     ratio = (np.maximum(extent / extent.max(), 1e-3) if extent.max() > 0 else np.ones(3))

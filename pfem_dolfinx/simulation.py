@@ -273,6 +273,20 @@ class Simulation:
         fluid = self.cloud.kind == Kind.FLUID
         return np.where(fluid, rho[np.where(fluid, self.cloud.material, 0)], np.nan)
 
+    def _snapshot_pressures(self):
+        """The colour scale of the PNG snapshots: 0 to rho g H, H the walls' height along
+        gravity and rho the densest fluid's, the same in every snapshot of a run (and
+        after a restart: the walls do not move). Scaled to each frame instead, one
+        colour meant 3 kPa in one snapshot and 300 Pa in the next. None (each frame's
+        own range) without gravity or walls."""
+        up = self._up()
+        walls = self.cloud.x[self.cloud.kind == Kind.WALL]
+        if up is None or len(walls) < 2:
+            return None
+        height = float(np.ptp(walls @ up))
+        scale = float(np.max(self.fluid.properties()[0])) * float(np.linalg.norm(self.fluid.gravity)) * height
+        return (0.0, scale) if scale > 0 else None
+
     def _materials(self) -> np.ndarray:
         """The fluid particles' materials, -1 for walls and bodies (they carry none)."""
         return np.where(self.cloud.kind == Kind.FLUID, self.cloud.material, -1)
@@ -852,7 +866,8 @@ class Simulation:
             def plot():
                 if last_end is not None:     # the run went on past that end
                     last_end.unlink(missing_ok=True)
-                io.plot_flow(path, self.cloud, shape.cells, f"t = {self.t:.3f} s")
+                io.plot_flow(path, self.cloud, shape.cells, f"t = {self.t:.3f} s",
+                             self._snapshot_pressures())
             _run_on(self.comm, 0, plot, share_value=False)
 
     # -- checkpoints ------------------------------------------------------------------------

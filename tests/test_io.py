@@ -2,6 +2,8 @@ import base64
 import xml.etree.ElementTree as ET
 
 import numpy as np
+import pytest
+from mpi4py import MPI
 
 from pfem_dolfinx import alpha_shape, geometry
 from pfem_dolfinx.io import ParaViewSeries, plot_alpha_shape
@@ -78,6 +80,32 @@ def test_flow_snapshots_take_the_shape_of_the_domain(tmp_path):
         plot_flow(tmp_path / f"{name}.png", cloud, alpha_shape(cloud).cells, name)
     tall, wide = _png_size(tmp_path / "tall.png"), _png_size(tmp_path / "wide.png")
     assert tall[1] > 1.3 * tall[0] and wide[0] > 2.0 * wide[1]
+
+
+def test_every_snapshot_of_a_run_has_one_colour_scale():
+    # Each snapshot scaled its colours to its own pressures: one colour was 3 kPa in
+    # one frame and 300 Pa in the next, and a sequence of them could not be compared.
+    from pfem_dolfinx import ParticleCloud
+    from pfem_dolfinx.fluid import FluidSettings
+    from pfem_dolfinx.io import pressure_scale
+    from pfem_dolfinx.simulation import Simulation
+
+    assert pressure_scale(np.array([1.0, 2.0])) == (None, None, "neither")
+    assert pressure_scale(np.array([1.0, 2.0]), (0.0, 3.0)) == (0.0, 3.0, "neither")
+    assert pressure_scale(np.array([-1.0, 2.0]), (0.0, 3.0))[2] == "min"
+    assert pressure_scale(np.array([-1.0, 4.0]), (0.0, 3.0))[2] == "both"
+    assert pressure_scale(np.array([1.0, 4.0]), (0.0, 3.0))[2] == "max"
+    h = 0.05
+    cloud = ParticleCloud.concatenate([geometry.box([h, h], [0.3, 0.3], h),
+                                       geometry.tank([0.5, 0.6], h, layers=2)])
+    sim = Simulation(MPI.COMM_WORLD, cloud, FluidSettings(gravity=(0.0, -9.81)))
+    low, high = sim._snapshot_pressures()
+    # From the walls' height (0.6 m, and the second layer's h below the floor), not
+    # from the flow: the same in every frame and after a restart.
+    assert (low, high) == (0.0, pytest.approx(1000 * 9.81 * (0.6 + h)))
+    sim.cloud.p[:] = 123.0
+    assert sim._snapshot_pressures() == (low, high)
+    assert Simulation(MPI.COMM_WORLD, cloud, FluidSettings(gravity=(0.0, 0.0)))._snapshot_pressures() is None
 
 
 def test_a_3d_run_writes_png_snapshots_too(comm, shared_tmp):
