@@ -401,20 +401,17 @@ def wall(points, h, layers=1, body=0, kind=Kind.WALL, slip=False,
 def _wall_kind_check(kind) -> Kind:
     """A wall's kind: any but fluid. ``wall(..., kind=Kind.FLUID)`` made fluid particles
     with wall normals, which moved with the water from the first step, without a word."""
-    if isinstance(kind, (bool, np.bool_)):
-        # Kind(True) is Kind.WALL: a flag in the wrong place (slip=True's) taken as one.
-        raise ValueError(f"a wall's kind must be one of Kind.WALL, Kind.RIGID or Kind.BED, "
-                         f"got {kind!r}")
     try:
-        kind = Kind(kind)
+        # Kind(True) is Kind.WALL: a flag in the wrong place (slip=True's) taken as one.
+        value = None if isinstance(kind, (bool, np.bool_)) else Kind(kind)
     except (ValueError, TypeError):
+        value = None
+    if value is None or value == Kind.FLUID:
+        got = ("Kind.FLUID: fluid particles along a line are geometry.polygon or "
+               "geometry.box") if value == Kind.FLUID else repr(kind)
         raise ValueError(f"a wall's kind must be one of Kind.WALL, Kind.RIGID or Kind.BED, "
-                         f"got {kind!r}") from None
-    if kind == Kind.FLUID:
-        raise ValueError("a wall's kind must be one of Kind.WALL, Kind.RIGID or Kind.BED, "
-                         "got Kind.FLUID: fluid particles along a line are "
-                         "geometry.polygon or geometry.box")
-    return kind
+                         f"got {got}")
+    return value
 
 
 def _slip_bend_check(slip_bend) -> float:

@@ -66,7 +66,7 @@ from .mesher import RemeshSettings, alpha_shape, is_flat
 from .particles import Kind, ParticleCloud
 from .volume import facet_normals, recover_volume, signed_measure, time_to_inversion
 from .walls import (behind_wall, beside_every_wall, on_the_wall, slip_normals, surface_depth,
-                    surface_particles, upstream_velocity)
+                    normal_part, surface_particles, upstream_velocity)
 
 __all__ = ["TimeSettings", "Simulation", "StepInfo", "SparseFluidWarning", "DenseFluidWarning",
            "CoarseWallWarning", "TurnedWallWarning"]
@@ -1550,8 +1550,7 @@ def _keep_wall_velocity(cloud: ParticleCloud, which: np.ndarray) -> None:
     given for."""
     which = np.flatnonzero(which)
     if which.size:
-        normal = cloud.normal[which]
-        cloud.v[which] = normal * np.einsum("ij,ij->i", cloud.v[which], normal)[:, None]
+        cloud.v[which] = normal_part(cloud.v[which], cloud.normal[which])
 
 
 def _slip_state(cloud: ParticleCloud, shape):
@@ -1589,9 +1588,8 @@ def _newly_wetted_slip_velocity(cloud: ParticleCloud, shape, normals):
     if normals is None:
         return None
     nodes = np.flatnonzero(shape.in_mesh & normals.any(axis=1))
-    normal = cloud.normal[nodes]
     v = cloud.v[nodes]
-    along = v - normal * np.einsum("ij,ij->i", v, normal)[:, None]
+    along = v - normal_part(v, cloud.normal[nodes])
     # Cut to the normal, the velocity along the wall is rounding of |v| at most.
     nodes = nodes[np.linalg.norm(along, axis=1) <= 1e-12 * np.linalg.norm(v, axis=1)]
     if nodes.size == 0:
@@ -1610,9 +1608,7 @@ def _wetting_water_velocity(cloud: ParticleCloud, cells: np.ndarray, nodes: np.n
     count = np.bincount(wall, minlength=cloud.n)[nodes]
     mean = total[nodes] / np.maximum(count, 1)[:, None]
     normal = cloud.normal[nodes]
-    along = mean - normal * np.einsum("ij,ij->i", mean, normal)[:, None]
-    across = normal * np.einsum("ij,ij->i", cloud.v[nodes], normal)[:, None]
-    return along + across
+    return mean - normal_part(mean, normal) + normal_part(cloud.v[nodes], normal)
 
 
 def _held_slip_velocity(cloud: ParticleCloud, shape, normals):

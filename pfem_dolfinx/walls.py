@@ -294,6 +294,12 @@ def _classify(x, normal, h, subjects, tree) -> tuple[np.ndarray, np.ndarray]:
     return flat, front
 
 
+def normal_part(v: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """``(k, d)`` the part of the vectors ``v`` along their unit ``normals``: what a
+    slip wall prescribes; ``v - normal_part(v, normals)`` is what slips along it."""
+    return normals * np.einsum("ij,ij->i", v, normals)[:, None]
+
+
 def upstream_velocity(x: np.ndarray, v: np.ndarray, cells: np.ndarray, nodes: np.ndarray,
                       normals: np.ndarray, dt: float) -> np.ndarray:
     """The velocity of the water that reaches the slip nodes ``nodes`` within ``dt``.
@@ -322,7 +328,7 @@ def upstream_velocity(x: np.ndarray, v: np.ndarray, cells: np.ndarray, nodes: np
     arriving = v[nodes].copy()
     if nodes.size == 0:
         return arriving
-    across = normals * np.einsum("ij,ij->i", v[nodes], normals)[:, None]
+    across = normal_part(v[nodes], normals)
     position = np.full(len(x), -1, dtype=np.int64)
     position[nodes] = np.arange(nodes.size)
     cell, corner = np.nonzero(position[cells] >= 0)
@@ -340,8 +346,7 @@ def upstream_velocity(x: np.ndarray, v: np.ndarray, cells: np.ndarray, nodes: np
     weights /= weights.sum(axis=1, keepdims=True)
     upstream = np.einsum("ik,ikd->id", weights, v[star[best]])
     k = owner[best]
-    n = normals[k]
-    arriving[k] = upstream - n * np.einsum("ij,ij->i", upstream, n)[:, None] + across[k]
+    arriving[k] = upstream - normal_part(upstream, normals[k]) + across[k]
     return arriving
 
 
